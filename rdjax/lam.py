@@ -1,0 +1,24 @@
+"""Reaction coefficients and initial conditions used by the paper and the data sets."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def chebyshev_lam(nu, x, amplitude: float = 50.0):
+    """lam(x) = amplitude * cos(nu * arccos(x)) (paper: amplitude 50, nu ~ U[4, 9]).
+
+    ``nu`` may be a scalar or an array; the result has shape nu.shape + x.shape."""
+    nu = jnp.asarray(nu, jnp.float64)
+    x = jnp.asarray(x, jnp.float64)
+    return amplitude * jnp.cos(nu[..., None] * jnp.arccos(jnp.clip(x, -1.0, 1.0)))
+
+
+def sine_series(coeffs, x):
+    """u0(x) = sum_k a_k sin(k pi x), k = 1..len(a) (vanishes at both ends).
+
+    ``coeffs`` (..., K) -> (..., len(x))."""
+    coeffs = jnp.asarray(coeffs, jnp.float64)
+    x = jnp.asarray(x, jnp.float64)
+    k = jnp.arange(1, coeffs.shape[-1] + 1)
+    return jnp.einsum("...k,kx->...x", coeffs, jnp.sin(jnp.pi * k[:, None] * x[None, :]))
