@@ -1,0 +1,47 @@
+# rdjax: `make data train eval` runs the whole job on CONFIG (quick by default; CONFIG=paper
+# for the paper's configuration).  Every target installs what it needs first (make setup).
+CONFIG ?= quick
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+WORKDIR ?= runs/$(CONFIG)
+export XLA_PYTHON_CLIENT_PREALLOCATE := false
+
+.PHONY: setup test test-slow bench data train eval all lint clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+test-slow: setup
+	$(BIN)/python -m pytest -q -m slow
+
+bench: setup
+	$(BIN)/python -m rdjax.bench
+
+data: setup
+	$(BIN)/python -m rdjax data --config $(CONFIG) --workdir $(WORKDIR)
+
+train: setup
+	$(BIN)/python -m rdjax train --config $(CONFIG) --loss mse --workdir $(WORKDIR)
+	$(BIN)/python -m rdjax train --config $(CONFIG) --loss mod --workdir $(WORKDIR)
+	$(BIN)/python -m rdjax train --config $(CONFIG) --loss mod --model deeponet --workdir $(WORKDIR)
+
+eval: setup
+	$(BIN)/python -m rdjax eval --config $(CONFIG) --workdir $(WORKDIR)
+
+all: data train eval
+
+lint: setup
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf runs/quick runs/tiny

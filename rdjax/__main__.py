@@ -1,0 +1,3 @@
+from rdjax.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,151 @@
+"""Frozen, typed configuration trees with named presets (``quick``, ``paper``).
+
+The resolved config is written beside every artefact (data set, checkpoint, metrics) as JSON
+and checked by whatever reads the artefact back (see ``check_matches``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from rdjax.errors import UserError
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Closed-loop data set under backstepping output feedback (paper section V)."""
+
+    n_lam: int = 1000  # distinct reaction coefficients
+    n_ic: int = 10  # initial conditions per lam
+    nu_min: float = 4.0
+    nu_max: float = 9.0
+    amplitude: float = 50.0  # lam = amplitude * cos(nu arccos x)
+    nx: int = 101  # equispaced grid: lam sensors, kernels, fields
+    n_cheb: int = 32  # simulator resolution
+    T: float = 2.0
+    dt_sample: float = 1e-3  # stored sample period of p and U
+    ic_modes: int = 6  # u0 = sum_k a_k sin(k pi x), k = 1..ic_modes
+    ic_decay: float = 1.5  # a_k ~ N(0,1) / k**ic_decay, then scaled to ||u0|| ~ U[norm_min, norm_max]
+    ic_norm_min: float = 0.5
+    ic_norm_max: float = 1.5
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train / val / test, by lam
+    chunk_lam: int = 100  # lam per simulation chunk (bounds memory)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """DeepONet-LSTM sizes (paper section IV) and the memoryless DeepONet ablation."""
+
+    n_sensors: int = 101  # lam sensor points N_x (subsampled from the data grid)
+    width: int = 128  # hidden width of branch / trunk / embedding MLPs
+    depth: int = 2  # hidden layers of those MLPs
+    m: int = 64  # DeepONet basis size
+    d_lam: int = 32  # coefficient embedding z_lam
+    lstm_hidden: int = 128
+    q_width: int = 128  # output net Q hidden width
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 200
+    batch_size: int = 64
+    lr: float = 1e-3
+    lr_final_frac: float = 0.02  # cosine decay to lr * lr_final_frac
+    warmup_epochs: int = 2
+    clip_norm: float = 1.0
+    weight_decay: float = 0.0
+    alpha: float = 5e-3  # modified loss weights (used when loss == "mod")
+    beta: float = 1e-7
+    stride: int = 5  # controller sample period = stride * data dt_sample
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    nus: tuple[float, ...] = (4.3, 6.5, 8.8)
+    max_test: int = 1000  # cap on held-out test trajectories evaluated in closed loop
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str = "paper"
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+PRESETS: dict[str, Config] = {
+    "paper": Config(name="paper"),
+    "quick": Config(
+        name="quick",
+        data=DataConfig(n_lam=100, n_ic=4, chunk_lam=50),
+        model=ModelConfig(width=64, m=32, d_lam=16, lstm_hidden=64, q_width=64),
+        train=TrainConfig(epochs=60, batch_size=32, lr=2e-3, stride=5),
+        eval=EvalConfig(max_test=40),
+    ),
+    # a few seconds end to end: for tests and smoke runs
+    "tiny": Config(
+        name="tiny",
+        data=DataConfig(n_lam=10, n_ic=2, chunk_lam=5, T=0.5, dt_sample=1e-3),
+        model=ModelConfig(n_sensors=21, width=16, m=8, d_lam=4, lstm_hidden=16, q_width=16),
+        train=TrainConfig(epochs=3, batch_size=4, stride=10),
+        eval=EvalConfig(max_test=2),
+    ),
+}
+
+
+def get_config(name: str) -> Config:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise UserError(f"unknown config {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def _from(cls, d: dict):
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        v = d[f.name]
+        if dataclasses.is_dataclass(f.type if isinstance(f.type, type) else None):
+            v = _from(f.type, v)
+        kw[f.name] = v
+    return cls(**kw)
+
+
+def from_dict(d: dict) -> Config:
+    sub = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
+    kw = {k: v for k, v in d.items() if k not in sub}
+    for k, cls in sub.items():
+        if k in d:
+            vals = {kk: tuple(vv) if isinstance(vv, list) else vv for kk, vv in d[k].items()}
+            kw[k] = cls(**vals)
+    return Config(**kw)
+
+
+def replace(cfg, **changes):
+    return dataclasses.replace(cfg, **changes)
+
+
+def check_matches(stored: dict, expected: dict, *, what: str, keys: tuple[str, ...] | None = None):
+    """Raise UserError naming the first field where a stored artefact's config differs."""
+    names = keys if keys is not None else tuple(sorted(set(stored) | set(expected)))
+    for k in names:
+        a, b = stored.get(k), expected.get(k)
+        if isinstance(a, list):
+            a = tuple(a)
+        if isinstance(b, list):
+            b = tuple(b)
+        if a != b:
+            raise UserError(
+                f"{what} was made with {k}={a!r} but the config asks for {k}={b!r}; "
+                f"regenerate it or use the matching config"
+            )
