@@ -1,0 +1,5 @@
+"""Benchmarks of the data stage (placeholder until the stage lands)."""
+
+
+def run():
+    return []

@@ -1,0 +1,5 @@
+"""Benchmarks of the train stage (placeholder until the stage lands)."""
+
+
+def run():
+    return []
