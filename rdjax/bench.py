@@ -16,7 +16,9 @@ def main(argv=None) -> int:
     names = (argv if argv is not None else sys.argv[1:]) or list(_MODULES)
     for n in names:
         if n not in _MODULES:
-            sys.stderr.write(f"rdjax.bench: unknown benchmark group {n!r}; choose from {list(_MODULES)}\n")
+            sys.stderr.write(
+                f"rdjax.bench: unknown benchmark group {n!r}; choose from {list(_MODULES)}\n"
+            )
             return 2
         for rec in importlib.import_module(_MODULES[n]).run():
             print(json.dumps(rec), flush=True)

@@ -176,7 +176,7 @@ def cmd_simulate(args) -> None:
         out.update(u_xt=tr.u_xt, uhat_xt=tr.uhat_xt)
     out = {k: np.asarray(v) for k, v in out.items()}
     if not all(np.all(np.isfinite(v)) for v in out.values()):
-        raise UserError("the simulation produced non-finite values (state overflowed); no file written")
+        raise UserError("the simulation produced non-finite values (overflow); no file written")
     atomic_save_npz(args.out, **out)
 
 

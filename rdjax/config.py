@@ -27,7 +27,7 @@ class DataConfig:
     T: float = 2.0
     dt_sample: float = 1e-3  # stored sample period of p and U
     ic_modes: int = 6  # u0 = sum_k a_k sin(k pi x), k = 1..ic_modes
-    ic_decay: float = 1.5  # a_k ~ N(0,1) / k**ic_decay, then scaled to ||u0|| ~ U[norm_min, norm_max]
+    ic_decay: float = 1.5  # a_k ~ N(0,1) / k**ic_decay, scaled to ||u0|| ~ U[norm_min, norm_max]
     ic_norm_min: float = 0.5
     ic_norm_max: float = 1.5
     split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train / val / test, by lam
@@ -40,11 +40,13 @@ class ModelConfig:
 
     n_sensors: int = 101  # lam sensor points N_x (subsampled from the data grid)
     width: int = 128  # hidden width of branch / trunk / embedding MLPs
-    depth: int = 2  # hidden layers of those MLPs
+    depth: int = 2  # hidden layers of the branch and trunk MLPs
     m: int = 64  # DeepONet basis size
+    embed_depth: int = 2  # hidden layers of the embedding MLP E (eta -> z_lam)
     d_lam: int = 32  # coefficient embedding z_lam
     lstm_hidden: int = 128
     q_width: int = 128  # output net Q hidden width
+    q_depth: int = 1  # hidden layers of Q
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,146 @@
+"""`rdjax kernels` / `rdjax simulate`: outputs, and bad input -> one line, exit 2, no file."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rdjax.cli import main
+
+
+def run(argv):
+    try:
+        return main(argv)
+    except SystemExit as e:  # argparse errors
+        return e.code
+
+
+def test_kernels_writes_arrays(tmp_path):
+    out = tmp_path / "k.npz"
+    assert run(["kernels", "--nu", "6.5", "--nx", "51", "--out", str(out)]) == 0
+    z = np.load(out, allow_pickle=False)
+    assert set(z.files) == {"x", "lam", "k1", "g1"}
+    assert z["k1"].shape == (51,)
+    xf = np.linspace(0, 1, 200001)
+    total = np.trapezoid(50 * np.cos(6.5 * np.arccos(xf)), xf)
+    assert abs(z["k1"][-1] + 0.5 * total) < 1e-6 * abs(z["k1"][-1])  # k(1,1) = -1/2 int lam
+
+
+def test_kernels_from_file_matches_nu(tmp_path):
+    x = np.linspace(0, 1, 201)
+    np.save(tmp_path / "lam.npy", 50 * np.cos(6.5 * np.arccos(x)))
+    argv = ["kernels", "--lam", str(tmp_path / "lam.npy"), "--out", str(tmp_path / "a.npz")]
+    assert run(argv) == 0
+    assert run(["kernels", "--nu", "6.5", "--out", str(tmp_path / "b.npz")]) == 0
+    a, b = np.load(tmp_path / "a.npz"), np.load(tmp_path / "b.npz")
+    assert np.max(np.abs(a["k1"] - b["k1"])) < 1e-8 * np.max(np.abs(b["k1"]))
+
+
+def test_simulate_writes_contract_arrays(tmp_path):
+    out = tmp_path / "s.npz"
+    argv = ["simulate", "--nu", "6.5", "--u0-sine", "1,0.2", "--controller", "backstepping",
+            "--T", "0.1", "--save-fields", "--out", str(out)]
+    assert run(argv) == 0
+    z = np.load(out, allow_pickle=False)
+    assert {"t", "U", "p", "l2", "l2hat", "l2err", "x", "uT", "u_xt", "uhat_xt"} <= set(z.files)
+    assert z["t"].shape == (101,) and z["u_xt"].shape == (101, 101)
+    # boundary values included in the fields, and consistent with U and l2
+    np.testing.assert_allclose(z["u_xt"][:, -1], z["U"], atol=1e-12)
+    np.testing.assert_allclose(z["u_xt"][:, 0], 0.0, atol=1e-12)
+    l2_grid = np.sqrt(np.trapezoid(z["u_xt"] ** 2, z["x"], axis=1))
+    np.testing.assert_allclose(l2_grid, z["l2"], rtol=5e-3)  # trapezoid on 101 points
+    np.testing.assert_allclose(z["uT"], z["u_xt"][-1], atol=1e-12)
+
+
+def test_simulate_u0_file(tmp_path):
+    x = np.linspace(0, 1, 41)
+    np.save(tmp_path / "u0.npy", np.sin(np.pi * x))
+    out = tmp_path / "s.npz"
+    assert run(["simulate", "--nu", "5", "--u0", str(tmp_path / "u0.npy"), "--controller",
+                "open-loop", "--T", "0.05", "--out", str(out)]) == 0
+    ref = tmp_path / "r.npz"
+    assert run(["simulate", "--nu", "5", "--u0-sine", "1", "--controller", "open-loop",
+                "--T", "0.05", "--out", str(ref)]) == 0
+    np.testing.assert_allclose(np.load(out)["l2"], np.load(ref)["l2"], rtol=1e-6)
+
+
+def _bad_files(tmp_path):
+    x = np.linspace(0, 1, 21)
+    np.save(tmp_path / "nan.npy", np.where(x > 0.5, np.nan, x))
+    np.save(tmp_path / "2d.npy", np.zeros((3, 21)))
+    np.save(tmp_path / "short.npy", np.zeros(4))
+    np.save(tmp_path / "notzero.npy", np.cos(x))
+    np.save(tmp_path / "inf.npy", np.where(x > 0.5, np.inf, np.sin(np.pi * x)))
+    (tmp_path / "garbage.npy").write_bytes(b"this is not numpy")
+    np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    np.save(tmp_path / "ok.npy", np.sin(np.pi * x))
+
+
+SIM = ["simulate", "--controller", "backstepping", "--T", "0.01"]
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (SIM + ["--lam", "{d}/nan.npy", "--u0-sine", "1"], "NaN"),
+        (SIM + ["--lam", "{d}/2d.npy", "--u0-sine", "1"], "1-D"),
+        (SIM + ["--lam", "{d}/short.npy", "--u0-sine", "1"], ">= 5"),
+        (SIM + ["--nu", "6", "--u0", "{d}/notzero.npy"], "vanish"),
+        (SIM + ["--nu", "6", "--u0", "{d}/inf.npy"], "NaN or inf"),
+        (SIM + ["--nu", "6", "--u0", "{d}/missing.npy"], "not found"),
+        (SIM + ["--nu", "6", "--u0", "{d}/garbage.npy"], "cannot read"),
+        (SIM + ["--nu", "6", "--u0", "{d}/obj.npy"], "cannot read"),
+        (["simulate", "--nu", "6", "--u0-sine", "1", "--controller", "backstepping",
+          "--T", "0"], "--T must be positive"),
+        (["simulate", "--nu", "6", "--u0-sine", "1", "--controller", "backstepping",
+          "--T", "-1"], "--T must be positive"),
+        (["simulate", "--nu", "6", "--u0-sine", "1", "--controller", "magic"], "invalid choice"),
+        (["simulate", "--nu", "six", "--u0-sine", "1", "--controller", "backstepping"],
+         "not a number"),
+        (["simulate", "--nu", "nan", "--u0-sine", "1", "--controller", "backstepping"],
+         "not a finite number"),
+        (["simulate", "--nu", "6", "--u0-sine", "1,x", "--controller", "backstepping"],
+         "comma-separated"),
+        (["simulate", "--nu", "6", "--u0-sine", "1", "--controller", "neural"], "--checkpoint"),
+        (["simulate", "--nu", "6", "--u0-sine", "1", "--controller", "backstepping",
+          "--T", "1", "--dt-sample", "0.3"], "whole number"),
+        (["kernels", "--lam", "{d}/nan.npy"], "NaN"),
+        (["kernels", "--nu", "6", "--nx", "3"], "--nx"),
+    ],
+)
+def test_bad_input_exit_2_no_output(tmp_path, capsys, argv, needle):
+    _bad_files(tmp_path)
+    out = tmp_path / "out.npz"
+    argv = [a.format(d=tmp_path) for a in argv] + ["--out", str(out)]
+    assert run(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.npz")]
+
+
+def test_console_script_exit_code(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "rdjax", "simulate", "--nu", "6", "--u0-sine", "1",
+         "--controller", "backstepping", "--T", "0", "--out", str(tmp_path / "o.npz")],
+        capture_output=True, text=True,
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("rdjax simulate: error:")
+    assert "Traceback" not in r.stderr
+
+
+def test_help_documents_every_option():
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert run(["simulate", "--help"]) == 0
+    text = buf.getvalue()
+    for opt in ("--nu", "--lam", "--u0", "--u0-sine", "--controller", "--T", "--dt-sample",
+                "--save-fields", "--out", "--checkpoint"):
+        assert opt in text

@@ -1,0 +1,231 @@
+"""Closed-loop simulator: known answers, convergence in space, exactness in time,
+decay rates, jit/vmap/grad behaviour, refusal of bad settings."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rdjax.kernels import gains
+from rdjax.lam import chebyshev_lam, sine_series
+from rdjax.simulate import (
+    BACKSTEPPING,
+    OPEN_LOOP,
+    STATE_FEEDBACK,
+    Feedback,
+    SimConfig,
+    build_propagator,
+    simulate,
+    simulate_batch_jit,
+    simulate_jit,
+)
+
+X = np.linspace(0.0, 1.0, 101)
+NUS = (4.3, 6.5, 8.8)
+
+
+def initial_conditions():
+    poly = 4 * X * (1 - X) * np.exp(X)
+    poly[-1] = 0.0
+    mix = np.asarray(sine_series(np.array([1.0, 0.5, -0.3, 0.0, 0.2]), X))
+    return np.stack([np.sin(np.pi * X), poly, mix])
+
+
+def rel(a, b):
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(np.asarray(b))))
+
+
+@pytest.fixture(scope="module")
+def cases():
+    """Backstepping closed loop for 3 nu x 3 u0 at default settings and at n_cheb = 80."""
+    lams = chebyshev_lam(jnp.asarray(NUS), X)
+    u0s = jnp.broadcast_to(jnp.asarray(initial_conditions()), (3, 3, 101))
+    default, _, _ = simulate_batch_jit(lams, u0s, cfg=SimConfig())
+    ref, _, _ = simulate_batch_jit(lams, u0s, cfg=SimConfig(n_cheb=80))
+    return default, ref
+
+
+def test_accuracy_against_converged_solution(cases):
+    tr, ref = cases
+    for a in range(3):
+        for b in range(3):
+            for name in ("U", "p", "l2", "l2err"):
+                err = rel(getattr(tr, name)[a, b], getattr(ref, name)[a, b])
+                assert err < 1e-5, (NUS[a], b, name, err)  # requirement: 1e-3
+            assert abs(tr.l2[a, b, -1] / ref.l2[a, b, -1] - 1) < 1e-3  # requirement: 5%
+
+
+def test_backstepping_decay_and_observer_rate(cases):
+    tr, _ = cases
+    t = np.asarray(tr.t[0, 0])
+    i1, i2 = np.searchsorted(t, 1.0), np.searchsorted(t, 1.5)
+    for a in range(3):
+        for b in range(3):
+            l2 = np.asarray(tr.l2[a, b])
+            assert l2[-1] < 1e-4 * l2.max()
+            err = np.asarray(tr.l2err[a, b])
+            rate = math.log(err[i1] / err[i2]) / (t[i2] - t[i1])
+            assert abs(rate - np.pi**2) < 0.02 * np.pi**2, rate
+
+
+def test_spatial_convergence_is_spectral():
+    lam = chebyshev_lam(6.5, X)
+    u0 = jnp.asarray(initial_conditions()[2])
+    cfgs = [SimConfig(n_cheb=n, T=0.5) for n in (16, 20, 24)]
+    ref = simulate_jit(lam, u0, cfg=SimConfig(n_cheb=64, T=0.5), controller=BACKSTEPPING)
+    errs = [rel(simulate_jit(lam, u0, cfg=c, controller=BACKSTEPPING).p, ref.p) for c in cfgs]
+    # geometric (exponential) convergence: every 4 more nodes gain at least a factor 10, down
+    # to the ~1e-6 floor set by the degree-7 interpolation of lam from the 101-point grid
+    assert all(e2 < e1 / 10 for e1, e2 in zip(errs, errs[1:])), errs
+    assert errs[-1] < 1e-5
+
+
+def test_time_propagation_is_exact_against_stiff_ode_solver():
+    """The exact exponential step against diffrax (Kvaerno5, tight tolerances) on the same
+    semi-discrete closed loop, and against halving the sample period."""
+    import diffrax
+
+    cfg = SimConfig(T=0.2, dt_sample=1e-3)
+    lam = chebyshev_lam(6.5, X)
+    k1, g1 = gains(lam)
+    u0 = jnp.asarray(initial_conditions()[0])
+    tr = simulate_jit(lam, u0, cfg=cfg, controller=BACKSTEPPING)
+    # continuous generator from the propagator's building blocks: log of Phi is awkward, so
+    # rebuild A_cl with a tiny dt and differentiate: A = (Phi(dt) - I)/dt is first order...
+    # instead integrate the ODE whose exact flow the propagator claims to be.
+    from rdjax.simulate import _ops
+
+    o = _ops(cfg)
+    m = cfg.n_cheb - 1
+    to_c = jnp.asarray(o.to_cheb)
+    lam_c, k1_c, g1_c = to_c @ lam, to_c @ k1, to_c @ g1
+    Ap = jnp.asarray(o.D2ii) + jnp.diag(lam_c[1:-1])
+    inj = jnp.outer(g1_c[1:-1], jnp.asarray(o.cp_int))
+    A = jnp.block([[Ap, jnp.zeros((m, m))], [inj, Ap - inj]])
+    B = jnp.concatenate([jnp.asarray(o.D2iN)] * 2)
+    row = jnp.asarray(o.w_int) * k1_c[1:-1] / (1 - o.w_N * k1_c[-1])
+    Kc = jnp.concatenate([jnp.zeros(m), row])
+    Acl = A + jnp.outer(B, Kc)
+    z0 = jnp.concatenate([(to_c @ u0)[1:-1], jnp.zeros(m)])
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, z, a: Acl @ z),
+        diffrax.Kvaerno5(),
+        t0=0.0,
+        t1=cfg.T,
+        dt0=1e-5,
+        y0=z0,
+        saveat=diffrax.SaveAt(ts=jnp.asarray(cfg.t)),
+        stepsize_controller=diffrax.PIDController(rtol=1e-11, atol=1e-13),
+        max_steps=100000,
+    )
+    U_ref = sol.ys @ Kc
+    assert rel(tr.U, U_ref) < 1e-7
+    half = simulate_jit(lam, u0, cfg=SimConfig(T=0.2, dt_sample=5e-4), controller=BACKSTEPPING)
+    assert rel(half.U[::2], tr.U) < 1e-10
+    assert rel(half.p[::2], tr.p) < 1e-10
+
+
+def test_open_loop_known_answers():
+    u0 = jnp.asarray(np.sin(np.pi * X))
+    tr = simulate_jit(chebyshev_lam(6.5, X), u0, cfg=SimConfig(), controller=OPEN_LOOP)
+    t = np.asarray(tr.t)
+    rate = math.log(tr.l2[-1] / tr.l2[1500]) / (t[-1] - t[1500])
+    assert abs(rate - 14.3) < 0.05, rate
+    assert abs(float(tr.l2[-1]) / 1.8e12 - 1) < 0.05
+    assert np.all(np.asarray(tr.U) == 0.0)
+    stable = simulate_jit(chebyshev_lam(8.8, X), u0, cfg=SimConfig(), controller=OPEN_LOOP)
+    assert float(stable.l2[-1]) < 1e-3 * float(stable.l2[0])
+
+
+def test_constant_lam_mode_is_exact():
+    """u = sin(pi x) exp((lam - pi^2) t) solves the open-loop plant for constant lam."""
+    lam0 = 12.0
+    tr = simulate_jit(
+        jnp.full(101, lam0), jnp.asarray(np.sin(np.pi * X)), cfg=SimConfig(T=1.0),
+        controller=OPEN_LOOP,
+    )
+    exact = np.exp((lam0 - np.pi**2) * np.asarray(tr.t)) / np.sqrt(2.0)
+    assert rel(tr.l2, exact) < 1e-9
+    p_exact = np.pi * np.exp((lam0 - np.pi**2) * np.asarray(tr.t))
+    assert rel(tr.p, p_exact) < 1e-9
+
+
+def test_state_feedback_reaches_target_rate():
+    tr = simulate_jit(
+        chebyshev_lam(6.5, X), jnp.asarray(np.sin(np.pi * X)), cfg=SimConfig(),
+        controller=STATE_FEEDBACK,
+    )
+    rate = math.log(tr.l2[1000] / tr.l2[1500]) / 0.5
+    assert abs(rate - np.pi**2) < 0.05 * np.pi**2, rate
+
+
+def test_vmap_equals_loop_and_jit_equals_eager():
+    cfg = SimConfig(T=0.1)
+    lams = chebyshev_lam(jnp.array([4.5, 7.0]), X)
+    u0s = jnp.asarray(initial_conditions()[:2])
+    batched = jax.jit(
+        jax.vmap(lambda l, u: simulate(l, u, cfg=cfg, controller=BACKSTEPPING))
+    )(lams, u0s)
+    for b in range(2):
+        eager = simulate(lams[b], u0s[b], cfg=cfg, controller=BACKSTEPPING)
+        np.testing.assert_allclose(batched.U[b], eager.U, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(batched.l2[b], eager.l2, rtol=1e-10, atol=1e-12)
+
+
+def test_new_lam_does_not_recompile():
+    traces = []
+    cfg = SimConfig(T=0.05)
+
+    def f(lam, u0):
+        traces.append(1)
+        return simulate(lam, u0, cfg=cfg, controller=BACKSTEPPING).l2
+
+    fj = jax.jit(f)
+    u0 = jnp.asarray(np.sin(np.pi * X))
+    for nu in (4.0, 5.5, 8.0):
+        jax.block_until_ready(fj(chebyshev_lam(nu, X), u0))
+    assert len(traces) == 1
+
+
+def test_gradient_through_scan_matches_finite_difference():
+    cfg = SimConfig(T=0.2)
+    u0 = jnp.asarray(np.sin(np.pi * X))
+    direction = jnp.asarray(np.cos(2 * X))
+
+    def J(lam):
+        tr = simulate(lam, u0, cfg=cfg, controller=BACKSTEPPING)
+        return jnp.sum(tr.l2**2) * cfg.dt_sample + jnp.sum(tr.U**2) * cfg.dt_sample
+
+    lam = chebyshev_lam(6.5, X)
+    g = jax.jit(jax.grad(J))(lam)
+    eps = 1e-4
+    fd = (J(lam + eps * direction) - J(lam - eps * direction)) / (2 * eps)
+    assert abs(float(jnp.dot(g, direction)) - float(fd)) < 1e-6 * abs(float(fd))
+
+
+def test_bad_settings_refused_when_built():
+    with pytest.raises(ValueError, match="n_cheb"):
+        SimConfig(n_cheb=8)
+    with pytest.raises(ValueError, match="whole number"):
+        SimConfig(T=1.0, dt_sample=0.3)
+    with pytest.raises(ValueError, match="positive"):
+        SimConfig(dt_sample=0.0)
+    with pytest.raises(ValueError, match="positive"):
+        SimConfig(T=-1.0)
+    with pytest.raises(ValueError, match="nx=101"):
+        simulate(jnp.ones(50), jnp.zeros(101), cfg=SimConfig())
+
+
+def test_propagator_is_stable_across_training_range():
+    """The backstepping closed loop's one-step map contracts for nu in [3, 10] (spectral
+    radius about exp(-pi^2 dt)), with no tuning."""
+    cfg = SimConfig()
+    for nu in np.linspace(3.0, 10.0, 8):
+        lam = chebyshev_lam(float(nu), X)
+        k1, g1 = gains(lam)
+        P = build_propagator(lam, k1, g1, cfg=cfg, feedback=Feedback.OBSERVER)
+        rho = np.max(np.abs(np.linalg.eigvals(np.asarray(P.Phi))))
+        assert rho < 1.0
+        assert abs(math.log(rho) / cfg.dt_sample + np.pi**2) < 0.1
