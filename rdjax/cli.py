@@ -134,6 +134,7 @@ def cmd_simulate(args) -> None:
         raise UserError(f"--dt-sample must be positive, got {args.dt_sample}")
     params = None
     dt = args.dt_sample
+    every = 1
     if args.controller in BUILTIN_CONTROLLERS:
         if args.checkpoint is not None:
             raise UserError(f"--checkpoint is for neural controllers, not {args.controller}")
@@ -147,15 +148,17 @@ def cmd_simulate(args) -> None:
 
         loaded = load_neural_controller(args.checkpoint, kind=args.controller)
         controller, params = loaded.controller, loaded.params
-        if dt is not None and abs(dt - loaded.dt_sample) > 1e-12:
+        dt = 1e-3 if dt is None else dt
+        every = loaded.dt_sample / dt
+        if abs(every - round(every)) > 1e-6 or round(every) < 1:
             raise UserError(
-                f"the checkpoint's controller samples every {loaded.dt_sample} s; "
-                f"--dt-sample {dt} does not match (leave it out)"
+                f"the checkpoint's controller samples every {loaded.dt_sample} s; --dt-sample "
+                f"{dt} must divide that period"
             )
-        dt = loaded.dt_sample
+        every = int(round(every))
         nx, n_cheb = loaded.nx, args.n_cheb
     try:
-        cfg = SimConfig(nx=nx, n_cheb=n_cheb, T=args.T, dt_sample=dt)
+        cfg = SimConfig(nx=nx, n_cheb=n_cheb, T=args.T, dt_sample=dt, control_every=every)
     except ValueError as e:
         raise UserError(str(e)) from None
     lam = _lam_from_args(args, nx)
@@ -225,8 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--dt-sample",
         type=_finite_float,
         default=None,
-        help="sample period of the outputs and of sampled controllers (default 0.001; a neural "
-        "controller uses its checkpoint's)",
+        help="sample period of the outputs (default 0.001); a neural controller keeps its "
+        "checkpoint's control period, which must be a multiple of it (zero-order hold)",
     )
     p.add_argument("--nx", type=int, default=101, help="output grid points (default 101)")
     p.add_argument("--n-cheb", type=int, default=32, help="Chebyshev intervals of the solver")

@@ -59,6 +59,7 @@ class SimConfig:
     dt_sample: float = 1e-3
     kernel: KernelConfig = field(default_factory=lambda: DEFAULT_KERNEL)
     interp_order: int = 7
+    control_every: int = 1  # the sampled controller steps every this many output samples
 
     def __post_init__(self):
         if not (isinstance(self.nx, int) and self.nx >= 5):
@@ -79,11 +80,22 @@ class SimConfig:
             raise ValueError(
                 f"horizon T={self.T} must be a whole number of sample periods dt={self.dt_sample}"
             )
+        if not (isinstance(self.control_every, int) and self.control_every >= 1):
+            raise ValueError(f"control_every must be an integer >= 1, got {self.control_every!r}")
+        if self.n_samples % self.control_every:
+            raise ValueError(
+                f"the horizon ({self.n_samples} samples) must be a whole number of control "
+                f"periods ({self.control_every} samples)"
+            )
 
     @property
     def n_samples(self) -> int:
         """Number of sample intervals; outputs are at t_k = k dt_s, k = 0..n_samples."""
         return int(round(self.T / self.dt_sample))
+
+    @property
+    def dt_control(self) -> float:
+        return self.dt_sample * self.control_every
 
     @property
     def t(self) -> np.ndarray:
@@ -250,15 +262,8 @@ def simulate_with_gains(
     def full(v_int, U):
         return to_grid @ jnp.concatenate([jnp.zeros((1,), dtype), v_int, U[None]])
 
-    def step(carry, _):
-        z, cstate, v_prev = carry
+    def outputs(z, U, p):
         u, uh = z[:m], z[m:]
-        Ucont = prop.Kc @ z
-        # measurement at t_k with the boundary value held from the previous interval
-        p = cp_int @ u + o.cp_N * (Ucont + prop.Kv * v_prev)
-        cstate, v = controller.step(params, cstate, p)
-        v = jnp.asarray(v, dtype)
-        U = Ucont + prop.Kv * v
         out = dict(
             U=U,
             p=p,
@@ -269,12 +274,41 @@ def simulate_with_gains(
         if save_fields:
             out["u_xt"] = full(u, U)
             out["uhat_xt"] = full(uh, U)
-        z_next = prop.Phi @ z + prop.Gamma * v
-        return (z_next, cstate, v), (out, z)
+        return out
 
+    def substep(v, z):
+        # one output sample with the sampled input v held; U is continuous within the hold
+        U = prop.Kc @ z + prop.Kv * v
+        p = cp_int @ z[:m] + o.cp_N * U
+        return outputs(z, U, p), prop.Phi @ z + prop.Gamma * v
+
+    def control_step(carry, _):
+        z, cstate, v_prev = carry
+        Ucont = prop.Kc @ z
+        # measurement at the control instant, boundary value held from the previous period
+        p = cp_int @ z[:m] + o.cp_N * (Ucont + prop.Kv * v_prev)
+        cstate, v = controller.step(params, cstate, p)
+        v = jnp.asarray(v, dtype)
+        out0, z = substep(v, z)
+        out0["p"] = p
+        if every > 1:
+            z, rest = jax.lax.scan(lambda zz, _: substep(v, zz)[::-1], z, None, length=every - 1)
+            outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), out0, rest)
+        else:
+            outs = jax.tree.map(lambda a: a[None], out0)
+        return (z, cstate, v), outs
+
+    every = cfg.control_every
+    n_ctrl = cfg.n_samples // every
     carry0 = (z0, cstate0, jnp.zeros((), dtype))
-    _, (outs, zs) = jax.lax.scan(step, carry0, None, length=cfg.n_samples + 1)
-    zT = zs[-1]
+    carry, outs = jax.lax.scan(control_step, carry0, None, length=n_ctrl)
+    # the final sample t = T: measure and let the controller act once more
+    _, last = control_step(carry, None)
+    last = jax.tree.map(lambda a: a[:1], last)
+    outs = jax.tree.map(
+        lambda a, b: jnp.concatenate([a.reshape((-1,) + a.shape[2:]), b]), outs, last
+    )
+    zT = carry[0]
     uT = full(zT[:m], outs["U"][-1])
     return Trajectory(
         t=f(cfg.t),

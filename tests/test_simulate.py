@@ -229,3 +229,38 @@ def test_propagator_is_stable_across_training_range():
         rho = np.max(np.abs(np.linalg.eigvals(np.asarray(P.Phi))))
         assert rho < 1.0
         assert abs(math.log(rho) / cfg.dt_sample + np.pi**2) < 0.1
+
+
+class _Proportional:
+    """A sampled output-feedback law U_k = gain * p_k, counting its steps: the protocol's
+    carried state at work."""
+
+    feedback = Feedback.NONE
+
+    def __init__(self, gain):
+        self.gain = gain
+
+    def init(self, params, lam):
+        return jnp.zeros((), jnp.int64)
+
+    def step(self, params, state, p):
+        return state + 1, self.gain * p
+
+
+def test_sampled_controller_zero_order_hold_and_control_every():
+    lam = chebyshev_lam(8.8, X)
+    u0 = jnp.asarray(np.sin(np.pi * X))
+    ctrl = _Proportional(-0.02)
+    coarse = simulate(lam, u0, cfg=SimConfig(T=0.2, dt_sample=5e-3), controller=ctrl)
+    fine = simulate(lam, u0, cfg=SimConfig(T=0.2, dt_sample=1e-3, control_every=5),
+                    controller=ctrl)
+    np.testing.assert_allclose(fine.U[::5], coarse.U, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(fine.l2[::5], coarse.l2, rtol=1e-10)
+    # zero-order hold: U is constant over each control period
+    U = np.asarray(fine.U[:-1]).reshape(-1, 5)
+    assert np.all(U == U[:, :1])
+    assert np.any(np.abs(np.diff(U[:, 0])) > 0)
+    # the law is what the controller computed from the measurement at the control instants
+    np.testing.assert_allclose(fine.U[::5], -0.02 * fine.p[::5], rtol=1e-12)
+    with pytest.raises(ValueError, match="control periods"):
+        SimConfig(T=0.2, dt_sample=1e-3, control_every=3)
