@@ -1,5 +1,275 @@
-"""CLI commands of the eval stage (placeholder until the stage lands)."""
+"""`rdjax eval`: Table 1, test-split statistics, figures and report.md (paper section V)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rdjax.errors import UserError
+
+# role -> default model directory under <workdir>/models and the controller kind
+ROLES = {
+    "mse": ("deeponet-lstm-mse", "neural"),
+    "mod": ("deeponet-lstm-mod", "neural"),
+    "deeponet": ("deeponet-mod", "deeponet"),
+}
+ORDER = ("backstepping", "mse", "mod", "finetuned", "deeponet", "open-loop")
+
+PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
+    (4.3, "backstepping"): (7.828e-07, None, None),
+    (4.3, "mse"): (4.447e-02, 2.533e-02, 2.535e-02),
+    (4.3, "mod"): (1.521e-03, 2.027e-02, 2.040e-02),
+    (6.5, "backstepping"): (3.779e-08, None, None),
+    (6.5, "mse"): (1.014e-04, 8.736e-02, 8.430e-02),
+    (6.5, "mod"): (8.233e-04, 6.181e-02, 6.107e-02),
+    (8.8, "backstepping"): (1.041e-08, None, None),
+    (8.8, "mse"): (3.823e-04, 4.083e-02, 1.023e-01),
+    (8.8, "mod"): (1.495e-04, 1.018e-02, 4.738e-02),
+}
+
+
+def _role_of(spec: str) -> tuple[str, str]:
+    if "=" in spec:
+        role, path = spec.split("=", 1)
+        if role not in (*ROLES, "finetuned"):
+            raise UserError(
+                f"--checkpoint {spec}: unknown role {role!r}; use mse, mod, deeponet or finetuned"
+            )
+        return role, path
+    name = Path(spec.rstrip("/")).name
+    if "finetune" in name:
+        return "finetuned", spec
+    if "mse" in name:
+        return "mse", spec
+    if "deeponet-mod" in name or name.endswith("deeponet"):
+        return "deeponet", spec
+    if "mod" in name:
+        return "mod", spec
+    raise UserError(f"--checkpoint {spec}: cannot tell its role from the name; write ROLE={spec}")
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3e}"
+
+
+def table_markdown(rows: list[dict]) -> str:
+    lines = [
+        "| nu | controller | norm u(T) | E_u | E_U | paper norm u(T) | paper E_u | paper E_U |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        p = PAPER_TABLE1.get((r["nu"], r["controller"]), (None, None, None))
+        bs = r["controller"] == "backstepping"
+        lines.append(
+            f"| {r['nu']} | {r['controller']} | {_fmt(r['l2T'])} | "
+            f"{'-' if bs else _fmt(r['E_u'])} | {'-' if bs else _fmt(r['E_U'])} | "
+            f"{_fmt(p[0])} | {_fmt(p[1])} | {_fmt(p[2])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def stats_markdown(stats: dict) -> str:
+    lines = [
+        "| controller | n | E_U median | E_U p90 | E_U max | E_u median | E_u p90 | E_u max | "
+        "norm u(T) median | norm u(T) max | stabilised (<=1e-2) | norm u(T) <= 1e-4 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in ORDER:
+        if name not in stats:
+            continue
+        s = stats[name]
+        lines.append(
+            f"| {name} | {s['n']} | {s['E_U_median']:.3e} | {s['E_U_p90']:.3e} | "
+            f"{s['E_U_max']:.3e} | {s['E_u_median']:.3e} | {s['E_u_p90']:.3e} | "
+            f"{s['E_u_max']:.3e} | {s['l2T_median']:.3e} | {s['l2T_max']:.3e} | "
+            f"{s['frac_stabilised']:.3f} | {s['frac_l2T_le_1e-4']:.3f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def load_controllers(workdir: Path, specs: list[str] | None):
+    todo = []
+    if specs:
+        for spec in specs:
+            role, path = _role_of(spec)
+            todo.append((role, path, "deeponet" if role == "deeponet" else "neural"))
+    else:
+        for role, (dirname, kind) in ROLES.items():
+            path = workdir / "models" / dirname
+            if path.exists():
+                todo.append((role, str(path), kind))
+    found = {}
+    if todo:
+        from rdjax.neural import load_neural_controller
+
+        for role, path, kind in todo:
+            found[role] = (path, load_neural_controller(path, kind=kind))
+    return found
+
+
+def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log) -> dict:
+    import jax.numpy as jnp
+
+    from rdjax import plots
+    from rdjax.evaluate import evaluate_cases, summary_stats
+    from rdjax.io import atomic_write_json, atomic_write_text
+    from rdjax.lam import chebyshev_lam, sine_series
+    from rdjax.simulate import OPEN_LOOP, SimConfig
+
+    d = cfg.data
+    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    loaded = load_controllers(workdir, specs)
+    if not loaded:
+        log("note: no trained models found; evaluating backstepping and open loop only")
+    controllers, params, sources = {}, {}, {}
+    for role, (path, ld) in loaded.items():
+        every = ld.dt_sample / sim.dt_sample
+        if abs(every - round(every)) > 1e-6 or ld.nx != sim.nx:
+            raise UserError(
+                f"model {path} (nx={ld.nx}, period {ld.dt_sample}) does not fit the "
+                f"{cfg.name} simulator (nx={sim.nx}, dt={sim.dt_sample})"
+            )
+        controllers[role] = (ld.controller, int(round(every)))
+        params[role] = ld.params
+        sources[role] = path
+    controllers["open-loop"] = (OPEN_LOOP, 1)
+    out = workdir / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+
+    # --- Table 1: nu in cfg.eval.nus, u0 = sin(pi x)
+    x = sim.x
+    nus = tuple(float(v) for v in cfg.eval.nus)
+    lams = np.asarray(chebyshev_lam(jnp.asarray(nus), x))
+    u0s = np.repeat(np.sin(np.pi * x)[None], len(nus), 0)
+    u0s[:, 0] = u0s[:, -1] = 0.0
+    t0 = time.perf_counter()
+    m, tr = evaluate_cases(lams, u0s, cfg=sim, controllers=controllers, params=params,
+                           chunk=len(nus), keep_fields=True)
+    log(f"table 1: {len(nus)} cases x {len(controllers) + 1} controllers in "
+        f"{time.perf_counter() - t0:.1f} s")
+    rows = []
+    for i, nu in enumerate(nus):
+        for name in ORDER:
+            if name not in m:
+                continue
+            rows.append(dict(
+                nu=nu, ic="sin(pi x)", controller=name, l2T=float(m[name].l2T[i]),
+                E_u=None if name == "backstepping" else float(m[name].E_u[i]),
+                E_U=None if name == "backstepping" else float(m[name].E_U[i]),
+            ))
+    atomic_write_json(out / "table1.json", rows)
+    atomic_write_text(out / "table1.md", table_markdown(rows))
+
+    # --- figures
+    t = sim.t
+    figs = []
+    k = nus.index(6.5) if 6.5 in nus else len(nus) // 2
+    nu_f = nus[k]
+    fields = {n: tr[n].u_xt[k] for n in ("backstepping", "mse", "mod") if n in tr}
+    if len(fields) > 1:
+        plots.surfaces(t, x, fields, out / "surfaces.png",
+                       title=f"Closed-loop responses, nu = {nu_f}, u0 = sin(pi x)")
+        figs.append(("Closed-loop responses and differences", "surfaces.png"))
+    closed = [n for n in ORDER if n in tr and n != "open-loop"]
+    plots.control_inputs(t, {n: tr[n].U[k] for n in closed}, out / "control.png",
+                         title=f"Boundary control, nu = {nu_f}")
+    figs.append(("Boundary control input", "control.png"))
+    plots.l2_norms(t, {n: tr[n].l2[k] for n in closed}, out / "l2.png",
+                   title=f"Closed-loop L2 norm, nu = {nu_f}")
+    figs.append(("L2 norm of the closed-loop state", "l2.png"))
+    plots.open_loop(t, {nu: tr["open-loop"].l2[i] for i, nu in enumerate(nus)},
+                    out / "open_loop.png")
+    figs.append(("Open-loop divergence", "open_loop.png"))
+    histories = {}
+    for role, path in sources.items():
+        h = _find_history(Path(path))
+        if h:
+            histories[role] = h
+    if histories:
+        plots.training_losses(histories, out / "loss.png")
+        figs.append(("Training and validation loss", "loss.png"))
+
+    # --- held-out test split
+    stats = None
+    if test_split:
+        from rdjax.data import load_split
+
+        data_dir = workdir / "data"
+        if not (data_dir / "meta.json").exists():
+            log(f"note: no data set in {data_dir}; skipping the test-split statistics "
+                f"(run `rdjax data --config {cfg.name}` first)")
+        else:
+            ts = load_split(workdir, cfg, "test")
+            n = min(len(ts.lam), cfg.eval.max_test)
+            u0_t = np.asarray(sine_series(ts.u0_coeffs[:n], x))
+            u0_t[:, 0] = u0_t[:, -1] = 0.0
+            t0 = time.perf_counter()
+            m_t, _ = evaluate_cases(np.asarray(ts.lam[:n]), u0_t, cfg=sim,
+                                    controllers=controllers, params=params, chunk=50)
+            log(f"test split: {n} trajectories in {time.perf_counter() - t0:.1f} s")
+            stats = summary_stats(m_t)
+            atomic_write_json(out / "test_stats.json", stats)
+            atomic_write_text(out / "test_stats.md", stats_markdown(stats))
+
+    report = [f"# rdjax evaluation: config `{cfg.name}`\n"]
+    report.append("Models: " + (", ".join(f"{r} = `{p}`" for r, p in sources.items()) or "none")
+                  + "\n")
+    report.append("## Table 1 (u0 = sin(pi x)), beside the paper's numbers\n")
+    report.append(table_markdown(rows))
+    if stats is not None:
+        report.append(f"\n## Held-out test split ({stats['backstepping']['n']} trajectories)\n")
+        report.append(stats_markdown(stats))
+    report.append("\n## Figures\n")
+    for cap, f in figs:
+        report.append(f"### {cap}\n\n![{cap}](eval/{f})\n")
+    atomic_write_text(workdir / "report.md", "\n".join(report))
+    return {"rows": rows, "stats": stats}
+
+
+def _find_history(path: Path) -> list[dict] | None:
+    for p in (path / "history.jsonl", path.parent / "history.jsonl"):
+        if p.is_file():
+            try:
+                return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+            except ValueError:
+                return None
+    return None
+
+
+def cmd_eval(args) -> None:
+    from rdjax.config import get_config
+
+    cfg = get_config(args.config)
+    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    res = run_eval(cfg, workdir, args.checkpoint, test_split=not args.no_test_split,
+                   log=lambda s: print(s, file=sys.stderr))
+    print(table_markdown(res["rows"]))
+    if res["stats"] is not None:
+        print(stats_markdown(res["stats"]))
+    print(f"report: {workdir / 'report.md'}")
 
 
 def register(subparsers) -> None:
-    return None
+    p = subparsers.add_parser(
+        "eval",
+        help="closed-loop evaluation: Table 1, test-split statistics, figures, report.md",
+        description=(
+            "Run the trained controllers in closed loop against backstepping (same plant, grid "
+            "and solver) and write <workdir>/eval/table1.{md,json}, test_stats.{md,json}, "
+            "figures and <workdir>/report.md."
+        ),
+    )
+    p.add_argument("--config", default="quick", help="config preset (quick, paper, tiny)")
+    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+    p.add_argument(
+        "--checkpoint", action="append", metavar="[ROLE=]DIR",
+        help="model directory to evaluate instead of <workdir>/models/*; ROLE is mse, mod, "
+        "deeponet or finetuned (guessed from the folder name if left out); repeatable",
+    )
+    p.add_argument("--no-test-split", action="store_true",
+                   help="skip the held-out test-split statistics")
+    p.set_defaults(func=cmd_eval)

@@ -1,0 +1,142 @@
+"""Closed-loop evaluation against the backstepping reference (paper Table 1, DESIGN.md s.3).
+
+    ||u(.,T)||,   E_u = ||u_* - u_bs||_L2(Q_T) / ||u_bs||_L2(Q_T),
+                  E_U = ||U_* - U_bs||_L2(0,T) / ||U_bs||_L2(0,T),
+
+with u_bs, U_bs the same lam and u0 under backstepping output feedback.  Both runs share the
+plant, grid and solver; outputs are compared at the output sample period (1e-3 s by
+default), where a sampled controller's zero-order-held input is known exactly.  Integrals:
+trapezoid rule in t and on the equispaced x grid.  No plotting here (see cli_eval).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rdjax.kernels import gains
+from rdjax.simulate import BACKSTEPPING, Controller, SimConfig, simulate_with_gains
+
+
+class Metrics(NamedTuple):
+    l2T: jax.Array
+    E_u: jax.Array
+    E_U: jax.Array
+    max_abs_U: jax.Array
+
+
+def _trapz(f, dx, axis=-1):
+    f = jnp.moveaxis(f, axis, -1)
+    return dx * (jnp.sum(f, axis=-1) - 0.5 * (f[..., 0] + f[..., -1]))
+
+
+def _norm_QT(f, dx, dt):
+    return jnp.sqrt(_trapz(_trapz(f**2, dx, axis=-1), dt, axis=-1))
+
+
+def _norm_IT(f, dt):
+    return jnp.sqrt(_trapz(f**2, dt))
+
+
+def compare(tr, ref, cfg: SimConfig) -> Metrics:
+    """Metrics of trajectory ``tr`` against the backstepping trajectory ``ref`` (both with
+    fields, same output grid)."""
+    dx = 1.0 / (cfg.nx - 1)
+    dt = cfg.dt_sample
+    E_u = _norm_QT(tr.u_xt - ref.u_xt, dx, dt) / _norm_QT(ref.u_xt, dx, dt)
+    E_U = _norm_IT(tr.U - ref.U, dt) / _norm_IT(ref.U, dt)
+    return Metrics(l2T=tr.l2[-1], E_u=E_u, E_U=E_U, max_abs_U=jnp.max(jnp.abs(tr.U)))
+
+
+def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]]):
+    """A jitted function (lam, u0, params_by_name) -> ({name: Metrics}, {name: Trajectory
+    without fields}) for one case, vmappable over cases.  ``controllers`` maps a name to
+    (controller, control_every); backstepping is always run as the reference."""
+    names = tuple(controllers)
+
+    def one(lam, u0, params):
+        k1, g1 = gains(lam, cfg.kernel)
+        ref = simulate_with_gains(
+            lam, k1, g1, u0, cfg=cfg, controller=BACKSTEPPING, save_fields=True
+        )
+        metrics, trajs = {}, {}
+        for name in names:
+            ctrl, every = controllers[name]
+            c = replace(cfg, control_every=every)
+            tr = simulate_with_gains(
+                lam, k1, g1, u0, cfg=c, controller=ctrl, params=params.get(name),
+                save_fields=True,
+            )
+            metrics[name] = compare(tr, ref, cfg)
+            trajs[name] = tr
+        trajs["backstepping"] = ref
+        metrics["backstepping"] = compare(ref, ref, cfg)
+        return metrics, trajs
+
+    return one
+
+
+def evaluate_cases(
+    lams: np.ndarray,
+    u0s: np.ndarray,
+    *,
+    cfg: SimConfig,
+    controllers: dict[str, tuple[Controller, int]],
+    params: dict[str, Any],
+    chunk: int = 50,
+    keep_fields: bool = False,
+    progress=None,
+):
+    """Metrics for many (lam, u0) cases (arrays (N, nx)), chunked to bound memory.
+
+    Returns ({name: Metrics of arrays (N,)}, trajectories) where trajectories (fields included
+    only with keep_fields) are numpy arrays with leading axis N."""
+    one = make_evaluator(cfg, controllers)
+
+    def strip(tr):
+        return tr if keep_fields else tr._replace(u_xt=None, uhat_xt=None)
+
+    fn = jax.jit(
+        jax.vmap(lambda l, u, p: (lambda m, t: (m, {k: strip(v) for k, v in t.items()}))(
+            *one(l, u, p)), in_axes=(0, 0, None))
+    )
+    n = lams.shape[0]
+    out_m, out_t = [], []
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
+        lb, ub = jnp.asarray(lams[s:e]), jnp.asarray(u0s[s:e])
+        pad = chunk - (e - s) if n > chunk else 0
+        if pad:
+            lb = jnp.concatenate([lb, jnp.repeat(lb[-1:], pad, 0)])
+            ub = jnp.concatenate([ub, jnp.repeat(ub[-1:], pad, 0)])
+        m, t = fn(lb, ub, params)
+        cut = lambda a, k=e - s: np.asarray(a)[:k]
+        out_m.append(jax.tree.map(cut, m))
+        out_t.append(jax.tree.map(cut, t))
+        if progress is not None:
+            progress(e - s)
+    cat = lambda *xs: np.concatenate(xs, axis=0)
+    return jax.tree.map(cat, *out_m), jax.tree.map(cat, *out_t)
+
+
+def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = 1e-2) -> dict:
+    """Median / 90th percentile / max of E_U and E_u, and the fraction stabilised
+    (||u(T)|| <= stable_tol), per controller."""
+    out = {}
+    for name, m in metrics.items():
+        row = {"n": int(np.asarray(m.l2T).shape[0])}
+        for key in ("E_U", "E_u", "l2T"):
+            v = np.asarray(getattr(m, key), dtype=np.float64)
+            v = np.where(np.isfinite(v), v, np.inf)
+            row[f"{key}_median"] = float(np.median(v))
+            row[f"{key}_p90"] = float(np.quantile(v, 0.9))
+            row[f"{key}_max"] = float(np.max(v))
+        l2T = np.asarray(m.l2T)
+        row["frac_stabilised"] = float(np.mean(np.isfinite(l2T) & (l2T <= stable_tol)))
+        row["frac_l2T_le_1e-4"] = float(np.mean(np.isfinite(l2T) & (l2T <= 1e-4)))
+        out[name] = row
+    return out

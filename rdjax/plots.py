@@ -1,0 +1,119 @@
+"""Figures of the evaluation report (matplotlib, Agg backend; CLI/experiments layer only)."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rdjax.io import atomic_write_bytes  # noqa: E402
+
+COLORS = {
+    "backstepping": "k",
+    "mse": "tab:blue",
+    "mod": "tab:red",
+    "deeponet": "tab:green",
+    "open-loop": "tab:gray",
+    "finetuned": "tab:purple",
+}
+LABELS = {
+    "backstepping": "backstepping",
+    "mse": "DeepONet-LSTM (MSE loss)",
+    "mod": "DeepONet-LSTM (modified loss)",
+    "deeponet": "DeepONet, no memory (ablation)",
+    "open-loop": "open loop",
+    "finetuned": "DeepONet-LSTM (closed-loop fine-tuned)",
+}
+
+
+def save(fig, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def surfaces(t, x, fields: dict[str, np.ndarray], path: Path, *, title: str) -> None:
+    """3-D surfaces u_bs, u_mse, u_mod and the differences u_bs - u_mse, u_bs - u_mod."""
+    panels = [(k, fields[k]) for k in ("backstepping", "mse", "mod") if k in fields]
+    for k in ("mse", "mod"):
+        if k in fields:
+            panels.append((f"backstepping - {k}", fields["backstepping"] - fields[k]))
+    stride = max(1, len(t) // 200)
+    T, Xg = np.meshgrid(t[::stride], x, indexing="ij")
+    ncol = 3
+    nrow = int(np.ceil(len(panels) / ncol))
+    fig = plt.figure(figsize=(5.0 * ncol, 4.2 * nrow))
+    for i, (name, F) in enumerate(panels):
+        ax = fig.add_subplot(nrow, ncol, i + 1, projection="3d")
+        ax.plot_surface(Xg, T, F[::stride], cmap="viridis", linewidth=0, antialiased=True)
+        ax.set_xlabel("x")
+        ax.set_ylabel("t")
+        label = name if " - " in name else f"u ({LABELS.get(name, name)})"
+        ax.set_title(label.replace("backstepping - ", "u_bs - u_"), fontsize=9)
+        ax.view_init(elev=28, azim=-130)
+    fig.suptitle(title)
+    save(fig, path)
+
+
+def control_inputs(t, Us: dict[str, np.ndarray], path: Path, *, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for name, U in Us.items():
+        ax.plot(t, U, color=COLORS.get(name), label=LABELS.get(name, name), lw=1.2,
+                ls="--" if name == "backstepping" else "-")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("U(t) = u(1,t)")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="upper right")
+    # magnified inset: the tail, where the learned controls must keep driving U to zero
+    ins = ax.inset_axes([0.42, 0.18, 0.35, 0.35])
+    sel = t >= 0.15 * t[-1]
+    for name, U in Us.items():
+        ins.plot(t[sel], U[sel], color=COLORS.get(name), lw=1.0)
+    ins.set_title("magnified: t >= %.2f s" % (0.15 * t[-1]), fontsize=7)
+    ins.tick_params(labelsize=6)
+    save(fig, path)
+
+
+def l2_norms(t, l2s: dict[str, np.ndarray], path: Path, *, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for name, l2 in l2s.items():
+        ax.semilogy(t, np.maximum(l2, 1e-300), color=COLORS.get(name),
+                    label=LABELS.get(name, name), lw=1.2)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("||u(., t)||_L2")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    save(fig, path)
+
+
+def open_loop(t, l2_by_nu: dict[float, np.ndarray], path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7.0, 4.0))
+    for nu, l2 in l2_by_nu.items():
+        ax.semilogy(t, l2, label=f"nu = {nu}")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("||u(., t)||_L2")
+    ax.set_title("Open loop (U = 0) from u0 = sin(pi x)")
+    ax.legend()
+    save(fig, path)
+
+
+def training_losses(histories: dict[str, list[dict]], path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7.0, 4.0))
+    for name, hist in histories.items():
+        ep = [h.get("epoch") for h in hist]
+        tr = [h.get("train_loss", h.get("train")) for h in hist]
+        va = [h.get("val_loss", h.get("val")) for h in hist]
+        c = COLORS.get(name)
+        ax.semilogy(ep, tr, color=c, label=f"{LABELS.get(name, name)}: train")
+        ax.semilogy(ep, va, color=c, ls="--", label=f"{LABELS.get(name, name)}: validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss (normalised units)")
+    ax.set_title("Training and validation loss")
+    ax.legend(fontsize=7)
+    save(fig, path)
