@@ -1,5 +1,140 @@
-"""CLI commands of the train stage (placeholder until the stage lands)."""
+"""CLI commands of the train stage: ``rdjax train`` and ``rdjax model-info``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from rdjax.errors import UserError
 
 
 def register(subparsers) -> None:
-    return None
+    p = subparsers.add_parser(
+        "train",
+        help="train the DeepONet-LSTM (or the memoryless DeepONet) on the data stage's output",
+        description=(
+            "Train one model on <workdir>/data and write <workdir>/models/<model>-<loss>/ "
+            "(orbax checkpoints best/ and latest/, history.jsonl, loss.png). Rerunning resumes "
+            "from the latest checkpoint."
+        ),
+    )
+    p.add_argument("--config", default="quick", help="preset: quick (default), paper or tiny")
+    p.add_argument("--loss", choices=["mse", "mod"], default="mse",
+                   help="mse (L_U) or mod (L_U + alpha L_dU + beta L_amp)")
+    p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm",
+                   help="deeponet-lstm (default) or deeponet (memoryless ablation)")
+    p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
+    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = subparsers.add_parser(
+        "model-info",
+        help="trainable parameter counts of a model as JSON",
+        description='Print {"total": N, "parts": {name: count}} for a config preset.',
+    )
+    p.add_argument("--config", default="quick", help="preset: quick (default), paper or tiny")
+    p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm")
+    p.set_defaults(func=cmd_model_info)
+
+
+def cmd_model_info(args) -> None:
+    from rdjax.config import get_config
+    from rdjax.model import model_kind, param_counts
+
+    cfg = get_config(args.config)
+    print(json.dumps(param_counts(cfg.model, model_kind(args.model))))
+
+
+def cmd_train(args) -> None:
+    from rdjax.config import get_config
+    from rdjax.train import train_model
+
+    cfg = get_config(args.config)
+    if args.epochs is not None and args.epochs < 1:
+        raise UserError(f"--epochs must be >= 1, got {args.epochs}")
+    workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
+    if not (workdir / "data").is_dir():
+        raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "
+                        f"{args.config} --workdir {workdir}` first")
+    bar = _ProgressBar(enabled=not args.no_progress)
+    try:
+        res = train_model(
+            cfg, workdir=workdir, kind=args.model, loss=args.loss, epochs=args.epochs,
+            callback=bar,
+        )
+    finally:
+        bar.close()
+        mdir = workdir / "models" / f"{args.model}-{args.loss}"
+        if (mdir / "history.jsonl").is_file():
+            plot_history(mdir / "history.jsonl", mdir / "loss.png",
+                         title=f"{args.model}, {args.loss} loss ({cfg.name})")
+    if res.resumed_from >= res.epochs_done:
+        msg = f"already trained to epoch {res.epochs_done}"
+    else:
+        msg = f"epochs {res.resumed_from + 1}-{res.epochs_done} in {res.seconds:.0f} s"
+    print(f"{res.model_dir}: {msg}; best validation loss {res.best_val:.4g} at epoch "
+          f"{res.best_epoch} ({res.n_params} parameters)")
+
+
+class _ProgressBar:
+    """tqdm over all optimiser steps, with epoch, losses and time left."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+
+    def __call__(self, event: str, info: dict) -> None:
+        if not self.enabled:
+            return
+        if event == "start":
+            from tqdm import tqdm
+
+            total = info["epochs"] * info["steps_per_epoch"]
+            done = info["start_epoch"] * info["steps_per_epoch"]
+            desc = f"epoch {info['start_epoch']}/{info['epochs']}"
+            self.bar = tqdm(total=total, initial=done, unit="step", file=sys.stderr,
+                            dynamic_ncols=True, desc=desc)
+        elif event == "step" and self.bar is not None:
+            self.bar.update(1)
+        elif event == "epoch" and self.bar is not None:
+            self.bar.set_description(f"epoch {info['epoch']}/{info['epochs']}")
+            self.bar.set_postfix(train=f"{info['train_loss']:.3e}", val=f"{info['val_loss']:.3e}",
+                                 best=f"{info['best_val']:.3e}", refresh=False)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def plot_history(history_path, png_path, *, title: str = "") -> None:
+    """The paper's loss figure: training and validation loss per epoch, log y."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rdjax.io import atomic_write_bytes
+
+    recs = [json.loads(s) for s in Path(history_path).read_text().splitlines() if s.strip()]
+    if not recs:
+        return
+    ep = [r["epoch"] for r in recs]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    ax.semilogy(ep, [r["train_loss"] for r in recs], label="training")
+    ax.semilogy(ep, [r["val_loss"] for r in recs], label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss (normalised units)")
+    if title:
+        ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(png_path, buf.getvalue())

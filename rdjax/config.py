@@ -39,9 +39,9 @@ class ModelConfig:
     """DeepONet-LSTM sizes (paper section IV) and the memoryless DeepONet ablation."""
 
     n_sensors: int = 101  # lam sensor points N_x (subsampled from the data grid)
-    width: int = 128  # hidden width of branch / trunk / embedding MLPs
+    width: int = 160  # hidden width of branch / trunk / embedding MLPs
     depth: int = 2  # hidden layers of the branch and trunk MLPs
-    m: int = 64  # DeepONet basis size
+    m: int = 72  # DeepONet basis size
     embed_depth: int = 2  # hidden layers of the embedding MLP E (eta -> z_lam)
     d_lam: int = 32  # coefficient embedding z_lam
     lstm_hidden: int = 128
@@ -61,6 +61,10 @@ class TrainConfig:
     alpha: float = 5e-3  # modified loss weights (used when loss == "mod")
     beta: float = 1e-7
     stride: int = 5  # controller sample period = stride * data dt_sample
+    norm_floor: float = 1e-3  # time weight of the normaliser (rdjax.train); 1 = paper's plain
+    hold_mean: bool = True  # targets: mean of U over each hold interval (False: U(t_j))
+    mix_prob: float = 0.5  # probability a training sequence is replaced by a random
+    #                        combination of the sequences sharing its lam (exact: p -> U is linear)
     seed: int = 0
 
 

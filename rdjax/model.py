@@ -1,0 +1,274 @@
+"""DeepONet-LSTM (paper section IV) and the memoryless DeepONet ablation, in Flax NNX, float32.
+
+Both models work in *normalised* units (see ``rdjax.train.Normaliser``): ``lam`` is the
+reaction coefficient at the ``n_sensors`` sensor points, standardised; ``p`` and the output
+``U`` are the scaled measurement and control.
+
+DeepONet-LSTM::
+
+    b = B(lam) in R^m          branch MLP on lam at the sensors
+    t_i = T(x_i) in R^m        trunk MLP on each sensor coordinate x_i
+    eta_i = sum_k b_k t_ik + b0            eta in R^{n_sensors}   (DeepONet encoder D)
+    z = E(eta) in R^{d_lam}                embedding MLP (time invariant)
+    (c_j, h_j) = LSTM([z, p_j], (c_{j-1}, h_{j-1})),  (c_{-1}, h_{-1}) = 0
+    U_j = Q(h_j)                           output MLP
+
+Two paths run the same cell: ``__call__(lam, p)`` over whole sequences (``lax.scan``, for
+training) and ``encode`` + ``step`` one sample at a time (for the closed loop), with z computed
+once.  The LSTM input projection splits as W_x [z, p_j] = W_z z + w_p p_j, so the z part is
+computed once per sequence on both paths.
+
+Memoryless DeepONet (the ablation of the paper's remark): U_j = sum_k B_k(lam) T_k(p_j) + b0,
+branch on lam, trunk on the current measurement only.
+
+Every layer has ``dtype = param_dtype = float32``; inputs are cast to float32 on entry (the
+package enables x64 globally).
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rdjax.config import ModelConfig
+from rdjax.errors import UserError
+
+F32 = jnp.float32
+
+
+class ModelKind(enum.Enum):
+    DEEPONET_LSTM = "deeponet-lstm"
+    DEEPONET = "deeponet"
+
+
+def model_kind(name: str | ModelKind) -> ModelKind:
+    if isinstance(name, ModelKind):
+        return name
+    try:
+        return ModelKind(name)
+    except ValueError:
+        raise UserError(
+            f"unknown model {name!r}; choose one of {[k.value for k in ModelKind]}"
+        ) from None
+
+
+def sensor_points(n_sensors: int) -> np.ndarray:
+    """Equispaced sensor coordinates x_i = i/(n_sensors-1) on [0, 1]."""
+    return np.linspace(0.0, 1.0, n_sensors)
+
+
+def sensor_matrix(nx: int, n_sensors: int) -> np.ndarray:
+    """(n_sensors, nx) float64 matrix taking lam on the nx data grid to the sensor points:
+    an exact subsample where the grids nest, linear interpolation otherwise."""
+    if n_sensors < 2 or nx < 2:
+        raise UserError(f"need >= 2 sensors and grid points, got n_sensors={n_sensors}, nx={nx}")
+    xs = sensor_points(n_sensors)
+    xg = np.linspace(0.0, 1.0, nx)
+    S = np.zeros((n_sensors, nx))
+    pos = xs * (nx - 1)
+    lo = np.clip(np.floor(pos + 1e-9).astype(int), 0, nx - 2)
+    frac = pos - lo
+    frac[np.abs(frac) < 1e-9] = 0.0
+    hi_exact = np.abs(frac - 1.0) < 1e-9
+    lo[hi_exact] += 1
+    frac[hi_exact] = 0.0
+    rows = np.arange(n_sensors)
+    S[rows, np.minimum(lo, nx - 1)] += 1.0 - frac
+    nz = frac > 0
+    S[rows[nz], lo[nz] + 1] += frac[nz]
+    assert np.allclose(S @ xg, xs)
+    return S
+
+
+class MLP(nnx.Module):
+    """in -> [width] * depth -> out, SiLU between layers, linear output."""
+
+    def __init__(self, n_in: int, width: int, depth: int, n_out: int, *, rngs: nnx.Rngs):
+        sizes = [n_in] + [width] * depth + [n_out]
+        self.layers = nnx.List(
+            [
+                nnx.Linear(a, b, dtype=F32, param_dtype=F32, rngs=rngs)
+                for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+            ]
+        )
+
+    def __call__(self, x):
+        x = jnp.asarray(x, F32)
+        for layer in self.layers[:-1]:
+            x = nnx.silu(layer(x))
+        return self.layers[-1](x)
+
+
+class LSTMCell(nnx.Module):
+    """Standard LSTM cell (gates i, f, g, o), input projection split into a constant part
+    (the embedding z) and the scalar measurement p.  Forget-gate bias starts at 1."""
+
+    def __init__(self, d_const: int, hidden: int, *, rngs: nnx.Rngs):
+        H = hidden
+        n_in = d_const + 1
+        glorot = nnx.initializers.glorot_uniform()
+        ortho = nnx.initializers.orthogonal()
+        wx = glorot(rngs.params(), (n_in, 4 * H), F32)
+        self.w_z = nnx.Param(wx[:d_const])
+        self.w_p = nnx.Param(wx[d_const])
+        wh = jnp.concatenate([ortho(rngs.params(), (H, H), F32) for _ in range(4)], axis=1)
+        self.w_h = nnx.Param(wh)
+        self.b = nnx.Param(jnp.zeros((4 * H,), F32).at[H : 2 * H].set(1.0))
+        self.hidden = H
+
+    def const_gates(self, z):
+        """W_z z + b: the time-invariant part of the gate pre-activations."""
+        return jnp.asarray(z, F32) @ self.w_z[...] + self.b[...]
+
+    @staticmethod
+    def _cell(w_p, w_h, gz, carry, p):
+        c, h = carry
+        gates = gz + p[..., None] * w_p + h @ w_h
+        i, f, g, o = jnp.split(gates, 4, axis=-1)
+        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+        h = jax.nn.sigmoid(o) * jnp.tanh(c)
+        return (c, h), h
+
+    def step(self, gz, carry, p):
+        return self._cell(self.w_p[...], self.w_h[...], gz, carry, jnp.asarray(p, F32))
+
+    def scan(self, gz, p_seq):
+        """gz (..., 4H); p_seq (..., T) -> h (..., T, H) from the zero state."""
+        w_p, w_h = self.w_p[...], self.w_h[...]
+        carry0 = self.zero_carry(gz.shape[:-1])
+        ps = jnp.moveaxis(jnp.asarray(p_seq, F32), -1, 0)
+        _, hs = jax.lax.scan(lambda cr, p: self._cell(w_p, w_h, gz, cr, p), carry0, ps)
+        return jnp.moveaxis(hs, 0, -2)
+
+    def zero_carry(self, batch_shape=()):
+        z = jnp.zeros((*batch_shape, self.hidden), F32)
+        return (z, z)
+
+
+class DeepONetEncoder(nnx.Module):
+    """eta_i = sum_k B_k(lam) T_k(x_i) + b0 at the sensor points (the DeepONet D_theta)."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.branch = MLP(cfg.n_sensors, cfg.width, cfg.depth, cfg.m, rngs=rngs)
+        self.trunk = MLP(1, cfg.width, cfg.depth, cfg.m, rngs=rngs)
+        self.bias = nnx.Param(jnp.zeros((), F32))
+        self.n_sensors = cfg.n_sensors
+
+    def __call__(self, lam):
+        b = self.branch(lam)  # (..., m)
+        t = self.trunk(jnp.asarray(sensor_points(self.n_sensors)[:, None], F32))  # (n_s, m)
+        return b @ t.T + self.bias[...]
+
+
+class DeepONetLSTM(nnx.Module):
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.encoder = DeepONetEncoder(cfg, rngs=rngs)
+        self.embed = MLP(cfg.n_sensors, cfg.width, cfg.embed_depth, cfg.d_lam, rngs=rngs)
+        self.lstm = LSTMCell(cfg.d_lam, cfg.lstm_hidden, rngs=rngs)
+        self.q = MLP(cfg.lstm_hidden, cfg.q_width, cfg.q_depth, 1, rngs=rngs)
+
+    def encode(self, lam):
+        """lam (..., n_sensors) normalised -> z_lam (..., d_lam)."""
+        return self.embed(self.encoder(lam))
+
+    def init_state(self, lam):
+        """Controller memory for the one-sample path: (gate constants, zero carry)."""
+        gz = self.lstm.const_gates(self.encode(lam))
+        return gz, self.lstm.zero_carry(gz.shape[:-1])
+
+    def step(self, state, p):
+        """One sample: state from ``init_state``, p (...,) -> (state, U (...,))."""
+        gz, carry = state
+        carry, h = self.lstm.step(gz, carry, p)
+        return (gz, carry), self.q(h)[..., 0]
+
+    def __call__(self, lam, p):
+        """Whole sequences: lam (..., n_sensors), p (..., T) -> U (..., T)."""
+        gz = self.lstm.const_gates(self.encode(lam))
+        hs = self.lstm.scan(gz, p)
+        return self.q(hs)[..., 0]
+
+
+class DeepONet(nnx.Module):
+    """Memoryless ablation: U_j = sum_k B_k(lam) T_k(p_j) + b0."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.branch = MLP(cfg.n_sensors, cfg.width, cfg.depth, cfg.m, rngs=rngs)
+        self.trunk = MLP(1, cfg.width, cfg.depth, cfg.m, rngs=rngs)
+        self.bias = nnx.Param(jnp.zeros((), F32))
+
+    def init_state(self, lam):
+        return self.branch(lam)
+
+    def step(self, state, p):
+        t = self.trunk(jnp.asarray(p, F32)[..., None])
+        return state, jnp.sum(state * t, axis=-1) + self.bias[...]
+
+    def __call__(self, lam, p):
+        b = self.branch(lam)[..., None, :]  # (..., 1, m)
+        t = self.trunk(jnp.asarray(p, F32)[..., None])  # (..., T, m)
+        return jnp.sum(b * t, axis=-1) + self.bias[...]
+
+
+_CLASSES = {ModelKind.DEEPONET_LSTM: DeepONetLSTM, ModelKind.DEEPONET: DeepONet}
+
+
+def build_model(cfg: ModelConfig, kind: ModelKind | str, *, key: jax.Array) -> nnx.Module:
+    """A freshly initialised model (float32 parameters) from an explicit PRNG key."""
+    kind = model_kind(kind)
+    check_model_config(cfg)
+    return _CLASSES[kind](cfg, rngs=nnx.Rngs(params=key))
+
+
+def check_model_config(cfg: ModelConfig) -> None:
+    for name in ("n_sensors", "width", "m", "d_lam", "lstm_hidden", "q_width"):
+        v = getattr(cfg, name)
+        if not (isinstance(v, int) and v >= 1):
+            raise UserError(f"model.{name} must be a positive integer, got {v!r}")
+    for name in ("depth", "embed_depth", "q_depth"):
+        v = getattr(cfg, name)
+        if not (isinstance(v, int) and v >= 0):
+            raise UserError(f"model.{name} must be a non-negative integer, got {v!r}")
+    if cfg.n_sensors < 2:
+        raise UserError(f"model.n_sensors must be >= 2, got {cfg.n_sensors}")
+
+
+class Split(NamedTuple):
+    graphdef: nnx.GraphDef  # static, hashable
+    params: nnx.State  # every array of the model: the trainable parameters (nnx.Param)
+
+
+def split(model: nnx.Module) -> Split:
+    g, params = nnx.split(model, nnx.Param)
+    return Split(g, params)
+
+
+@functools.lru_cache(maxsize=32)
+def abstract_split(cfg: ModelConfig, kind: ModelKind) -> Split:
+    """Graph definition and abstract state for (cfg, kind), built without computing."""
+    model = nnx.eval_shape(lambda: build_model(cfg, kind, key=jax.random.key(0)))
+    return split(model)
+
+
+def merge(graphdef: nnx.GraphDef, params) -> nnx.Module:
+    return nnx.merge(graphdef, params)
+
+
+def param_counts(model_or_cfg, kind: ModelKind | str | None = None) -> dict:
+    """{"total": N, "parts": {top-level submodule: count}} of the trainable parameters."""
+    if isinstance(model_or_cfg, ModelConfig):
+        params = abstract_split(model_or_cfg, model_kind(kind)).params
+    else:
+        params = nnx.state(model_or_cfg, nnx.Param)
+    parts: dict[str, int] = {}
+    for path, leaf in nnx.to_flat_state(params):
+        n = int(np.prod(leaf.value.shape)) if hasattr(leaf, "value") else int(np.prod(leaf.shape))
+        name = ".".join(str(k) for k in path[:2]) if path[0] == "encoder" else str(path[0])
+        parts[name] = parts.get(name, 0) + n
+    return {"total": sum(parts.values()), "parts": parts}

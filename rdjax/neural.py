@@ -1,0 +1,122 @@
+"""Trained networks as closed-loop controllers (``rdjax.simulate``'s ``Controller`` protocol).
+
+    ctrl, params = neural_controller(graphdef, params, normaliser)
+    traj = simulate_with_gains(lam, k1, g1, u0, cfg=SimConfig(dt_sample=dt), controller=ctrl,
+                               params=params)
+
+``ctrl`` is a frozen, hashable dataclass (a static argument of ``jit``); ``params`` is a pure
+pytree ``{"net": nnx.State, "norm": Normaliser}``, so ``jax.grad`` with respect to the network
+weights through the whole closed-loop scan works like for any JAX function.
+
+At each sample t_j the controller reads p_j, normalises it (float64, ``Normaliser.p``), steps
+the network in float32 and returns U_j in physical units as float64, held by the simulator
+over [t_j, t_{j+1}).  The LSTM memory starts from zero and z_lam is computed once, in ``init``.
+The memoryless DeepONet uses the same adapter (its state is the branch output).
+
+The controller's sample period is the one it was trained at, ``stride * dt_sample`` of the
+data (``LoadedController.dt_sample``); run the simulator with that period.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from rdjax.config import Config
+from rdjax.errors import UserError
+from rdjax.model import ModelKind
+from rdjax.simulate import Feedback
+from rdjax.train import LossKind, Normaliser, find_checkpoint_root, load_trained
+
+
+class NeuralState(NamedTuple):
+    net: Any  # the model's one-sample state (LSTM: gate constants and carry)
+    j: jax.Array  # sample index, t_j = j * dt
+
+
+@dataclasses.dataclass(frozen=True)
+class NeuralController:
+    """DeepONet-LSTM (or memoryless DeepONet) output-feedback controller."""
+
+    graphdef: nnx.GraphDef
+    kind: ModelKind = ModelKind.DEEPONET_LSTM
+    feedback: Feedback = Feedback.NONE
+
+    def init(self, params, lam):
+        nrm: Normaliser = params["norm"]
+        model = nnx.merge(self.graphdef, params["net"])
+        return NeuralState(model.init_state(nrm.lam(lam)), jnp.zeros((), jnp.int32))
+
+    def step(self, params, state: NeuralState, p):
+        nrm: Normaliser = params["norm"]
+        model = nnx.merge(self.graphdef, params["net"])
+        net, Un = model.step(state.net, nrm.p(p, state.j))
+        U = nrm.U_inv(Un, state.j)
+        return NeuralState(net, state.j + 1), U
+
+
+def neural_controller(graphdef, params, nrm: Normaliser, kind: ModelKind = ModelKind.DEEPONET_LSTM):
+    """(controller, params pytree) for a model given by nnx.split and its normaliser."""
+    return NeuralController(graphdef, kind), {"net": params, "norm": nrm}
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedController:
+    controller: NeuralController
+    params: dict  # {"net": nnx.State, "norm": Normaliser}
+    dt_sample: float  # the controller's sample period (stride * data dt_sample)
+    nx: int  # grid of lam the controller expects
+    config: Config  # resolved config it was trained with
+    kind: ModelKind
+    loss: LossKind
+    stride: int  # dt_sample / data dt_sample
+    epoch: int
+    path: Path
+
+
+_KINDS = {
+    "neural": ModelKind.DEEPONET_LSTM,
+    "deeponet-lstm": ModelKind.DEEPONET_LSTM,
+    "deeponet": ModelKind.DEEPONET,
+}
+
+
+def load_neural_controller(
+    checkpoint_dir, kind: str | None = "neural", *, which: str = "best"
+) -> LoadedController:
+    """Load the best (or latest) checkpoint of a model directory (or its checkpoints/ folder).
+
+    ``kind``: "neural" (DeepONet-LSTM), "deeponet" (memoryless ablation), or None for either.
+    A corrupt checkpoint, or one holding the other kind of model, raises UserError."""
+    if kind is not None and kind not in _KINDS:
+        raise UserError(f"unknown neural controller {kind!r}; choose one of {sorted(_KINDS)}")
+    if which not in ("best", "latest"):
+        raise UserError(f"which must be 'best' or 'latest', got {which!r}")
+    root = find_checkpoint_root(checkpoint_dir)
+    if not (root / which).is_dir() and (root / "latest").is_dir():
+        which = "latest"
+    cfg, mkind, loss, graphdef, params, nrm, meta = load_trained(root, which=which)
+    if kind is not None and _KINDS[kind] is not mkind:
+        raise UserError(
+            f"{checkpoint_dir} holds a {mkind.value} model; use --controller "
+            f"{'neural' if mkind is ModelKind.DEEPONET_LSTM else 'deeponet'}"
+        )
+    nx = int(meta.get("data", {}).get("nx", cfg.data.nx))
+    ctrl, p = neural_controller(graphdef, params, nrm, mkind)
+    return LoadedController(
+        controller=ctrl,
+        params=p,
+        dt_sample=cfg.train.stride * cfg.data.dt_sample,
+        nx=nx,
+        config=cfg,
+        kind=mkind,
+        loss=loss,
+        stride=cfg.train.stride,
+        epoch=int(meta["epoch"]),
+        path=root / which,
+    )

@@ -1,0 +1,801 @@
+"""Training of the DeepONet-LSTM and of the memoryless DeepONet (paper section IV.B).
+
+One entry point, ``train_model(cfg, workdir=..., kind=..., loss=...)``; everything else here is a
+pure building block it composes (normaliser, losses, schedule, sharded train step, checkpoints).
+
+Units.  The networks see and produce *normalised* quantities, computed from the training split
+only and stored with every checkpoint (``Normaliser``):
+
+    lam~ = (S lam - mean_i) / std                  S: data grid -> sensors; per-sensor mean,
+                                                   one global std (lam(1) = 50 for every nu)
+    p~_j = p_j exp(c t_j) / s_p,   U~_j = U_j exp(c t_j) / s_U,    t_j = j dt
+
+with dt = stride * dt_sample the controller's sample period and c = ``TrainConfig.norm_rate``.
+p and U are scaled, never centred, so that a zero measurement history maps to zero.  Under
+backstepping everything decays like e^{-pi^2 t} (DESIGN.md section 7): with c = 0 (the paper's
+plain normalisation) the last second of the horizon lies 4-8 decades below float32 resolution
+of the network's O(1) activations, and the learned controller cannot keep driving U to 0.  The
+exponential weight keeps p~ and U~ O(1) over the whole horizon; since the backstepping output
+feedback operator p -> U is linear and time invariant for a fixed lam, it stays time invariant
+under the weight (its kernel K(tau) becomes e^{c tau} K(tau)).  s_p and s_U are the training-set
+RMS of the weighted signals.
+
+Losses (paper eqs. for L_U, L_dU, L_amp), all in the normalised units above, averaged over the
+sequences of a batch and the samples of each sequence:
+
+    L_U   = mean_{i,k} (U~N_ik - U~_ik)^2
+    L_dU  = mean_{i,k>=1} (U~N_ik - U~N_i,k-1)^2
+    L_amp = mean_{i,k} U~N_ik^2
+    L_mod = L_U + alpha L_dU + beta L_amp          (MSE model: alpha = beta = 0)
+
+Checkpoints (orbax ``CheckpointManager``), in ``<model_dir>/checkpoints/``::
+
+    latest/<step>/{params, opt_state, meta}        every epoch; resume point
+    best/<step>/{params, opt_state, meta}          whenever the validation loss improves
+
+``params`` and ``opt_state`` are StandardSave pytrees; ``meta`` is JSON with the model kind,
+loss, epoch, step, losses, the resolved config and the normaliser.  Beside them:
+``history.jsonl`` (one line per epoch) and ``config.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from rdjax.config import Config, check_matches, from_dict, to_dict
+from rdjax.errors import UserError
+from rdjax.model import ModelKind, abstract_split, build_model, model_kind, sensor_matrix, split
+
+F32 = jnp.float32
+CHECKPOINT_FORMAT = "rdjax-checkpoint-1"
+
+
+class LossKind(enum.Enum):
+    MSE = "mse"
+    MOD = "mod"
+
+
+def loss_kind(name: str | LossKind) -> LossKind:
+    if isinstance(name, LossKind):
+        return name
+    try:
+        return LossKind(name)
+    except ValueError:
+        choices = [k.value for k in LossKind]
+        raise UserError(f"unknown loss {name!r}; choose one of {choices}") from None
+
+
+def loss_weights(cfg: Config, loss: LossKind) -> tuple[float, float]:
+    """(alpha, beta) of L_mod; (0, 0) for the MSE model."""
+    return (cfg.train.alpha, cfg.train.beta) if loss is LossKind.MOD else (0.0, 0.0)
+
+
+# ----------------------------------------------------------------------------- normaliser
+
+
+class Normaliser(NamedTuple):
+    """Training-split statistics (float64 arrays); travels with the model as a pytree."""
+
+    lam_mean: jax.Array  # (n_sensors,)
+    lam_std: jax.Array  # ()
+    p_scale: jax.Array  # ()
+    U_scale: jax.Array  # ()
+    log_w: jax.Array  # (n_w,) log of the time weight w_j; held at log_w[-1] for j >= n_w
+    dt: jax.Array  # ()  sample period of the sequences (the controller's period)
+
+    def lam(self, lam_grid):
+        """lam on the data grid (..., nx) -> normalised lam at the sensors (..., n_s), float32."""
+        lam_grid = jnp.asarray(lam_grid, jnp.float64)
+        S = sensor_matrix(lam_grid.shape[-1], self.lam_mean.shape[-1])
+        lam_s = lam_grid @ jnp.asarray(S.T)
+        return ((lam_s - self.lam_mean) / self.lam_std).astype(F32)
+
+    def weight(self, j):
+        """w_j at sample index j (float64; index clamped to the stored horizon)."""
+        j = jnp.clip(jnp.asarray(j), 0, self.log_w.shape[-1] - 1)
+        return jnp.exp(self.log_w[j])
+
+    def p(self, p, j):
+        return (jnp.asarray(p, jnp.float64) * (self.weight(j) / self.p_scale)).astype(F32)
+
+    def U(self, U, j):
+        return (jnp.asarray(U, jnp.float64) * (self.weight(j) / self.U_scale)).astype(F32)
+
+    def U_inv(self, Un, j):
+        """Normalised U~ back to physical U (float64)."""
+        return jnp.asarray(Un, jnp.float64) * (self.U_scale / self.weight(j))
+
+    def to_json(self) -> dict:
+        return {k: np.asarray(v, np.float64).tolist() for k, v in self._asdict().items()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> Normaliser:
+        try:
+            vals = {k: jnp.asarray(np.asarray(d[k], np.float64)) for k in cls._fields}
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"normaliser record is incomplete or invalid: {e}") from None
+        if not all(bool(jnp.all(jnp.isfinite(v))) for v in vals.values()):
+            raise UserError("normaliser record contains non-finite values")
+        return cls(**vals)
+
+
+def time_weight(p, *, floor: float) -> np.ndarray:
+    """log w_j = log(e_0 / max(e_j, floor * max e)), e_j = training RMS of p at sample j.
+
+    floor = 1 gives w = 1 (the paper's plain scalar normalisation); smaller floors keep the
+    decaying late part of the horizon at O(1) down to ``floor`` of the peak envelope."""
+    if not (0 < floor <= 1):
+        raise UserError(f"train.norm_floor must be in (0, 1], got {floor}")
+    env = np.sqrt(np.mean(np.asarray(p, np.float64) ** 2, axis=0))
+    env = np.maximum(env, floor * env.max())
+    if floor >= 1:
+        return np.zeros_like(env)
+    return np.log(env[0]) - np.log(env)
+
+
+def fit_normaliser(lam, p, U, *, n_sensors: int, dt: float, floor: float) -> Normaliser:
+    """Statistics of the training split: lam (N, nx), p and U (N, T) sampled every dt."""
+    lam = np.asarray(lam, np.float64)
+    p = np.asarray(p, np.float64)
+    U = np.asarray(U, np.float64)
+    lam_s = lam @ sensor_matrix(lam.shape[-1], n_sensors).T
+    mean = lam_s.mean(axis=0)
+    std = float(np.sqrt(np.mean((lam_s - mean) ** 2)))
+    log_w = time_weight(p, floor=floor)
+    w = np.exp(log_w)
+    p_scale = float(np.sqrt(np.mean((p * w) ** 2)))
+    U_scale = float(np.sqrt(np.mean((U * w) ** 2)))
+    for name, v in (("lam", std), ("p", p_scale), ("U", U_scale)):
+        if not (math.isfinite(v) and v > 0):
+            raise UserError(f"cannot normalise: the training split's {name} scale is {v}")
+    f = lambda v: jnp.asarray(v, jnp.float64)
+    return Normaliser(f(mean), f(std), f(p_scale), f(U_scale), f(log_w), f(dt))
+
+
+# ----------------------------------------------------------------------------- data
+
+
+class Sequences(NamedTuple):
+    """Sequences at the controller sample period, physical units (float64 numpy)."""
+
+    lam: np.ndarray  # (N, nx) on the data grid
+    p: np.ndarray  # (N, T)
+    U: np.ndarray  # (N, T)
+
+
+def subsample(lam, p, U, *, stride: int, hold_mean: bool = False) -> Sequences:
+    """p_j = p(t_j) at t_j = j * stride * dt_sample.  Targets: U(t_j), or with ``hold_mean``
+    the mean of U over the hold interval [t_j, t_{j+1}) (the best constant for a zero-order
+    hold; U(T) at the last sample)."""
+    lam, p, U = (np.asarray(a, np.float64) for a in (lam, p, U))
+    if p.ndim != 2 or p.shape != U.shape or lam.ndim != 2 or lam.shape[0] != p.shape[0]:
+        raise UserError(
+            f"expected lam (N, nx) and p, U (N, n_t); got {lam.shape}, {p.shape}, {U.shape}"
+        )
+    if not (isinstance(stride, int) and stride >= 1):
+        raise UserError(f"train.stride must be a positive integer, got {stride!r}")
+    if (p.shape[1] - 1) % stride:
+        raise UserError(
+            f"train.stride={stride} does not divide the {p.shape[1] - 1} sample intervals "
+            f"of the data"
+        )
+    for name, a in (("lam", lam), ("p", p), ("U", U)):
+        if not np.all(np.isfinite(a)):
+            raise UserError(f"the training data contain non-finite {name}")
+    Us = U[:, ::stride].copy()
+    if hold_mean and stride > 1:
+        n = (U.shape[1] - 1) // stride
+        Us[:, :n] = U[:, :-1].reshape(U.shape[0], n, stride).mean(axis=2)
+    return Sequences(lam, p[:, ::stride].copy(), Us)
+
+
+class NormSeq(NamedTuple):
+    lam: np.ndarray  # (N, n_s) float32
+    p: np.ndarray  # (N, T) float32
+    U: np.ndarray  # (N, T) float32
+
+
+def normalise(nrm: Normaliser, s: Sequences) -> NormSeq:
+    j = np.arange(s.p.shape[-1])
+    return NormSeq(
+        np.asarray(nrm.lam(s.lam)), np.asarray(nrm.p(s.p, j)), np.asarray(nrm.U(s.U, j))
+    )
+
+
+def lam_groups(lam) -> list[np.ndarray]:
+    """For each sequence, the indices of all sequences sharing its lam (rows equal)."""
+    _, inv = np.unique(np.asarray(lam), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    members = [np.flatnonzero(inv == g) for g in range(inv.max() + 1)]
+    return [members[g] for g in inv]
+
+
+def mix_batch(rng: np.random.Generator, idx, data: NormSeq, groups, prob: float):
+    """The batch ``idx`` with each sequence, with probability ``prob``, replaced by a random
+    combination sum_k c_k (p_k, U_k), c ~ N(0, 1/n), of the n sequences sharing its lam.
+    The output-feedback operator p -> U is linear for a fixed lam, so these are exact
+    input/output pairs; they teach the network superposition and a range of amplitudes."""
+    lam, p, U = data.lam[idx], data.p[idx].copy(), data.U[idx].copy()
+    if prob <= 0:
+        return lam, p, U
+    for b, i in enumerate(idx):
+        m = groups[i]
+        if len(m) < 2 or rng.random() >= prob:
+            continue
+        c = rng.normal(size=len(m)) / np.sqrt(len(m))
+        p[b] = c @ data.p[m]
+        U[b] = c @ data.U[m]
+    return lam, p.astype(np.float32), U.astype(np.float32)
+
+
+def load_sequences(workdir, cfg: Config, split_name: str) -> Sequences:
+    """One split of the data stage's output, subsampled by train.stride."""
+    from rdjax.data import load_split  # the data stage
+
+    ts = load_split(workdir, cfg, split_name)
+    return subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean)
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def loss_terms(pred, target, w=None, *, alpha: float = 0.0, beta: float = 0.0) -> dict:
+    """L_U, L_dU, L_amp and L_mod = L_U + alpha L_dU + beta L_amp for (B, T) predictions and
+    targets; w (B,) weights sequences (0 for padding), mean over sequences and samples."""
+    pred = jnp.asarray(pred)
+    target = jnp.asarray(target)
+    if w is None:
+        w = jnp.ones(pred.shape[:1], pred.dtype)
+    wsum = jnp.maximum(jnp.sum(w), 1e-30)
+    avg = lambda a: jnp.sum(w * jnp.mean(a, axis=-1)) / wsum
+    mse = avg((pred - target) ** 2)
+    du = avg(jnp.diff(pred, axis=-1) ** 2)
+    amp = avg(pred**2)
+    return {"total": mse + alpha * du + beta * amp, "mse": mse, "du": du, "amp": amp}
+
+
+# ----------------------------------------------------------------------------- optimiser
+
+
+def steps_per_epoch(n_train: int, batch_size: int) -> int:
+    return max(1, n_train // batch_size)
+
+
+def make_optimizer(cfg: Config, n_steps_epoch: int, epochs: int):
+    t = cfg.train
+    total = max(1, epochs * n_steps_epoch)
+    warm = min(max(0, t.warmup_epochs * n_steps_epoch), total - 1)
+    sched = optax.warmup_cosine_decay_schedule(
+        init_value=t.lr * 1e-2 if warm else t.lr,
+        peak_value=t.lr,
+        warmup_steps=warm,
+        decay_steps=total,
+        end_value=t.lr * t.lr_final_frac,
+    )
+    tx = optax.chain(
+        optax.clip_by_global_norm(t.clip_norm),
+        optax.adamw(sched, weight_decay=t.weight_decay),
+    )
+    return tx, sched
+
+
+# ----------------------------------------------------------------------------- devices
+
+
+def data_mesh(devices=None) -> jax.sharding.Mesh:
+    devs = list(devices) if devices is not None else jax.devices()
+    return jax.make_mesh(
+        (len(devs),), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=devs
+    )
+
+
+def _effective_batch(batch_size: int, n_train: int, n_dev: int) -> int:
+    b = min(batch_size, n_train)
+    b = (b // n_dev) * n_dev
+    if b < 1:
+        raise UserError(
+            f"{n_train} training sequences cannot fill a batch across {n_dev} devices"
+        )
+    return b
+
+
+def make_steps(graphdef, tx, *, alpha: float, beta: float, mesh):
+    """Jitted train and evaluation steps: params replicated, batches sharded on 'data'."""
+    repl = NamedSharding(mesh, P())
+
+    def loss_fn(params, lam, p, U, w):
+        pred = nnx.merge(graphdef, params)(lam, p)
+        terms = loss_terms(pred, U, w, alpha=alpha, beta=beta)
+        return terms["total"], terms
+
+    @jax.jit
+    def train_step(params, opt_state, lam, p, U, w):
+        (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, lam, p, U, w)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        params = jax.lax.with_sharding_constraint(params, repl)
+        return params, opt_state, terms
+
+    @jax.jit
+    def eval_step(params, lam, p, U, w):
+        return loss_fn(params, lam, p, U, w)[1]
+
+    return train_step, eval_step
+
+
+def _put(mesh, *arrays):
+    sh = NamedSharding(mesh, P("data"))
+    return tuple(jax.device_put(jnp.asarray(a), sh) for a in arrays)
+
+
+def evaluate(eval_step, params, data: NormSeq, *, batch: int, mesh) -> dict:
+    """Losses over a whole split, in fixed-size padded chunks (one compilation)."""
+    n = data.p.shape[0]
+    sums = {}
+    for s in range(0, n, batch):
+        idx = np.arange(s, min(s + batch, n))
+        pad = batch - len(idx)
+        sel = np.concatenate([idx, np.zeros(pad, int)])
+        w = np.concatenate([np.ones(len(idx)), np.zeros(pad)]).astype(np.float32)
+        terms = eval_step(params, *_put(mesh, data.lam[sel], data.p[sel], data.U[sel], w))
+        for k, v in terms.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * len(idx)
+    return {k: v / n for k, v in sums.items()}
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def model_name(kind: ModelKind, loss: LossKind) -> str:
+    return f"{kind.value}-{loss.value}"
+
+
+def model_dir(workdir, kind, loss) -> Path:
+    return Path(workdir) / "models" / model_name(model_kind(kind), loss_kind(loss))
+
+
+# Fields of the resolved config that a checkpoint must share with the config it is used with.
+_MATCH_KEYS = {
+    "model": None,  # every model field
+    "train": ("stride", "norm_floor", "hold_mean"),
+    "data": ("nx", "dt_sample", "T"),
+}
+
+
+def check_config(stored: dict, cfg: Config, *, what: str) -> None:
+    """UserError naming the first field where a checkpoint's config differs from cfg."""
+    cur = to_dict(cfg)
+    for section, keys in _MATCH_KEYS.items():
+        if section not in stored:
+            raise UserError(f"{what} has no {section!r} section in its stored config")
+        if keys is None:
+            keys = tuple(sorted(set(stored[section]) | set(cur[section])))
+        check_matches(stored[section], cur[section], what=what, keys=keys)
+
+
+def _ocp():
+    import orbax.checkpoint as ocp
+
+    return ocp
+
+
+def _manager(path: Path, *, create: bool):
+    ocp = _ocp()
+    opts = ocp.CheckpointManagerOptions(
+        max_to_keep=1, create=create, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager(path.absolute(), options=opts)
+
+
+def _pure(state) -> dict:
+    """Parameters (nnx.State) -> nested dict of host arrays with string keys."""
+
+    def strkeys(d):
+        return {str(k): strkeys(v) for k, v in d.items()} if isinstance(d, dict) else np.asarray(d)
+
+    return strkeys(nnx.to_pure_dict(state))
+
+
+def _leaves(tree) -> dict:
+    """Any pytree (the optimiser state) -> {"000": leaf, ...} of host arrays."""
+    return {f"{i:04d}": np.asarray(a) for i, a in enumerate(jax.tree.leaves(tree))}
+
+
+def save_checkpoint(mngr, step: int, params, opt_state, meta: dict) -> None:
+    ocp = _ocp()
+    mngr.save(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.StandardSave(_pure(params)),
+            opt_state=ocp.args.StandardSave(_leaves(opt_state)),
+            meta=ocp.args.JsonSave(meta),
+        ),
+        force=True,
+    )
+    mngr.wait_until_finished()
+
+
+class Restored(NamedTuple):
+    params: nnx.State
+    opt_state: Any  # None unless an optimiser template was given
+    meta: dict
+    step: int
+    path: Path
+
+
+def find_checkpoint_root(path) -> Path:
+    """Accept a model directory (holding checkpoints/) or its checkpoints/ folder."""
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f"checkpoint directory not found: {p}")
+    if (p / "checkpoints").is_dir():
+        return p / "checkpoints"
+    if (p / "best").is_dir() or (p / "latest").is_dir():
+        return p
+    if p.name in ("best", "latest") and p.is_dir():
+        return p.parent
+    raise UserError(
+        f"{p} holds no rdjax checkpoints (expected checkpoints/best or checkpoints/latest)"
+    )
+
+
+def read_meta(root: Path, which: str) -> tuple[dict, int] | None:
+    """The JSON metadata of the newest checkpoint in root/which, or None where there is none."""
+    d = root / which
+    if not d.is_dir():
+        return None
+    ocp = _ocp()
+    try:
+        mngr = _manager(d, create=False)
+        step = mngr.latest_step()
+        if step is None:
+            return None
+        r = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        meta = dict(r["meta"])
+    except UserError:
+        raise
+    except Exception as e:  # orbax raises many types for a damaged directory
+        raise UserError(f"checkpoint {d} is corrupt or unreadable: {_one_line(e)}") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        fmt = meta.get("format")
+        raise UserError(f"checkpoint {d} is not an rdjax checkpoint (format {fmt!r})")
+    return meta, int(step)
+
+
+def restore_checkpoint(root: Path, which: str, *, opt_template=None) -> Restored:
+    """Restore params (and the optimiser state if a template is given) of root/which."""
+    got = read_meta(root, which)
+    if got is None:
+        raise UserError(f"no checkpoint in {root / which}")
+    meta, step = got
+    try:
+        cfg = from_dict(meta["config"])
+        kind = model_kind(meta["model"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"checkpoint {root / which} has an invalid config record: {e}") from None
+    template = abstract_split(cfg.model, kind).params
+    sds = lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype)
+    abstract_params = jax.tree.map(sds, _pure_abstract(template))
+    ocp = _ocp()
+    items = {"params": ocp.args.StandardRestore(abstract_params)}
+    if opt_template is not None:
+        abstract_opt = {
+            f"{i:04d}": sds(a) for i, a in enumerate(jax.tree.leaves(opt_template))
+        }
+        items["opt_state"] = ocp.args.StandardRestore(abstract_opt)
+    bad = f"checkpoint {root / which} does not match its model or is corrupt"
+    try:
+        r = _manager(root / which, create=False).restore(step, args=ocp.args.Composite(**items))
+    except Exception as e:
+        raise UserError(f"{bad}: {_one_line(e)}") from None
+    params = _state_from_pure(template, r["params"], bad)
+    if not all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(params)):
+        raise UserError(f"checkpoint {root / which} holds non-finite parameters")
+    opt_state = None
+    if opt_template is not None:
+        leaves = [r["opt_state"][k] for k in sorted(r["opt_state"])]
+        want = jax.tree.leaves(opt_template)
+        if len(leaves) != len(want) or any(
+            np.shape(a) != np.shape(b) for a, b in zip(leaves, want, strict=True)
+        ):
+            raise UserError(f"{bad}: optimiser state differs from the config's optimiser")
+        opt_state = jax.tree.unflatten(
+            jax.tree.structure(opt_template), [jnp.asarray(a) for a in leaves]
+        )
+    return Restored(params, opt_state, meta, step, root / which)
+
+
+def _state_from_pure(template: nnx.State, pure: dict, bad: str) -> nnx.State:
+    """Rebuild an nnx.State shaped like ``template`` from a string-keyed nested dict."""
+
+    def walk(t, d, path):
+        if isinstance(t, dict):
+            if not isinstance(d, dict) or set(map(str, t)) != set(d):
+                raise UserError(f"{bad}: parameter tree differs at {'/'.join(path) or 'root'}")
+            return {k: walk(v, d[str(k)], path + [str(k)]) for k, v in t.items()}
+        if np.shape(d) != tuple(t.shape):
+            raise UserError(
+                f"{bad}: parameter {'/'.join(path)} has shape {np.shape(d)}, expected {t.shape}"
+            )
+        return jnp.asarray(d, t.dtype)
+
+    vals = walk(nnx.to_pure_dict(template), pure, [])
+    state = jax.tree.map(lambda a: a, template)
+    nnx.replace_by_pure_dict(state, vals)
+    return state
+
+
+def _pure_abstract(state) -> dict:
+    """Like ``_pure`` for an abstract state (ShapeDtypeStruct leaves), keys as strings, in the
+    same leaf order as ``jax.tree.leaves(state)``."""
+
+    def strkeys(d):
+        return {str(k): strkeys(v) for k, v in d.items()} if isinstance(d, dict) else d
+
+    return strkeys(nnx.to_pure_dict(state))
+
+
+def _one_line(e: BaseException) -> str:
+    s = f"{type(e).__name__}: {e}"
+    return s.splitlines()[0][:300]
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@dataclasses.dataclass
+class TrainResult:
+    model_dir: Path
+    epochs_done: int
+    best_epoch: int
+    best_val: float
+    history: list[dict]
+    seconds: float
+    resumed_from: int  # epoch of the checkpoint training resumed from (0: fresh)
+    n_params: int
+
+
+Callback = Callable[[str, dict], None]
+
+
+def _read_history(path: Path, upto: int) -> list[dict]:
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            break
+        if rec.get("epoch", 0) > upto:
+            break
+        out.append(rec)
+    return out
+
+
+def _write_history(path: Path, recs: list[dict]) -> None:
+    from rdjax.io import atomic_write_text
+
+    atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in recs))
+
+
+def _check_finite(value: float, what: str, epoch: int, last_good: int, ckpt: Path) -> None:
+    if not math.isfinite(value):
+        kept = (
+            f"the last good checkpoint (epoch {last_good}) is kept in {ckpt}"
+            if last_good > 0
+            else "no checkpoint had been written yet"
+        )
+        raise UserError(
+            f"training stopped: the {what} loss became {value} in epoch {epoch}; {kept}. "
+            f"Lower train.lr or train.clip_norm and rerun"
+        )
+
+
+def train_model(
+    cfg: Config,
+    *,
+    workdir,
+    kind: ModelKind | str = ModelKind.DEEPONET_LSTM,
+    loss: LossKind | str = LossKind.MSE,
+    epochs: int | None = None,
+    data: dict[str, Sequences] | None = None,
+    callback: Callback | None = None,
+    devices=None,
+) -> TrainResult:
+    """Train (or resume training of) one model; writes ``model_dir(workdir, kind, loss)``.
+
+    ``data`` maps "train" and "val" to ``Sequences`` (already subsampled by train.stride); by
+    default both splits are read from ``<workdir>/data`` with ``rdjax.data.load_split``.
+    ``callback(event, info)`` receives "start", "step" and "epoch" events (the CLI's progress
+    bar); library code prints nothing."""
+    kind, loss = model_kind(kind), loss_kind(loss)
+    t_cfg = cfg.train
+    n_epochs = t_cfg.epochs if epochs is None else int(epochs)
+    if n_epochs < 1:
+        raise UserError(f"epochs must be >= 1, got {n_epochs}")
+    cb = callback or (lambda ev, info: None)
+    if data is None:
+        data = {s: load_sequences(workdir, cfg, s) for s in ("train", "val")}
+    tr, va = data["train"], data["val"]
+    if tr.p.shape[0] < 1 or va.p.shape[0] < 1:
+        raise UserError("the train and val splits must each hold at least one trajectory")
+    dt = t_cfg.stride * cfg.data.dt_sample
+    mdir = model_dir(workdir, kind, loss)
+    root = mdir / "checkpoints"
+    hist_path = mdir / "history.jsonl"
+    what = f"checkpoint in {root}"
+
+    mesh = data_mesh(devices)
+    n_dev = mesh.devices.size
+    B = _effective_batch(t_cfg.batch_size, tr.p.shape[0], n_dev)
+    spe = steps_per_epoch(tr.p.shape[0], B)
+    tx, sched = make_optimizer(cfg, spe, n_epochs)
+    alpha, beta = loss_weights(cfg, loss)
+
+    key = jax.random.key(t_cfg.seed)
+    k_init, k_shuffle = jax.random.split(key)
+    model = build_model(cfg.model, kind, key=k_init)
+    graphdef, params = split(model)
+    opt_state = tx.init(params)
+
+    start_epoch, step, best_val, best_epoch, history = 0, 0, math.inf, 0, []
+    latest = read_meta(root, "latest") if root.is_dir() else None
+    if latest is not None:
+        meta, _ = latest
+        check_config(meta.get("config", {}), cfg, what=what)
+        if meta.get("model") != kind.value or meta.get("loss") != loss.value:
+            raise UserError(
+                f"{what} holds a {meta.get('model')}/{meta.get('loss')} model, "
+                f"not {kind.value}/{loss.value}"
+            )
+        r = restore_checkpoint(root, "latest", opt_template=opt_state)
+        params, opt_state = r.params, r.opt_state
+        nrm = Normaliser.from_json(meta["normaliser"])
+        start_epoch, step = int(meta["epoch"]), int(meta["step"])
+        best_val, best_epoch = float(meta["best_val"]), int(meta["best_epoch"])
+        history = _read_history(hist_path, start_epoch)
+    else:
+        nrm = fit_normaliser(
+            tr.lam, tr.p, tr.U, n_sensors=cfg.model.n_sensors, dt=dt, floor=t_cfg.norm_floor
+        )
+    if tr.p.shape[1] != va.p.shape[1]:
+        raise UserError("train and val sequences differ in length")
+    from rdjax.io import atomic_write_json
+
+    mdir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(
+        mdir / "config.json", {"model": kind.value, "loss": loss.value, "config": to_dict(cfg)}
+    )
+    _write_history(hist_path, history)
+
+    ntr, nva = normalise(nrm, tr), normalise(nrm, va)
+    groups = lam_groups(tr.lam)
+    repl = NamedSharding(mesh, P())
+    params = jax.device_put(params, repl)
+    opt_state = jax.device_put(opt_state, repl)
+    train_step, eval_step = make_steps(graphdef, tx, alpha=alpha, beta=beta, mesh=mesh)
+    n_params = int(sum(np.prod(a.shape) for a in jax.tree.leaves(params)))
+
+    data_rec = {
+        "nx": int(tr.lam.shape[1]),
+        "n_t": int(tr.p.shape[1]),
+        "stride": t_cfg.stride,
+        "dt_control": dt,
+        "n_train": int(tr.p.shape[0]),
+        "n_val": int(va.p.shape[0]),
+    }
+
+    def meta_for(epoch, val, val_mse):
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "model": kind.value,
+            "loss": loss.value,
+            "epoch": epoch,
+            "step": step,
+            "val_loss": val,
+            "val_mse": val_mse,
+            "best_val": best_val,
+            "best_epoch": best_epoch,
+            "n_params": n_params,
+            "data": data_rec,
+            "normaliser": nrm.to_json(),
+            "config": to_dict(cfg),
+        }
+
+    mngr_latest = _manager(root / "latest", create=True)
+    mngr_best = _manager(root / "best", create=True)
+    cb("start", {"epochs": n_epochs, "start_epoch": start_epoch, "steps_per_epoch": spe,
+                 "batch": B, "devices": n_dev, "n_params": n_params, "model_dir": str(mdir)})
+    t_start = time.perf_counter()
+    last_good = start_epoch
+    N = ntr.p.shape[0]
+    for epoch in range(start_epoch + 1, n_epochs + 1):
+        t0 = time.perf_counter()
+        k_epoch = jax.random.fold_in(k_shuffle, epoch)
+        perm = np.asarray(jax.random.permutation(k_epoch, N))
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(k_epoch)).ravel().tolist())
+        acc = None
+        w = np.ones(B, np.float32)
+        for b in range(spe):
+            idx = perm[b * B : (b + 1) * B]
+            batch = mix_batch(rng, idx, ntr, groups, t_cfg.mix_prob)
+            params, opt_state, terms = train_step(params, opt_state, *_put(mesh, *batch, w))
+            acc = terms if acc is None else jax.tree.map(jnp.add, acc, terms)
+            step += 1
+            cb("step", {"epoch": epoch, "step": step})
+        train_terms = {k: float(v) / spe for k, v in acc.items()}
+        _check_finite(train_terms["total"], "training", epoch, last_good, root)
+        val_terms = evaluate(eval_step, params, nva, batch=B, mesh=mesh)
+        _check_finite(val_terms["total"], "validation", epoch, last_good, root)
+        improved = val_terms["total"] < best_val
+        if improved:
+            best_val, best_epoch = val_terms["total"], epoch
+        meta = meta_for(epoch, val_terms["total"], val_terms["mse"])
+        save_checkpoint(mngr_latest, epoch, params, opt_state, meta)
+        if improved:
+            save_checkpoint(mngr_best, epoch, params, opt_state, meta)
+        last_good = epoch
+        rec = {
+            "epoch": epoch,
+            "train_loss": train_terms["total"],
+            "val_loss": val_terms["total"],
+            "train_mse": train_terms["mse"],
+            "val_mse": val_terms["mse"],
+            "train_du": train_terms["du"],
+            "train_amp": train_terms["amp"],
+            "lr": float(sched(step - 1)),
+            "seconds": time.perf_counter() - t0,
+        }
+        history.append(rec)
+        with open(hist_path, "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+        cb("epoch", dict(rec, epochs=n_epochs, best_val=best_val, best_epoch=best_epoch))
+    mngr_latest.close()
+    mngr_best.close()
+    return TrainResult(
+        model_dir=mdir,
+        epochs_done=max(start_epoch, n_epochs),
+        best_epoch=best_epoch,
+        best_val=best_val,
+        history=history,
+        seconds=time.perf_counter() - t_start,
+        resumed_from=start_epoch,
+        n_params=n_params,
+    )
+
+
+def load_trained(path, *, which: str = "best"):
+    """(cfg, kind, loss, graphdef, params, normaliser, meta) of a trained model directory."""
+    root = find_checkpoint_root(path)
+    r = restore_checkpoint(root, which)
+    cfg = from_dict(r.meta["config"])
+    kind = model_kind(r.meta["model"])
+    graphdef = abstract_split(cfg.model, kind).graphdef
+    nrm = Normaliser.from_json(r.meta["normaliser"])
+    return cfg, kind, loss_kind(r.meta["loss"]), graphdef, r.params, nrm, r.meta
+
+
+def predict(graphdef, params, nrm: Normaliser, lam_grid, p) -> jax.Array:
+    """Sequence path in physical units: lam (..., nx) and p (..., T) at the controller
+    period -> U (..., T) float64."""
+    j = jnp.arange(p.shape[-1])
+    model = nnx.merge(graphdef, params)
+    Un = model(nrm.lam(lam_grid), nrm.p(p, j))
+    return nrm.U_inv(Un, j)
+

@@ -1,0 +1,146 @@
+"""DeepONet-LSTM and memoryless DeepONet: shapes, dtypes, gradients, the two LSTM paths."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from rdjax.cli import main
+from rdjax.config import ModelConfig, get_config
+from rdjax.errors import UserError
+from rdjax.model import (
+    ModelKind,
+    build_model,
+    model_kind,
+    param_counts,
+    sensor_matrix,
+    split,
+)
+
+SMALL = ModelConfig(n_sensors=11, width=12, depth=2, m=6, embed_depth=1, d_lam=5,
+                    lstm_hidden=7, q_width=9, q_depth=1)
+
+
+def _inputs(B=3, T=17, n_s=11, seed=0):
+    r = np.random.default_rng(seed)
+    return r.normal(size=(B, n_s)), r.normal(size=(B, T))  # float64 on purpose
+
+
+@pytest.mark.parametrize("kind", list(ModelKind))
+def test_shapes_and_float32(kind):
+    m = build_model(SMALL, kind, key=jax.random.key(0))
+    lam, p = _inputs()
+    U = m(lam, p)
+    assert U.shape == (3, 17) and U.dtype == jnp.float32
+    state = m.init_state(lam)
+    state, u0 = m.step(state, p[:, 0])
+    assert u0.shape == (3,) and u0.dtype == jnp.float32
+    # unbatched (the closed-loop controller's case)
+    s1 = m.init_state(lam[0])
+    _, u1 = m.step(s1, p[0, 0])
+    assert u1.shape == () and u1.dtype == jnp.float32
+    assert all(a.dtype == jnp.float32 for a in jax.tree.leaves(nnx.state(m, nnx.Param)))
+
+
+def test_embedding_shape():
+    m = build_model(SMALL, "deeponet-lstm", key=jax.random.key(0))
+    lam, _ = _inputs()
+    assert m.encoder(lam).shape == (3, SMALL.n_sensors)
+    assert m.encode(lam).shape == (3, SMALL.d_lam)
+
+
+@pytest.mark.parametrize("kind", list(ModelKind))
+def test_sequence_and_step_paths_agree(kind):
+    m = build_model(SMALL, kind, key=jax.random.key(1))
+    lam, p = _inputs(B=2, T=40)
+    U_seq = np.asarray(m(lam, p))
+    state = m.init_state(lam)
+    outs = []
+    for j in range(p.shape[1]):
+        state, u = m.step(state, p[:, j])
+        outs.append(np.asarray(u))
+    U_step = np.stack(outs, axis=1)
+    np.testing.assert_allclose(U_step, U_seq, rtol=1e-5, atol=1e-6)
+
+
+def test_lstm_is_causal_and_uses_memory():
+    m = build_model(SMALL, "deeponet-lstm", key=jax.random.key(2))
+    lam, p = _inputs(B=1, T=30)
+    p2 = p.copy()
+    p2[0, 20] += 1.0
+    U1, U2 = np.asarray(m(lam, p)), np.asarray(m(lam, p2))
+    np.testing.assert_array_equal(U1[:, :20], U2[:, :20])  # causal
+    assert np.all(np.abs(U1[:, 21:] - U2[:, 21:]) > 0)  # memory carries the change forward
+
+
+@pytest.mark.parametrize("kind", list(ModelKind))
+def test_every_parameter_gets_a_gradient(kind):
+    m = build_model(SMALL, kind, key=jax.random.key(3))
+    g, params = split(m)
+    lam, p = _inputs(B=4, T=12)
+    target = np.random.default_rng(5).normal(size=p.shape)
+
+    def loss(params):
+        return jnp.mean((nnx.merge(g, params)(lam, p) - target) ** 2)
+
+    grads = jax.grad(loss)(params)
+    for path, leaf in nnx.to_flat_state(grads):
+        a = np.asarray(leaf.value if hasattr(leaf, "value") else leaf)
+        assert np.all(np.isfinite(a)), path
+        assert np.any(a != 0), f"parameter {path} gets no gradient"
+        if a.ndim == 2 and path[-1] != "w_z":
+            # every column of every weight matrix matters
+            assert np.all(np.any(a != 0, axis=0)), f"dead outputs in {path}"
+
+
+def test_paper_size_is_about_238k():
+    cfg = get_config("paper").model
+    c = param_counts(cfg, "deeponet-lstm")
+    assert abs(c["total"] - 2.38e5) <= 0.05 * 2.38e5
+    assert sum(c["parts"].values()) == c["total"]
+    H, d = cfg.lstm_hidden, cfg.d_lam
+    assert c["parts"]["lstm"] == 4 * ((d + 1) * H + H * H + H)
+    assert set(c["parts"]) == {"encoder.branch", "encoder.trunk", "encoder.bias", "embed",
+                               "lstm", "q"}
+    # counting the built model agrees with the abstract count
+    small = param_counts(build_model(SMALL, "deeponet-lstm", key=jax.random.key(0)))
+    assert small == param_counts(SMALL, "deeponet-lstm")
+
+
+def test_sizes_are_configurable():
+    a = param_counts(SMALL, "deeponet-lstm")["total"]
+    b = param_counts(ModelConfig(**{**SMALL.__dict__, "lstm_hidden": 8}), "deeponet-lstm")["total"]
+    assert b > a
+    with pytest.raises(UserError, match="lstm_hidden"):
+        build_model(ModelConfig(**{**SMALL.__dict__, "lstm_hidden": 0}), "deeponet-lstm",
+                    key=jax.random.key(0))
+    with pytest.raises(UserError, match="unknown model"):
+        model_kind("transformer")
+
+
+def test_sensor_matrix_subsamples_or_interpolates():
+    S = sensor_matrix(101, 21)
+    x = np.linspace(0, 1, 101)
+    np.testing.assert_array_equal(S @ x, x[::5])
+    assert np.count_nonzero(S) == 21  # pure selection where the grids nest
+    S2 = sensor_matrix(101, 30)  # not nested: linear interpolation, exact on lines
+    xs = np.linspace(0, 1, 30)
+    np.testing.assert_allclose(S2 @ (2 * x + 1), 2 * xs + 1, atol=1e-12)
+    np.testing.assert_allclose(S2.sum(axis=1), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("model", ["deeponet-lstm", "deeponet"])
+def test_model_info_cli(capsys, model):
+    assert main(["model-info", "--config", "paper", "--model", model]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out == param_counts(get_config("paper").model, model)
+    assert out["total"] == sum(out["parts"].values())
+
+
+def test_model_info_bad_config(capsys):
+    assert main(["model-info", "--config", "huge"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown config" in err and err.count("\n") == 1

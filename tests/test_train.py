@@ -1,0 +1,365 @@
+"""Training: loss formulas, normaliser, data handling, learning, checkpoints, resume, NaN guard,
+mismatch refusal, data parallelism, CLI."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rdjax.train as T
+from rdjax.cli import main
+from rdjax.config import get_config, replace
+from rdjax.errors import UserError
+from rdjax.lam import chebyshev_lam, sine_series
+from rdjax.model import build_model, split
+from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def tiny_cfg(**train):
+    cfg = get_config("tiny")
+    return replace(cfg, train=replace(cfg.train, **train)) if train else cfg
+
+
+def make_sequences(cfg, n_lam=6, n_ic=2, seed=0):
+    """Closed-loop backstepping data on cfg's grid, subsampled like the train stage does."""
+    d = cfg.data
+    rng = np.random.default_rng(seed)
+    x = np.linspace(0, 1, d.nx)
+    lams = np.asarray(chebyshev_lam(rng.uniform(4, 9, n_lam), x))
+    a = rng.normal(size=(n_lam, n_ic, 4)) / np.arange(1, 5) ** 1.5
+    u0 = np.asarray(sine_series(a, x))
+    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    tr, _, _ = simulate_batch_jit(jnp.asarray(lams), jnp.asarray(u0), cfg=sim,
+                                  controller=BACKSTEPPING)
+    lam = np.repeat(lams[:, None], n_ic, 1).reshape(n_lam * n_ic, -1)
+    p = np.asarray(tr.p).reshape(n_lam * n_ic, -1)
+    U = np.asarray(tr.U).reshape(n_lam * n_ic, -1)
+    return lam, p, U
+
+
+@pytest.fixture(scope="module")
+def tiny_data():
+    cfg = tiny_cfg()
+    lam, p, U = make_sequences(cfg, n_lam=8, n_ic=2)
+    s, h = cfg.train.stride, cfg.train.hold_mean
+    return {
+        "train": T.subsample(lam[:12], p[:12], U[:12], stride=s, hold_mean=h),
+        "val": T.subsample(lam[12:], p[12:], U[12:], stride=s, hold_mean=h),
+    }
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def test_loss_terms_against_hand_values():
+    pred = np.array([[1.0, 2.0, 4.0], [9.0, 9.0, 9.0]])
+    target = np.array([[0.0, 2.0, 2.0], [0.0, 0.0, 0.0]])
+    w = np.array([1.0, 0.0])  # the second sequence is padding
+    t = T.loss_terms(pred, target, w, alpha=0.5, beta=0.1)
+    mse = (1 + 0 + 4) / 3
+    du = (1**2 + 2**2) / 2
+    amp = (1 + 4 + 16) / 3
+    assert float(t["mse"]) == pytest.approx(mse)
+    assert float(t["du"]) == pytest.approx(du)
+    assert float(t["amp"]) == pytest.approx(amp)
+    assert float(t["total"]) == pytest.approx(mse + 0.5 * du + 0.1 * amp)
+    # unweighted over two sequences: plain means over sequences and samples
+    t2 = T.loss_terms(pred, target)
+    assert float(t2["mse"]) == pytest.approx((5 / 3 + 81) / 2)
+    assert float(t2["du"]) == pytest.approx(du / 2)
+    assert float(t2["total"]) == float(t2["mse"])  # MSE model: alpha = beta = 0
+
+
+def test_loss_weights_by_kind():
+    cfg = get_config("paper")
+    assert T.loss_weights(cfg, T.LossKind.MSE) == (0.0, 0.0)
+    assert T.loss_weights(cfg, T.LossKind.MOD) == (5e-3, 1e-7)
+    with pytest.raises(UserError, match="unknown loss"):
+        T.loss_kind("l1")
+
+
+# ----------------------------------------------------------------------------- normaliser
+
+
+def test_normaliser_statistics_and_round_trip(tiny_data):
+    tr = tiny_data["train"]
+    nrm = T.fit_normaliser(tr.lam, tr.p, tr.U, n_sensors=21, dt=0.01, floor=1e-3)
+    n = T.normalise(nrm, tr)
+    assert n.lam.dtype == n.p.dtype == n.U.dtype == np.float32
+    assert np.sqrt(np.mean(n.p.astype(np.float64) ** 2)) == pytest.approx(1.0, rel=1e-5)
+    assert np.sqrt(np.mean(n.U.astype(np.float64) ** 2)) == pytest.approx(1.0, rel=1e-5)
+    assert np.mean(n.lam, axis=0) == pytest.approx(0.0, abs=1e-5)
+    j = np.arange(tr.U.shape[1])
+    back = np.asarray(nrm.U_inv(nrm.U(tr.U, j), j))
+    np.testing.assert_allclose(back, tr.U, rtol=1e-6, atol=1e-12)
+    again = T.Normaliser.from_json(json.loads(json.dumps(nrm.to_json())))
+    for a, b in zip(again, nrm, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(UserError, match="incomplete"):
+        T.Normaliser.from_json({"lam_mean": [0.0]})
+
+
+def test_time_weight():
+    t = np.arange(101) * 0.01
+    p = np.exp(-10 * t)[None] * np.array([[1.0], [-2.0]])
+    np.testing.assert_array_equal(T.time_weight(p, floor=1.0), 0.0)  # paper: plain scalar
+    lw = T.time_weight(p, floor=1e-3)
+    assert lw[0] == 0.0
+    np.testing.assert_allclose(lw[:60], 10 * t[:60], atol=1e-12)  # undoes the decay ...
+    np.testing.assert_allclose(lw[-1], np.log(1e3), rtol=1e-12)  # ... down to the floor
+    with pytest.raises(UserError, match="norm_floor"):
+        T.time_weight(p, floor=0.0)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def test_subsample_and_hold_mean():
+    lam = np.zeros((1, 5))
+    p = np.arange(7.0)[None]
+    U = np.array([[0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0]])
+    s = T.subsample(lam, p, U, stride=3)
+    np.testing.assert_array_equal(s.p, [[0.0, 3.0, 6.0]])
+    np.testing.assert_array_equal(s.U, [[0.0, 6.0, 12.0]])
+    h = T.subsample(lam, p, U, stride=3, hold_mean=True)
+    np.testing.assert_array_equal(h.U, [[2.0, 8.0, 12.0]])  # means over [t_j, t_j+1)
+    with pytest.raises(UserError, match="does not divide"):
+        T.subsample(lam, p, U, stride=4)
+    U2 = U.copy()
+    U2[0, 3] = np.nan
+    with pytest.raises(UserError, match="non-finite U"):
+        T.subsample(lam, p, U2, stride=3)
+
+
+def test_mixing_is_exact_superposition():
+    rng = np.random.default_rng(0)
+    lam = np.repeat(rng.normal(size=(3, 4)), 2, axis=0)  # 3 lam x 2 sequences each
+    groups = T.lam_groups(lam)
+    assert [list(g) for g in groups] == [[0, 1], [0, 1], [2, 3], [2, 3], [4, 5], [4, 5]]
+    data = T.NormSeq(lam.astype(np.float32), rng.normal(size=(6, 9)).astype(np.float32),
+                     rng.normal(size=(6, 9)).astype(np.float32))
+    r1, r2 = np.random.default_rng(7), np.random.default_rng(7)
+    lb, pb, Ub = T.mix_batch(r1, np.array([2, 5]), data, groups, prob=1.0)
+    for b, i in enumerate([2, 5]):
+        m = groups[i]
+        r2.random()
+        c = r2.normal(size=len(m)) / np.sqrt(len(m))
+        np.testing.assert_allclose(pb[b], c @ data.p[m], rtol=1e-6)
+        np.testing.assert_allclose(Ub[b], c @ data.U[m], rtol=1e-6)
+        np.testing.assert_array_equal(lb[b], data.lam[i])
+    _, p0, U0 = T.mix_batch(r1, np.array([2, 5]), data, groups, prob=0.0)
+    np.testing.assert_array_equal(p0, data.p[[2, 5]])
+
+
+# ----------------------------------------------------------------------------- learning
+
+
+def test_a_few_hundred_steps_lower_the_loss(tiny_data):
+    cfg = tiny_cfg()
+    tr = tiny_data["train"]
+    nrm = T.fit_normaliser(tr.lam, tr.p, tr.U, n_sensors=cfg.model.n_sensors, dt=0.01,
+                           floor=cfg.train.norm_floor)
+    n = T.normalise(nrm, tr)
+    g, params = split(build_model(cfg.model, "deeponet-lstm", key=jax.random.key(0)))
+    tx, _ = T.make_optimizer(replace(cfg, train=replace(cfg.train, lr=3e-3)), 300, 1)
+    opt = tx.init(params)
+    mesh = T.data_mesh()
+    step, ev = T.make_steps(g, tx, alpha=0.0, beta=0.0, mesh=mesh)
+    w = np.ones(n.p.shape[0], np.float32)
+    before = float(ev(params, n.lam, n.p, n.U, w)["mse"])
+    for _ in range(300):
+        params, opt, terms = step(params, opt, n.lam, n.p, n.U, w)
+    after = float(ev(params, n.lam, n.p, n.U, w)["mse"])
+    assert after < 0.1 * before, (before, after)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _params_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
+
+
+def test_checkpoint_round_trip(tmp_path):
+    cfg = tiny_cfg()
+    g, params = split(build_model(cfg.model, "deeponet-lstm", key=jax.random.key(3)))
+    tx, _ = T.make_optimizer(cfg, 4, 2)
+    opt = tx.init(params)
+    grads = jax.tree.map(jnp.ones_like, params)
+    _, opt = tx.update(grads, opt, params)  # non-trivial optimiser state
+    nrm = T.Normaliser(*(jnp.asarray(v, jnp.float64) for v in
+                         (np.arange(21.0), 2.0, 3.0, 4.0, np.linspace(0, 1, 6), 0.01)))
+    meta = {"format": T.CHECKPOINT_FORMAT, "model": "deeponet-lstm", "loss": "mse", "epoch": 5,
+            "step": 17, "normaliser": nrm.to_json(), "config": T.to_dict(cfg)}
+    root = tmp_path / "checkpoints"
+    mngr = T._manager(root / "best", create=True)
+    T.save_checkpoint(mngr, 5, params, opt, meta)
+    mngr.close()
+    r = T.restore_checkpoint(root, "best", opt_template=opt)
+    assert _params_equal(r.params, params)
+    assert jax.tree.structure(r.opt_state) == jax.tree.structure(opt)
+    assert _params_equal(r.opt_state, opt)
+    assert r.meta["epoch"] == 5 and r.step == 5
+    back = T.Normaliser.from_json(r.meta["normaliser"])
+    np.testing.assert_array_equal(np.asarray(back.log_w), np.linspace(0, 1, 6))
+
+
+def test_train_writes_layout_and_resumes_like_uninterrupted(tmp_path, tiny_data):
+    cfg = tiny_cfg(epochs=4)
+    full = T.train_model(cfg, workdir=tmp_path / "a", loss="mod", data=tiny_data)
+    mdir = full.model_dir
+    assert mdir == tmp_path / "a" / "models" / "deeponet-lstm-mod"
+    assert (mdir / "checkpoints" / "best").is_dir() and (mdir / "checkpoints" / "latest").is_dir()
+    hist = [json.loads(s) for s in (mdir / "history.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in hist] == [1, 2, 3, 4]
+    assert {"train_loss", "val_loss", "lr", "seconds"} <= set(hist[0])
+
+    class Kill(Exception):
+        pass
+
+    def kill_after_2(event, info):
+        if event == "epoch" and info["epoch"] == 2:
+            raise Kill
+
+    with pytest.raises(Kill):
+        T.train_model(cfg, workdir=tmp_path / "b", loss="mod", data=tiny_data,
+                      callback=kill_after_2)
+    res = T.train_model(cfg, workdir=tmp_path / "b", loss="mod", data=tiny_data)
+    assert res.resumed_from == 2 and res.epochs_done == 4
+    hist_b = [json.loads(s) for s in (res.model_dir / "history.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in hist_b] == [1, 2, 3, 4]
+    for ha, hb in zip(hist, hist_b, strict=True):
+        assert ha["train_loss"] == pytest.approx(hb["train_loss"], rel=1e-6)
+        assert ha["val_loss"] == pytest.approx(hb["val_loss"], rel=1e-6)
+    ra = T.restore_checkpoint(mdir / "checkpoints", "latest")
+    rb = T.restore_checkpoint(res.model_dir / "checkpoints", "latest")
+    la, lb = jax.tree.leaves(ra.params), jax.tree.leaves(rb.params)
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    best = T.restore_checkpoint(mdir / "checkpoints", "best")
+    assert best.meta["epoch"] == full.best_epoch
+    assert best.meta["val_loss"] == pytest.approx(min(h["val_loss"] for h in hist))
+    # a finished run reruns as a no-op
+    again = T.train_model(cfg, workdir=tmp_path / "a", loss="mod", data=tiny_data)
+    assert again.resumed_from == 4 and len(again.history) == 4
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_data, monkeypatch):
+    cfg = tiny_cfg(epochs=2)
+    T.train_model(cfg, workdir=tmp_path, data=tiny_data)
+    good = T.restore_checkpoint(T.model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints",
+                                "latest")
+    real = T.loss_terms
+
+    def poisoned(pred, target, w=None, **kw):
+        out = real(pred, target, w, **kw)
+        return {k: v * jnp.nan for k, v in out.items()}
+
+    monkeypatch.setattr(T, "loss_terms", poisoned)
+    with pytest.raises(UserError, match=r"loss became nan in epoch 3.*epoch 2"):
+        T.train_model(tiny_cfg(epochs=4), workdir=tmp_path, data=tiny_data)
+    monkeypatch.undo()
+    root = T.model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints"
+    after = T.restore_checkpoint(root, "latest")
+    assert after.meta["epoch"] == 2
+    assert _params_equal(after.params, good.params)
+    hist = (root.parent / "history.jsonl").read_text().splitlines()
+    assert len(hist) == 2
+
+
+def test_mismatched_or_corrupt_checkpoint_is_refused(tmp_path, tiny_data):
+    cfg = tiny_cfg(epochs=1)
+    T.train_model(cfg, workdir=tmp_path, data=tiny_data)
+    bigger = replace(cfg, model=replace(cfg.model, lstm_hidden=cfg.model.lstm_hidden + 1))
+    with pytest.raises(UserError, match="lstm_hidden"):
+        T.train_model(bigger, workdir=tmp_path, data=tiny_data)
+    other_stride = replace(cfg, train=replace(cfg.train, stride=5))
+    with pytest.raises(UserError, match="stride"):
+        T.train_model(other_stride, workdir=tmp_path, data=tiny_data)
+    root = T.model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints"
+    # damage every stored array file of the best checkpoint
+    step_dir = next((root / "best").iterdir())
+    for f in (step_dir / "params").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and f.parent.name == "d":
+            f.write_bytes(b"garbage" * 10)
+    with pytest.raises(UserError, match="corrupt"):
+        T.restore_checkpoint(root, "best")
+    (step_dir / "_CHECKPOINT_METADATA").unlink(missing_ok=True)
+    (step_dir / "meta" / "metadata").write_text("{not json")
+    with pytest.raises(UserError, match="corrupt|unreadable|not an rdjax"):
+        T.read_meta(root, "best")
+    with pytest.raises(UserError, match="no rdjax checkpoints"):
+        T.find_checkpoint_root(tmp_path)
+
+
+# ----------------------------------------------------------------------------- devices
+
+
+def test_data_parallel_two_devices_matches_one(tmp_path):
+    script = textwrap.dedent(
+        """
+        import json, sys, numpy as np, jax
+        sys.path.insert(0, %r)
+        import rdjax.train as T
+        from test_train import make_sequences, tiny_cfg
+        assert len(jax.devices()) == 2, jax.devices()
+        cfg = tiny_cfg(epochs=2, batch_size=4)
+        lam, p, U = make_sequences(cfg, n_lam=4, n_ic=2)
+        data = {"train": T.subsample(lam[:6], p[:6], U[:6], stride=10, hold_mean=True),
+                "val": T.subsample(lam[6:], p[6:], U[6:], stride=10, hold_mean=True)}
+        out = {}
+        for n in (1, 2):
+            r = T.train_model(cfg, workdir=sys.argv[1] + f"/d{n}", data=data,
+                              devices=jax.devices()[:n])
+            out[n] = [(h["train_loss"], h["val_loss"]) for h in r.history]
+        print(json.dumps(out))
+        """
+        % str(REPO / "tests")
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True,
+                       text=True, env=env, cwd=REPO, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(np.array(out["2"]), np.array(out["1"]), rtol=2e-5)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_train_writes_history_plot_and_resumes(tmp_path, tiny_data, monkeypatch, capsys):
+    (tmp_path / "data").mkdir()
+    monkeypatch.setattr(T, "load_sequences", lambda workdir, cfg, s: tiny_data[s])
+    args = ["train", "--config", "tiny", "--loss", "mod", "--workdir", str(tmp_path),
+            "--epochs", "2", "--no-progress"]
+    assert main(args) == 0
+    mdir = tmp_path / "models" / "deeponet-lstm-mod"
+    assert (mdir / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len((mdir / "history.jsonl").read_text().splitlines()) == 2
+    assert "best validation loss" in capsys.readouterr().out
+    args[args.index("2")] = "3"
+    assert main(args) == 0
+    assert len((mdir / "history.jsonl").read_text().splitlines()) == 3
+    assert main(args) == 0
+    assert "already trained" in capsys.readouterr().out
+
+
+def test_cli_train_bad_input(tmp_path, capsys):
+    assert main(["train", "--config", "tiny", "--workdir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "no data set" in err and err.count("\n") == 1
+    with pytest.raises(SystemExit):
+        main(["train", "--config", "tiny", "--loss", "l1"])
+    (tmp_path / "data").mkdir()
+    assert main(["train", "--config", "tiny", "--workdir", str(tmp_path), "--epochs", "0"]) == 2
