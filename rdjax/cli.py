@@ -217,9 +217,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controller",
         required=True,
-        choices=["open-loop", "state-feedback", "backstepping", "neural", "deeponet"],
+        choices=[
+            "open-loop", "state-feedback", "backstepping", "sampled-backstepping", "neural",
+            "deeponet",
+        ],
         help="open-loop (U=0), state-feedback (U = int k1 u), backstepping (observer-based "
-        "output feedback), neural (DeepONet-LSTM) or deeponet (memoryless ablation; both need "
+        "output feedback), sampled-backstepping (the same law sampled every --dt-sample and "
+        "held), neural (DeepONet-LSTM) or deeponet (memoryless ablation; both need "
         "--checkpoint)",
     )
     p.add_argument("--checkpoint", metavar="DIR", help="trained model for neural / deeponet")

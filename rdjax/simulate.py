@@ -46,6 +46,7 @@ class Feedback(enum.Enum):
     NONE = "none"  # U = v (sampled part only)
     STATE = "state"  # U = int k1 u + v
     OBSERVER = "observer"  # U = int k1 uhat + v
+    OBSERVER_SAMPLED = "observer-sampled"  # U = int k1 uhat(t_k) + v_k, held (sample and hold)
 
 
 @dataclass(frozen=True)
@@ -132,11 +133,14 @@ class _Linear:
 OPEN_LOOP = _Linear(Feedback.NONE)
 STATE_FEEDBACK = _Linear(Feedback.STATE)
 BACKSTEPPING = _Linear(Feedback.OBSERVER)
+# the same law sampled and held at the control period: the floor of any sampled controller
+SAMPLED_BACKSTEPPING = _Linear(Feedback.OBSERVER_SAMPLED)
 
 BUILTIN_CONTROLLERS = {
     "open-loop": OPEN_LOOP,
     "state-feedback": STATE_FEEDBACK,
     "backstepping": BACKSTEPPING,
+    "sampled-backstepping": SAMPLED_BACKSTEPPING,
 }
 
 
@@ -188,8 +192,9 @@ class Propagator(NamedTuple):
 
     Phi: jax.Array  # (2m, 2m)
     Gamma: jax.Array  # (2m,)
-    Kc: jax.Array  # (2m,)  U = Kc z + v
-    Kv: jax.Array  # ()     coefficient of v in U (1 unless the law contains U itself)
+    Kc: jax.Array  # (2m,)  U = Kc z + Kv * (Ks z_k + v_k), the bracket held over a period
+    Kv: jax.Array  # ()     coefficient of the held part (1 unless the law contains U itself)
+    Ks: jax.Array  # (2m,)  sampled (held) linear law
 
 
 def build_propagator(
@@ -217,20 +222,22 @@ def build_propagator(
     denom = 1.0 - o.w_N * k1_c[-1]
     row = f(o.w_int) * k1_c[1:-1] / denom
     zero = jnp.zeros((m,), lam.dtype)
-    if feedback is Feedback.NONE:
-        Kc, Kv = jnp.zeros((2 * m,), lam.dtype), jnp.ones((), lam.dtype)
-    elif feedback is Feedback.STATE:
+    none = jnp.zeros((2 * m,), lam.dtype)
+    Kc, Kv, Ks = none, jnp.ones((), lam.dtype), none
+    if feedback is Feedback.STATE:
         Kc, Kv = jnp.concatenate([row, zero]), 1.0 / denom
     elif feedback is Feedback.OBSERVER:
         Kc, Kv = jnp.concatenate([zero, row]), 1.0 / denom
-    else:  # pragma: no cover - enum is closed
+    elif feedback is Feedback.OBSERVER_SAMPLED:
+        Ks = jnp.concatenate([zero, row])
+    elif feedback is not Feedback.NONE:  # pragma: no cover - enum is closed
         raise ValueError(f"unknown feedback {feedback}")
     Acl = A + jnp.outer(B, Kc)
     Bv = B * Kv
     aug = jnp.zeros((2 * m + 1, 2 * m + 1), lam.dtype)
     aug = aug.at[: 2 * m, : 2 * m].set(Acl * dt).at[: 2 * m, 2 * m].set(Bv * dt)
     E = jax.scipy.linalg.expm(aug)
-    return Propagator(Phi=E[: 2 * m, : 2 * m], Gamma=E[: 2 * m, 2 * m], Kc=Kc, Kv=Kv)
+    return Propagator(Phi=E[: 2 * m, : 2 * m], Gamma=E[: 2 * m, 2 * m], Kc=Kc, Kv=Kv, Ks=Ks)
 
 
 def _l2(w_int, w_N, v_int, v_N):
@@ -288,7 +295,7 @@ def simulate_with_gains(
         # measurement at the control instant, boundary value held from the previous period
         p = cp_int @ z[:m] + o.cp_N * (Ucont + prop.Kv * v_prev)
         cstate, v = controller.step(params, cstate, p)
-        v = jnp.asarray(v, dtype)
+        v = prop.Ks @ z + jnp.asarray(v, dtype)
         out0, z = substep(v, z)
         out0["p"] = p
         if every > 1:

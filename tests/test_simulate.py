@@ -264,3 +264,23 @@ def test_sampled_controller_zero_order_hold_and_control_every():
     np.testing.assert_allclose(fine.U[::5], -0.02 * fine.p[::5], rtol=1e-12)
     with pytest.raises(ValueError, match="control periods"):
         SimConfig(T=0.2, dt_sample=1e-3, control_every=3)
+
+
+def test_sampled_backstepping_converges_to_continuous_at_first_order():
+    """Sample-and-hold of the exact law: E_U vs the continuous law is O(dt) (1.4e-2 at
+    dt = 1 ms, nu = 6.5: the floor any controller held at 1 ms starts from)."""
+    from rdjax.simulate import SAMPLED_BACKSTEPPING
+
+    lam = chebyshev_lam(6.5, X)
+    u0 = jnp.asarray(np.sin(np.pi * X))
+    cfg = SimConfig(T=1.0, dt_sample=2.5e-4)
+    bs = simulate_jit(lam, u0, cfg=cfg, controller=BACKSTEPPING)
+    errs = []
+    for every in (8, 4, 2):  # hold 2 ms, 1 ms, 0.5 ms
+        c = SimConfig(T=1.0, dt_sample=2.5e-4, control_every=every)
+        tr = simulate_jit(lam, u0, cfg=c, controller=SAMPLED_BACKSTEPPING)
+        errs.append(float(jnp.linalg.norm(tr.U - bs.U) / jnp.linalg.norm(bs.U)))
+        assert float(tr.l2[-1]) < 1e-2 * float(tr.l2[0])
+    slopes = np.log(np.asarray(errs[:-1]) / np.asarray(errs[1:])) / np.log(2.0)
+    assert np.all(np.abs(slopes - 1.0) < 0.25), (errs, slopes)
+    assert 0.8e-2 < errs[1] < 2.0e-2, errs
