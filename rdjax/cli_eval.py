@@ -17,7 +17,9 @@ ROLES = {
     "mod": ("deeponet-lstm-mod", "neural"),
     "deeponet": ("deeponet-mod", "deeponet"),
 }
-ORDER = ("backstepping", "mse", "mod", "finetuned", "deeponet", "open-loop")
+ORDER = (
+    "backstepping", "sampled-backstepping", "mse", "mod", "finetuned", "deeponet", "open-loop"
+)
 
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
     (4.3, "backstepping"): (7.828e-07, None, None),
@@ -118,7 +120,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     from rdjax.evaluate import evaluate_cases, summary_stats
     from rdjax.io import atomic_write_json, atomic_write_text
     from rdjax.lam import chebyshev_lam, sine_series
-    from rdjax.simulate import OPEN_LOOP, SimConfig
+    from rdjax.simulate import OPEN_LOOP, SAMPLED_BACKSTEPPING, SimConfig
 
     d = cfg.data
     sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
@@ -137,6 +139,9 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
         params[role] = ld.params
         sources[role] = path
     controllers["open-loop"] = (OPEN_LOOP, 1)
+    # the exact law sampled and held at the learned controllers' period: their E_U floor
+    periods = sorted({every for _, every in controllers.values()})
+    controllers["sampled-backstepping"] = (SAMPLED_BACKSTEPPING, periods[-1])
     out = workdir / "eval"
     out.mkdir(parents=True, exist_ok=True)
 

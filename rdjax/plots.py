@@ -20,6 +20,7 @@ COLORS = {
     "deeponet": "tab:green",
     "open-loop": "tab:gray",
     "finetuned": "tab:purple",
+    "sampled-backstepping": "tab:orange",
 }
 LABELS = {
     "backstepping": "backstepping",
@@ -28,6 +29,7 @@ LABELS = {
     "deeponet": "DeepONet, no memory (ablation)",
     "open-loop": "open loop",
     "finetuned": "DeepONet-LSTM (closed-loop fine-tuned)",
+    "sampled-backstepping": "backstepping, sampled and held",
 }
 
 
