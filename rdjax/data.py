@@ -239,6 +239,11 @@ def _runner(cfg: SimConfig, devices: tuple):
     return fn, sharding
 
 
+def _put(host: np.ndarray, sharding) -> jax.Array:
+    """A global array from a host array every process holds in full (multi-host safe)."""
+    return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+
 def _cpu_pool_size() -> int:
     for var in ("PJRT_NPROC", "NPROC"):  # what XLA's CPU client sizes its thread pool from
         v = os.environ.get(var)
@@ -403,9 +408,7 @@ def make_dataset(
         inputs = [_chunk_inputs(dc, s, x, i) for i in slots]
         lam_h = np.concatenate([a for a, _ in inputs])
         u0_h = np.concatenate([b for _, b in inputs])
-        lam_d = jax.make_array_from_callback(lam_h.shape, sharding, lambda idx: lam_h[idx])
-        u0_d = jax.make_array_from_callback(u0_h.shape, sharding, lambda idx: u0_h[idx])
-        out = fn(lam_d, u0_d)
+        out = fn(_put(lam_h, sharding), _put(u0_h, sharding))
         # each addressable shard is exactly one chunk: this process saves its own
         per_slot: dict[int, dict[str, np.ndarray]] = {}
         for name, arr in out.items():
