@@ -40,10 +40,21 @@ def cmd_data(args) -> None:
     # must happen before jax creates its CPU client (see rdjax.data.cpu_pool_env)
     os.environ.update(cpu_pool_env(_forced_cpu_devices()))
 
-    from rdjax.config import get_config
+    from rdjax.config import get_config, replace
     from rdjax.data import make_dataset, summary_lines
 
+    if args.distributed:
+        import jax
+
+        try:
+            jax.distributed.initialize()
+        except Exception as e:  # any failure to join the cluster is reported as one line
+            raise UserError(f"jax.distributed.initialize() failed: {e}".splitlines()[0]) from None
     cfg = get_config(args.config)
+    if args.chunk_lam is not None:
+        if args.chunk_lam < 1:
+            raise UserError(f"--chunk-lam must be >= 1, got {args.chunk_lam}")
+        cfg = replace(cfg, data=replace(cfg.data, chunk_lam=args.chunk_lam))
     seed = cfg.seed if args.seed is None else args.seed
     workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
     if (workdir / "data").exists() and not (workdir / "data").is_dir():
@@ -89,6 +100,12 @@ def register(subparsers) -> None:
                    help="generating seed (default: the config's seed)")
     p.add_argument("--workdir", default=None, metavar="DIR",
                    help="run directory (default runs/<config>); data go to DIR/data")
+    p.add_argument("--chunk-lam", type=int, default=None, metavar="N",
+                   help="lam per chunk = per device per step (default: the config's); sets "
+                   "memory per device, and the stored bytes (at the 1e-13 level) with it")
+    p.add_argument("--distributed", action="store_true",
+                   help="multi-host: call jax.distributed.initialize() first (every host runs "
+                   "the same command on a shared --workdir)")
     p.add_argument("--force", action="store_true",
                    help="regenerate even if a complete matching data set exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

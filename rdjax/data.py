@@ -370,6 +370,7 @@ def make_dataset(
             return _summary(meta, root, wall=time.perf_counter() - t_start, reused=True,
                             n_devices=0, chunks_reused=0, sim_rate=None)
 
+    replaced = (root / "meta.json").exists()
     (root / "meta.json").unlink(missing_ok=True)  # from here on the directory is incomplete
     (root / "generation.json").unlink(missing_ok=True)
     s = sample_inputs(dc, key=jax.random.key(seed))
@@ -458,6 +459,7 @@ def make_dataset(
     summary = _summary(meta, root, wall=wall, reused=False, n_devices=n_dev,
                        chunks_reused=n_chunks - len(missing),
                        sim_rate=n_new / sim_wall if n_new else None)
+    summary["replaced"] = replaced
     gen = {k: summary[k] for k in ("wall_s", "trajectories_per_s", "sim_trajectories_per_s",
                                    "n_devices", "chunks_reused", "chunks_total")}
     gen.update(platform=devs[0].platform, devices=[str(d) for d in devs],
@@ -581,6 +583,7 @@ def _summary(meta, root, *, wall, reused, n_devices, chunks_reused, sim_rate) ->
         "path": str(root),
         "seed": meta["seed"],
         "reused": reused,
+        "replaced": False,
         "n_trajectories": n,
         "n_lam": st["n_lam"],
         "n_ic": st["n_ic"],
@@ -608,9 +611,11 @@ def summary_lines(summary: dict) -> list[str]:
                   f"on {s['n_devices']} device(s)")
         if s["chunks_reused"]:
             timing += f", {s['chunks_reused']} of {s['chunks_total']} chunks resumed"
-    return [
-        head,
-        timing,
+    lines = [head, timing]
+    if s.get("replaced"):
+        lines.append("replaced the data set that was there (other config, seed or version, "
+                     "or damaged, or --force)")
+    return lines + [
         f"max|U| = {s['max_abs_U']:.4g}; ||u(T)|| <= 1e-4 for "
         f"{100 * s['frac_l2T_le_1e-4']:.2f}% of trajectories (max ||u(T)|| = {s['max_l2T']:.3g})",
         "split by lam: " + ", ".join(f"{k} {v}" for k, v in s["splits"].items()),

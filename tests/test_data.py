@@ -214,7 +214,7 @@ def test_corrupt_or_missing_files_are_user_errors(ref, tmp_path):
         load_split(tmp_path / "nothing", TINY, "train")
     # a damaged data set is regenerated, not kept
     s = make_dataset(TINY, seed=0, workdir=tmp_path / "c")
-    assert not s["reused"] and file_bytes(tmp_path / "c") == file_bytes(wd)
+    assert not s["reused"] and s["replaced"] and file_bytes(tmp_path / "c") == file_bytes(wd)
 
 
 def test_killed_run_resumes_without_mixing_chunks(ref, tmp_path):
@@ -293,6 +293,7 @@ def run_main(argv):
         ["data", "--config", "nope"],
         ["data", "--config", "tiny", "--seed", "-1"],
         ["data", "--config", "tiny", "--seed", "x"],
+        ["data", "--config", "tiny", "--chunk-lam", "0"],
         ["data"],
     ],
 )
