@@ -63,8 +63,11 @@ class TrainConfig:
     stride: int = 5  # controller sample period = stride * data dt_sample
     norm_floor: float = 1e-3  # time weight of the normaliser (rdjax.train); 1 = paper's plain
     hold_mean: bool = True  # targets: mean of U over each hold interval (False: U(t_j))
-    mix_prob: float = 0.5  # probability a training sequence is replaced by a random
+    mix_prob: float = 0.0  # probability a training sequence is replaced by a random
     #                        combination of the sequences sharing its lam (exact: p -> U is linear)
+    excite_per_lam: int = 0  # extra disturbed closed loops per training lam (rdjax.train)
+    excite_sigma: tuple[float, float] = (0.1, 3.0)  # disturbance amplitude range (units of U)
+    excite_decay_max: float = 8.0  # disturbance envelope e^{-r t}, r ~ U[0, this]
     seed: int = 0
 
 
