@@ -547,14 +547,20 @@ def _assemble(cfg: Config, seed: int, fp: str, s: Samples, root: Path, *, n_chun
 
 
 def _remove_chunks(root: Path) -> None:
+    """Remove the chunks and any temporary files a killed writer left (rdjax.io names them
+    ``.<name>.<random>.tmp``)."""
     d = root / "chunks"
     if d.is_dir():
-        for f in d.glob("chunk_*.npz"):
-            f.unlink(missing_ok=True)
+        for pattern in ("chunk_*.npz", ".chunk_*.tmp"):
+            for f in d.glob(pattern):
+                f.unlink(missing_ok=True)
         try:
             d.rmdir()
         except OSError:
             pass
+    for name in (*(f"{s}.npz" for s in SPLITS), "meta.json", "generation.json"):
+        for f in root.glob(f".{name}.*.tmp"):
+            f.unlink(missing_ok=True)
 
 
 def _complete_meta(root: Path, fp: str) -> dict | None:

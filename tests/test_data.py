@@ -233,11 +233,14 @@ def test_killed_run_resumes_without_mixing_chunks(ref, tmp_path):
     assert not (run / "data" / "meta.json").exists()
     # a torn chunk file (as from a crash of a non-atomic writer) is regenerated too
     (run / "data" / "chunks" / "chunk_00001.npz").write_bytes(b"PK\x03\x04 torn")
+    (run / "data" / "chunks" / ".chunk_00001.npz.x1y2.npz.tmp").write_bytes(b"killed writer")
+    (run / "data" / ".train.npz.x1y2.npz.tmp").write_bytes(b"killed writer")
     seen = []
     s = make_dataset(TINY, seed=0, workdir=run, progress=lambda d, t: seen.append(d))
     assert s["chunks_reused"] == 1 and seen[0] == 10  # chunk 0 of seed 0 resumed
     assert file_bytes(run) == file_bytes(wd)
     assert not (run / "data" / "chunks").exists()
+    assert not list((run / "data").glob(".*.tmp"))
 
 
 def _cli(args, env_extra=None):
