@@ -119,7 +119,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     from rdjax import plots
     from rdjax.evaluate import evaluate_cases, summary_stats
     from rdjax.io import atomic_write_json, atomic_write_text
-    from rdjax.lam import chebyshev_lam, sine_series
+    from rdjax.lam import chebyshev_lam
     from rdjax.simulate import OPEN_LOOP, SAMPLED_BACKSTEPPING, SimConfig
 
     d = cfg.data
@@ -150,7 +150,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     nus = tuple(float(v) for v in cfg.eval.nus)
     lams = np.asarray(chebyshev_lam(jnp.asarray(nus), x))
     u0s = np.repeat(np.sin(np.pi * x)[None], len(nus), 0)
-    u0s[:, 0] = u0s[:, -1] = 0.0
+    u0s[:, [0, -1]] = 0.0
     t0 = time.perf_counter()
     m, tr = evaluate_cases(lams, u0s, cfg=sim, controllers=controllers, params=params,
                            chunk=len(nus), keep_fields=True)
@@ -201,7 +201,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     # --- held-out test split
     stats = None
     if test_split:
-        from rdjax.data import load_split
+        from rdjax.data import initial_condition, load_split
 
         data_dir = workdir / "data"
         if not (data_dir / "meta.json").exists():
@@ -210,8 +210,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
         else:
             ts = load_split(workdir, cfg, "test")
             n = min(len(ts.lam), cfg.eval.max_test)
-            u0_t = np.asarray(sine_series(ts.u0_coeffs[:n], x))
-            u0_t[:, 0] = u0_t[:, -1] = 0.0
+            u0_t = np.asarray(initial_condition(ts.u0_coeffs[:n], x))
             t0 = time.perf_counter()
             m_t, _ = evaluate_cases(np.asarray(ts.lam[:n]), u0_t, cfg=sim,
                                     controllers=controllers, params=params, chunk=50)
