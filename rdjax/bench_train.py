@@ -1,5 +1,61 @@
-"""Benchmarks of the train stage (placeholder until the stage lands)."""
+"""Benchmarks of the train stage: optimiser steps (forward + backward + AdamW) per second at the
+paper's model size, as sequence-steps/s and sequences/s, on whatever devices JAX sees."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+from rdjax.config import get_config, replace
+from rdjax.model import build_model, param_counts, split
+from rdjax.train import data_mesh, make_optimizer, make_steps
+
+
+def _train_rate(cfg, kind: str, *, batch: int, length: int, repeats: int = 3):
+    mesh = data_mesh()
+    g, params = split(build_model(cfg.model, kind, key=jax.random.key(0)))
+    tx, _ = make_optimizer(cfg, 100, 10)
+    opt = tx.init(params)
+    step, _ = make_steps(g, tx, alpha=cfg.train.alpha, beta=cfg.train.beta, mesh=mesh)
+    rng = np.random.default_rng(0)
+    lam = rng.normal(size=(batch, cfg.model.n_sensors)).astype(np.float32)
+    p = rng.normal(size=(batch, length)).astype(np.float32)
+    U = rng.normal(size=(batch, length)).astype(np.float32)
+    w = np.ones(batch, np.float32)
+    params, opt, t = step(params, opt, lam, p, U, w)  # compile
+    jax.block_until_ready(t)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        params, opt, t = step(params, opt, lam, p, U, w)
+        jax.block_until_ready(t)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
 
 
 def run():
-    return []
+    cfg = get_config("paper")
+    T = int(round(cfg.data.T / (cfg.train.stride * cfg.data.dt_sample))) + 1
+    B = cfg.train.batch_size
+    n = param_counts(cfg.model, "deeponet-lstm")["total"]
+    dev = f"{len(jax.devices())} {jax.devices()[0].platform}"
+    sec = _train_rate(cfg, "deeponet-lstm", batch=B, length=T)
+    tag = f"paper size ({n} params), batch {B}, {T} samples, {dev}"
+    yield {"name": f"train deeponet-lstm sequence-steps/s [{tag}]", "value": B * T / sec,
+           "unit": "sequence-steps/s"}
+    yield {"name": f"train deeponet-lstm sequences/s [{tag}]", "value": B / sec,
+           "unit": "sequences/s"}
+    yield {"name": f"train deeponet-lstm time per sequence-step [{tag}]",
+           "value": sec / (B * T) * 1e6, "unit": "us"}
+    sec = _train_rate(cfg, "deeponet", batch=B, length=T)
+    yield {"name": f"train deeponet (memoryless) sequences/s [paper size, batch {B}, {T} "
+                   f"samples, {dev}]", "value": B / sec, "unit": "sequences/s"}
+    q = get_config("quick")
+    Tq = int(round(q.data.T / (q.train.stride * q.data.dt_sample))) + 1
+    sec = _train_rate(replace(q), "deeponet-lstm", batch=q.train.batch_size, length=Tq)
+    nq = param_counts(q.model, "deeponet-lstm")["total"]
+    yield {"name": f"train deeponet-lstm sequences/s [quick size ({nq} params), batch "
+                   f"{q.train.batch_size}, {Tq} samples, {dev}]",
+           "value": q.train.batch_size / sec, "unit": "sequences/s"}

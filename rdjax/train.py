@@ -251,6 +251,139 @@ def load_sequences(workdir, cfg: Config, split_name: str) -> Sequences:
     return subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean)
 
 
+# ----------------------------------------------------------------------------- excitation data
+#
+# The data set holds only backstepping closed loops: for each lam the measurement histories
+# p span the few directions excited by smooth initial conditions.  In closed loop the network's
+# own errors push p off that set, and how it reacts there decides stability.  The output-
+# feedback operator T[lam, p] (observer driven by p, its boundary and output the control law
+# U = int k1 uhat) is defined for *any* history p, so the train stage can label extra inputs
+# exactly: closed loops under backstepping plus a random boundary disturbance d(t), whose p
+# are the kind of deviations a slightly wrong controller causes, each labelled with T[lam, p].
+
+
+def observer_operator(lam, k1, g1, *, nx: int, n_cheb: int, dt: float, order: int = 7):
+    """Exact discretisation of p -> U = T[lam, p] over one sample period dt, p linear between
+    samples (first-order hold): x_{k+1} = Phi x_k + G0 p_k + G1 (p_{k+1} - p_k), U_k = row x_k.
+
+    Same collocation as ``rdjax.simulate`` (Chebyshev nodes, spectral u_x(0), Clenshaw-Curtis
+    weights, U = int k1 uhat with the U(1) term folded in)."""
+    from rdjax.grid import Chebyshev, lagrange_matrix
+
+    ch = Chebyshev(n_cheb)
+    n, m = n_cheb, n_cheb - 1
+    D, w = ch.D, ch.weights
+    D2 = D @ D
+    to = jnp.asarray(lagrange_matrix(nx, ch.x, order))
+    lam_c, k1_c, g1_c = to @ lam, to @ k1, to @ g1
+    Ap = jnp.asarray(D2[1:n, 1:n]) + jnp.diag(lam_c[1:-1])
+    cp_int, cp_N, D2iN = jnp.asarray(D[0, 1:n]), float(D[0, n]), jnp.asarray(D2[1:n, n])
+    row = jnp.asarray(w[1:n]) * k1_c[1:-1] / (1.0 - w[n] * k1_c[-1])
+    g = g1_c[1:-1]
+    # uhat' = uhat_xx + lam uhat + g1 (p - uhat_x(0)),  uhat(1) = U = row . uhat
+    A = Ap - jnp.outer(g, cp_int) + jnp.outer(D2iN - g * cp_N, row)
+    M = jnp.zeros((m + 2, m + 2), A.dtype)
+    M = M.at[:m, :m].set(A * dt).at[:m, m].set(g * dt).at[m, m + 1].set(1.0)
+    E = jax.scipy.linalg.expm(M)
+    return E[:m, :m], E[:m, m], E[:m, m + 1], row
+
+
+def apply_operator(op, p):
+    """U_k = T[lam, p](t_k) for a sampled history p (n,), from the zero observer state."""
+    Phi, G0, G1, row = op
+
+    def step(x, pp):
+        pk, pk1 = pp
+        return Phi @ x + G0 * pk + G1 * (pk1 - pk), row @ x
+
+    xT, U = jax.lax.scan(step, jnp.zeros(Phi.shape[0], Phi.dtype), (p[:-1], p[1:]))
+    return jnp.concatenate([U, (row @ xT)[None]])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Disturbed:
+    """Backstepping output feedback plus a held disturbance d_j (params: (n_ctrl,) array)."""
+
+    feedback: Any = None
+
+    def __post_init__(self):
+        from rdjax.simulate import Feedback
+
+        object.__setattr__(self, "feedback", Feedback.OBSERVER)
+
+    def init(self, params, lam):
+        return jnp.zeros((), jnp.int32)
+
+    def step(self, params, j, p):
+        return j + 1, params[jnp.minimum(j, params.shape[0] - 1)]
+
+
+def sample_u0(rng: np.random.Generator, shape: tuple, cfg: Config) -> np.ndarray:
+    """Smooth initial conditions like the data set's: sum_k a_k sin(k pi x), a_k ~ N(0,1) /
+    k^ic_decay, scaled to ||u0|| ~ U[ic_norm_min, ic_norm_max]."""
+    d = cfg.data
+    x = np.linspace(0.0, 1.0, d.nx)
+    k = np.arange(1, d.ic_modes + 1)
+    a = rng.normal(size=(*shape, d.ic_modes)) / k**d.ic_decay
+    u0 = a @ np.sin(np.pi * k[:, None] * x[None, :])
+    norm = np.sqrt(np.trapezoid(u0**2, x, axis=-1))
+    u0 *= (rng.uniform(d.ic_norm_min, d.ic_norm_max, shape) / norm)[..., None]
+    u0[..., 0] = u0[..., -1] = 0.0
+    return u0
+
+
+def excitation_sequences(cfg: Config, lams, *, key: jax.Array, per_lam: int) -> Sequences:
+    """``per_lam`` disturbed backstepping closed loops for each lam (rows of ``lams``), labelled
+    with the exact operator T[lam, p]; at the data's sample period (not yet subsampled).
+
+    d(t) = s e^{-r t} sum_{m<=10} a_m sin(m pi t / T + phi_m), a_m ~ N(0,1)/m, held over each
+    control period; s ~ logU(excite_sigma) (units of U), r ~ U[0, excite_decay_max]."""
+    from rdjax.kernels import gains
+    from rdjax.simulate import SimConfig, simulate_with_gains
+
+    d, t = cfg.data, cfg.train
+    lams = np.unique(np.asarray(lams, np.float64), axis=0)
+    L = lams.shape[0]
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+    u0 = sample_u0(rng, (L, per_lam), cfg)
+    dtc = t.stride * d.dt_sample
+    tc = np.arange(int(round(d.T / dtc)) + 1) * dtc
+    M = 10
+    a = rng.normal(size=(L, per_lam, M)) / np.arange(1, M + 1)
+    phase = rng.uniform(0, 2 * np.pi, (L, per_lam, M))
+    lo, hi = t.excite_sigma
+    sig = np.exp(rng.uniform(np.log(lo), np.log(hi), (L, per_lam)))
+    rate = rng.uniform(0.0, t.excite_decay_max, (L, per_lam))
+    arg = np.pi * np.arange(1, M + 1)[:, None] * tc[None, :] / d.T  # (M, n_c)
+    dist = np.einsum("lim,limt->lit", a, np.sin(arg[None, None] + phase[..., None]))
+    dist *= sig[..., None] * np.exp(-rate[..., None] * tc)
+    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample,
+                    control_every=t.stride)
+
+    def one_lam(lam, u0s, ds):
+        k1, g1 = gains(lam)
+        run = lambda u, dd: simulate_with_gains(lam, k1, g1, u, cfg=sim, controller=_Disturbed(),
+                                                params=dd)
+        tr = jax.vmap(run)(u0s, ds)
+        op = observer_operator(lam, k1, g1, nx=d.nx, n_cheb=d.n_cheb, dt=d.dt_sample)
+        return tr.p, jax.vmap(lambda p: apply_operator(op, p))(tr.p)
+
+    fn = jax.jit(jax.vmap(one_lam))
+    P, U = [], []
+    chunk = max(1, min(L, 16))
+    for s in range(0, L, chunk):
+        e = min(L, s + chunk)
+        idx = np.arange(s, s + chunk) % L  # pad the last chunk by wrapping (one compilation)
+        p_, U_ = fn(jnp.asarray(lams[idx]), jnp.asarray(u0[idx]), jnp.asarray(dist[idx]))
+        P.append(np.asarray(p_)[: e - s])
+        U.append(np.asarray(U_)[: e - s])
+    P = np.concatenate(P).reshape(L * per_lam, -1)
+    U = np.concatenate(U).reshape(L * per_lam, -1)
+    lam_rep = np.repeat(lams[:, None], per_lam, 1).reshape(L * per_lam, -1)
+    ok = np.all(np.isfinite(P), axis=1) & np.all(np.isfinite(U), axis=1)
+    return Sequences(lam_rep[ok], P[ok], U[ok])
+
+
 # ----------------------------------------------------------------------------- losses
 
 
@@ -641,6 +774,20 @@ def train_model(
     hist_path = mdir / "history.jsonl"
     what = f"checkpoint in {root}"
 
+    key = jax.random.key(t_cfg.seed)
+    k_init, k_shuffle, k_excite = jax.random.split(key, 3)
+    tr_bs = tr
+    if t_cfg.excite_per_lam > 0:
+        cb("excite", {"per_lam": t_cfg.excite_per_lam})
+        ex = excitation_sequences(cfg, tr.lam, key=k_excite, per_lam=t_cfg.excite_per_lam)
+        ex = subsample(*ex, stride=t_cfg.stride, hold_mean=t_cfg.hold_mean)
+        if ex.p.shape[1] != tr.p.shape[1]:
+            raise UserError(
+                f"the data's sequences ({tr.p.shape[1]} samples) do not span the config's "
+                f"horizon T={cfg.data.T} ({ex.p.shape[1]} samples at stride {t_cfg.stride})"
+            )
+        tr = Sequences(*(np.concatenate([a, b]) for a, b in zip(tr, ex, strict=True)))
+
     mesh = data_mesh(devices)
     n_dev = mesh.devices.size
     B = _effective_batch(t_cfg.batch_size, tr.p.shape[0], n_dev)
@@ -648,8 +795,6 @@ def train_model(
     tx, sched = make_optimizer(cfg, spe, n_epochs)
     alpha, beta = loss_weights(cfg, loss)
 
-    key = jax.random.key(t_cfg.seed)
-    k_init, k_shuffle = jax.random.split(key)
     model = build_model(cfg.model, kind, key=k_init)
     graphdef, params = split(model)
     opt_state = tx.init(params)
@@ -671,8 +816,9 @@ def train_model(
         best_val, best_epoch = float(meta["best_val"]), int(meta["best_epoch"])
         history = _read_history(hist_path, start_epoch)
     else:
-        nrm = fit_normaliser(
-            tr.lam, tr.p, tr.U, n_sensors=cfg.model.n_sensors, dt=dt, floor=t_cfg.norm_floor
+        nrm = fit_normaliser(  # the data set's training split only
+            tr_bs.lam, tr_bs.p, tr_bs.U, n_sensors=cfg.model.n_sensors, dt=dt,
+            floor=t_cfg.norm_floor
         )
     if tr.p.shape[1] != va.p.shape[1]:
         raise UserError("train and val sequences differ in length")
@@ -697,7 +843,8 @@ def train_model(
         "n_t": int(tr.p.shape[1]),
         "stride": t_cfg.stride,
         "dt_control": dt,
-        "n_train": int(tr.p.shape[0]),
+        "n_train": int(tr_bs.p.shape[0]),
+        "n_excite": int(tr.p.shape[0] - tr_bs.p.shape[0]),
         "n_val": int(va.p.shape[0]),
     }
 

@@ -17,9 +17,10 @@ import rdjax.train as T
 from rdjax.cli import main
 from rdjax.config import get_config, replace
 from rdjax.errors import UserError
+from rdjax.kernels import gains
 from rdjax.lam import chebyshev_lam, sine_series
 from rdjax.model import build_model, split
-from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit
+from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_with_gains
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -158,6 +159,46 @@ def test_mixing_is_exact_superposition():
         np.testing.assert_array_equal(lb[b], data.lam[i])
     _, p0, U0 = T.mix_batch(r1, np.array([2, 5]), data, groups, prob=0.0)
     np.testing.assert_array_equal(p0, data.p[[2, 5]])
+
+
+# ----------------------------------------------------------------------------- excitation data
+
+
+def test_observer_operator_reproduces_backstepping():
+    """T[lam, p] evaluated on a backstepping loop's own p gives back its U."""
+    cfg = tiny_cfg()
+    d = cfg.data
+    x = np.linspace(0, 1, d.nx)
+    lam = chebyshev_lam(6.5, x)
+    k1, g1 = gains(lam)
+    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    tr = simulate_with_gains(lam, k1, g1, jnp.asarray(np.sin(np.pi * x)), cfg=sim,
+                             controller=BACKSTEPPING)
+    op = T.observer_operator(lam, k1, g1, nx=d.nx, n_cheb=d.n_cheb, dt=d.dt_sample)
+    U = np.asarray(T.apply_operator(op, tr.p))
+    assert np.linalg.norm(U - tr.U) / np.linalg.norm(tr.U) < 1e-3
+    # linear in p
+    U2 = np.asarray(T.apply_operator(op, 2.0 * tr.p - 0.5 * tr.U))
+    U3 = np.asarray(T.apply_operator(op, tr.U))
+    np.testing.assert_allclose(U2, 2 * U - 0.5 * U3, rtol=1e-9, atol=1e-9)
+
+
+def test_excitation_sequences(tiny_data):
+    cfg = tiny_cfg(excite_per_lam=2, excite_sigma=(1.0, 1.0))
+    lams = np.unique(tiny_data["train"].lam, axis=0)[:2]
+    ex = T.excitation_sequences(cfg, np.repeat(lams, 3, axis=0), key=jax.random.key(1),
+                                per_lam=2)
+    n_t = int(round(cfg.data.T / cfg.data.dt_sample)) + 1
+    assert ex.p.shape == ex.U.shape == (4, n_t) and ex.lam.shape == (4, cfg.data.nx)
+    assert np.all(np.isfinite(ex.p)) and np.all(np.isfinite(ex.U))
+    again = T.excitation_sequences(cfg, lams, key=jax.random.key(1), per_lam=2)
+    np.testing.assert_array_equal(again.p, ex.p)  # deterministic in the key
+    # labels are the operator applied to the disturbed loop's own measurements
+    d = cfg.data
+    k1, g1 = gains(jnp.asarray(ex.lam[0]))
+    op = T.observer_operator(jnp.asarray(ex.lam[0]), k1, g1, nx=d.nx, n_cheb=d.n_cheb,
+                             dt=d.dt_sample)
+    np.testing.assert_allclose(np.asarray(T.apply_operator(op, jnp.asarray(ex.p[0]))), ex.U[0])
 
 
 # ----------------------------------------------------------------------------- learning

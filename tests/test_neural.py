@@ -1,0 +1,167 @@
+"""The trained networks as closed-loop controllers: consistency with the sequence model,
+differentiability through the simulator, loading from checkpoints, the CLI."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+import rdjax.train as T
+from rdjax.cli import main
+from rdjax.config import get_config, replace
+from rdjax.errors import UserError
+from rdjax.kernels import gains
+from rdjax.lam import chebyshev_lam
+from rdjax.model import ModelKind, build_model, split
+from rdjax.neural import NeuralController, load_neural_controller, neural_controller
+from rdjax.simulate import SimConfig, simulate_with_gains
+
+CFG = get_config("tiny")
+X = np.linspace(0, 1, CFG.data.nx)
+DT = CFG.train.stride * CFG.data.dt_sample
+
+
+def _normaliser(floor=1e-2):
+    # synthetic decaying signals with the data's orders of magnitude
+    rng = np.random.default_rng(0)
+    t = np.arange(51) * DT
+    p = rng.normal(size=(8, 1)) * np.exp(-10 * t) * 3
+    U = rng.normal(size=(8, 1)) * np.exp(-10 * t) * 5
+    lam = np.asarray(chebyshev_lam(rng.uniform(4, 9, 8), X))
+    return T.fit_normaliser(lam, p, U, n_sensors=CFG.model.n_sensors, dt=DT, floor=floor)
+
+
+def _controller(kind=ModelKind.DEEPONET_LSTM, seed=0):
+    g, params = split(build_model(CFG.model, kind, key=jax.random.key(seed)))
+    return neural_controller(g, params, _normaliser(), kind)
+
+
+@pytest.fixture(scope="module")
+def case():
+    lam = chebyshev_lam(6.5, X)
+    k1, g1 = gains(lam)
+    u0 = jnp.asarray(np.sin(np.pi * X))
+    return lam, k1, g1, u0
+
+
+SIM = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.3, dt_sample=DT)
+
+
+def _sim(ctrl, params, case, cfg=SIM):
+    lam, k1, g1, u0 = case
+    return simulate_with_gains(lam, k1, g1, u0, cfg=cfg, controller=ctrl, params=params)
+
+
+def test_controller_is_hashable_and_static():
+    c1, _ = _controller()
+    c2, _ = _controller(seed=1)
+    assert isinstance(c1, NeuralController)
+    assert hash(c1) == hash(c2) and c1 == c2  # same structure, weights live in params
+    assert c1.feedback.value == "none"
+    assert all(a.dtype == jnp.float32 for a in jax.tree.leaves(_controller()[1]["net"]))
+
+
+@pytest.mark.parametrize("kind", list(ModelKind))
+def test_closed_loop_matches_sequence_model_on_its_own_p(case, kind):
+    ctrl, params = _controller(kind)
+    run = jax.jit(_sim, static_argnums=(0,))
+    tr = run(ctrl, params, case)
+    assert tr.U.dtype == jnp.float64 and np.all(np.isfinite(np.asarray(tr.U)))
+    g = ctrl.graphdef
+    U_seq = T.predict(g, params["net"], params["norm"], case[0], tr.p)
+    np.testing.assert_allclose(np.asarray(tr.U), np.asarray(U_seq), rtol=2e-5, atol=1e-6)
+    # the same controller on the 1e-3 output grid, stepping every `stride` samples (ZOH)
+    fine = SimConfig(nx=SIM.nx, n_cheb=SIM.n_cheb, T=SIM.T, dt_sample=CFG.data.dt_sample,
+                     control_every=CFG.train.stride)
+    trf = _sim(ctrl, params, case, fine)
+    s = CFG.train.stride
+    np.testing.assert_allclose(np.asarray(trf.U[::s]), np.asarray(tr.U), rtol=1e-6, atol=1e-9)
+
+
+def test_gradient_through_the_closed_loop_matches_finite_differences():
+    ctrl, params = _controller()
+    lam = chebyshev_lam(8.8, X)  # a mild case: the loss is close to quadratic in a weight
+    case = (lam, *gains(lam), jnp.asarray(np.sin(np.pi * X)))
+
+    def loss(params):
+        tr = _sim(ctrl, params, case)
+        return jnp.sum(tr.U**2) * DT + tr.l2[-1] ** 2
+
+    g = jax.jit(jax.grad(loss))(params)
+    leaves = jax.tree.leaves(g["net"])
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in leaves)
+    assert sum(float(jnp.sum(jnp.abs(a))) for a in leaves) > 0
+    f = jax.jit(loss)
+    for path, idx in ((("lstm", "w_p"), 3), (("q", "layers", 1, "bias"), 0)):
+        leaf = params["net"]
+        gl = g["net"]
+        for k in path:
+            leaf, gl = leaf[k], gl[k]
+        w0 = np.asarray(leaf[...]).copy()
+        eps = 3e-3 * max(1.0, abs(float(w0.ravel()[idx])))
+
+        def at(delta, leaf=leaf, w0=w0, idx=idx):
+            w = w0.copy()
+            w.ravel()[idx] += delta
+            leaf[...] = jnp.asarray(w, jnp.float32)
+            return float(f(params))
+
+        fd = (at(eps) - at(-eps)) / (2 * eps)
+        leaf[...] = jnp.asarray(w0)
+        ad = float(np.asarray(gl[...]).ravel()[idx])
+        assert ad == pytest.approx(fd, rel=2e-3), (path, ad, fd)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One-epoch tiny models of both kinds, written by the training stage."""
+    from test_train import make_sequences
+
+    lam, p, U = make_sequences(CFG, n_lam=4, n_ic=2)
+    s, h = CFG.train.stride, CFG.train.hold_mean
+    data = {"train": T.subsample(lam[:6], p[:6], U[:6], stride=s, hold_mean=h),
+            "val": T.subsample(lam[6:], p[6:], U[6:], stride=s, hold_mean=h)}
+    wd = tmp_path_factory.mktemp("neural")
+    cfg = replace(CFG, train=replace(CFG.train, epochs=1))
+    return {k: T.train_model(cfg, workdir=wd, kind=k, data=data).model_dir
+            for k in ("deeponet-lstm", "deeponet")}
+
+
+def test_load_neural_controller(trained, case):
+    ld = load_neural_controller(trained["deeponet-lstm"], kind="neural")
+    assert ld.dt_sample == pytest.approx(DT) and ld.nx == CFG.data.nx and ld.stride == 10
+    assert ld.kind is ModelKind.DEEPONET_LSTM and ld.config.model == CFG.model
+    tr = _sim(ld.controller, ld.params, case)
+    assert np.all(np.isfinite(np.asarray(tr.U)))
+    again = load_neural_controller(trained["deeponet-lstm"] / "checkpoints", kind=None)
+    assert jax.tree.all(jax.tree.map(np.array_equal, again.params["net"], ld.params["net"]))
+    ab = load_neural_controller(trained["deeponet"], kind="deeponet")
+    assert ab.kind is ModelKind.DEEPONET
+    with pytest.raises(UserError, match="holds a deeponet-lstm model"):
+        load_neural_controller(trained["deeponet-lstm"], kind="deeponet")
+    with pytest.raises(UserError, match="not found"):
+        load_neural_controller(trained["deeponet"] / "nope")
+
+
+def test_cli_simulate_with_a_neural_checkpoint(trained, tmp_path, capsys):
+    out = tmp_path / "s.npz"
+    args = ["simulate", "--nu", "6.5", "--u0-sine", "1", "--T", "0.3", "--controller", "neural",
+            "--checkpoint", str(trained["deeponet-lstm"]), "--out", str(out)]
+    assert main(args) == 0
+    z = np.load(out)
+    assert z["U"].shape == (301,) and np.all(np.isfinite(z["U"]))  # 1e-3 output grid
+    held = z["U"][:300].reshape(30, 10)  # the controller's value held for 10 output samples
+    np.testing.assert_array_equal(held, np.repeat(held[:, :1], 10, axis=1))
+    bad = args.copy()
+    bad[bad.index("neural")] = "deeponet"
+    assert main(bad) == 2
+    assert "holds a deeponet-lstm model" in capsys.readouterr().err
+
+
+def test_params_are_a_pure_pytree():
+    ctrl, params = _controller()
+    leaves, tree = jax.tree.flatten(params)
+    rebuilt = jax.tree.unflatten(tree, leaves)
+    assert isinstance(rebuilt["norm"], T.Normaliser)
+    assert isinstance(rebuilt["net"], nnx.State)
