@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/$(CONFIG)
 export XLA_PYTHON_CLIENT_PREALLOCATE := false
 
-.PHONY: setup test test-slow bench data train eval all lint clean
+.PHONY: setup test test-slow bench data train eval finetune all lint clean
 
 setup: $(STAMP)
 
@@ -37,6 +37,9 @@ train: setup
 
 eval: setup
 	$(BIN)/python -m rdjax eval --config $(CONFIG) --workdir $(WORKDIR)
+
+finetune: setup
+	$(BIN)/python -m rdjax finetune --config $(CONFIG) --workdir $(WORKDIR) --overwrite
 
 all: data train eval
 

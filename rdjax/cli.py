@@ -17,7 +17,7 @@ import numpy as np
 from rdjax.errors import UserError
 
 # Stage modules each expose ``register(subparsers)``; they add their own commands.
-_STAGE_MODULES = ("rdjax.cli_data", "rdjax.cli_train", "rdjax.cli_eval")
+_STAGE_MODULES = ("rdjax.cli_data", "rdjax.cli_train", "rdjax.cli_eval", "rdjax.cli_finetune")
 
 
 class _Parser(argparse.ArgumentParser):

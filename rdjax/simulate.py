@@ -254,8 +254,12 @@ def simulate_with_gains(
     controller: Controller,
     params: Any = None,
     save_fields: bool = False,
+    remat: bool = False,
 ) -> Trajectory:
-    """Closed loop from u(.,0) = u0 (equispaced grid, u0[0] = u0[-1] = 0), uhat(.,0) = 0."""
+    """Closed loop from u(.,0) = u0 (equispaced grid, u0[0] = u0[-1] = 0), uhat(.,0) = 0.
+
+    ``remat=True`` rematerialises each control period in the backward pass (jax.checkpoint):
+    reverse-mode memory then grows with the number of control periods only."""
     o = _ops(cfg)
     m = cfg.n_cheb - 1
     dtype = lam.dtype
@@ -308,7 +312,8 @@ def simulate_with_gains(
     every = cfg.control_every
     n_ctrl = cfg.n_samples // every
     carry0 = (z0, cstate0, jnp.zeros((), dtype))
-    carry, outs = jax.lax.scan(control_step, carry0, None, length=n_ctrl)
+    body = jax.checkpoint(control_step) if remat else control_step
+    carry, outs = jax.lax.scan(body, carry0, None, length=n_ctrl)
     # the final sample t = T: measure and let the controller act once more
     _, last = control_step(carry, None)
     last = jax.tree.map(lambda a: a[:1], last)

@@ -1,0 +1,92 @@
+"""`rdjax finetune`: closed-loop fine-tuning through the differentiable simulator."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from rdjax.errors import UserError
+
+
+def cmd_finetune(args) -> None:
+    from dataclasses import replace
+
+    import numpy as np
+
+    from rdjax.config import get_config
+    from rdjax.data import initial_condition, load_split
+    from rdjax.finetune import FinetuneConfig, finetune, save_finetuned
+    from rdjax.neural import load_neural_controller
+    from rdjax.simulate import SimConfig
+
+    cfg = get_config(args.config)
+    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    src = Path(args.source or workdir / "models" / "deeponet-lstm-mod")
+    out = Path(args.out or workdir / "models" / "deeponet-lstm-finetuned")
+    if args.steps < 1 or args.batch < 1:
+        raise UserError("--steps and --batch must be >= 1")
+    if not (0 < args.T <= cfg.data.T):
+        raise UserError(f"--T must be in (0, {cfg.data.T}], got {args.T}")
+    loaded = load_neural_controller(src, kind="neural")
+    d = cfg.data
+    try:
+        sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=args.T, dt_sample=d.dt_sample)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if sim.n_samples % int(round(loaded.dt_sample / d.dt_sample)):
+        raise UserError(f"--T {args.T} is not a whole number of control periods")
+    tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
+    x = sim.x
+    fc = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+                        n_val=args.n_val)
+    fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
+
+    def log(rec, _net):
+        print(json.dumps(rec), file=sys.stderr, flush=True)
+
+    net, hist, sec = finetune(
+        loaded,
+        (tr.lam, np.asarray(initial_condition(tr.u0_coeffs, x))),
+        (va.lam, np.asarray(initial_condition(va.u0_coeffs, x))),
+        sim=sim, fc=fc, on_eval=log,
+    )
+    if out.exists() and args.overwrite:
+        shutil.rmtree(out)
+    elif out.exists():
+        raise UserError(f"{out} exists; pass --overwrite to replace it")
+    save_finetuned(src, out, net, hist, fc)
+    for f in ("config.json", "history.jsonl", "loss.png"):
+        if (src / f).is_file():
+            shutil.copy2(src / f, out / f)
+    print(f"fine-tuned {args.steps} steps in {sec:.0f} s; best validation objective "
+          f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "finetune",
+        help="fine-tune a trained DeepONet-LSTM in closed loop (gradients through the scan)",
+        description=(
+            "Optimise the network weights through the differentiable closed loop (plant + "
+            "observer + neural controller) on training-split (lam, u0) pairs: closed-loop E_U^2 "
+            "plus a log penalty on the late state energy. Writes an rdjax model directory."
+        ),
+    )
+    p.add_argument("--config", default="quick", help="config preset (quick, paper, tiny)")
+    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+    p.add_argument("--from", dest="source", default=None,
+                   help="model to start from (default <workdir>/models/deeponet-lstm-mod)")
+    p.add_argument("--out", default=None,
+                   help="output model (default <workdir>/models/deeponet-lstm-finetuned)")
+    p.add_argument("--steps", type=int, default=200, help="optimiser steps (default 200)")
+    p.add_argument("--batch", type=int, default=8, help="closed loops per step (default 8)")
+    p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (default 2e-4)")
+    p.add_argument("--T", type=float, default=1.0,
+                   help="horizon of the training closed loops in s (default 1; truncation "
+                   "bounds cost and memory)")
+    p.add_argument("--n-val", type=int, default=32, help="validation closed loops (default 32)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=cmd_finetune)

@@ -1,0 +1,169 @@
+"""Closed-loop fine-tuning of a trained DeepONet-LSTM through the differentiable simulator.
+
+Starting from a supervised model, the network weights are optimised by backpropagating
+through the whole closed loop (plant + observer + neural controller, ``lax.scan`` with the
+LSTM stepped inside) over (lam, u0) pairs sampled from the training split:
+
+    L = mean over cases of   E_U^2                                  (imitation, in closed loop)
+                           + w_tail * log10( int_{T/2}^T ||u||^2 dt / int_0^T ||u_bs||^2 dt
+                                             + eps )                (drive the late state to 0)
+                           + w_effort * int U^2 dt / int U_bs^2 dt  (control effort)
+
+E_U = ||U_nn - U_bs|| / ||U_bs|| is measured on the network's *own* closed-loop trajectory
+(not teacher-forced), so the optimiser sees what the evaluation sees.  The backstepping
+reference of each case is computed inside the same jitted step (no gradient).  Memory is
+bounded by rematerialising each control period (``simulate_with_gains(..., remat=True)``).
+
+Checkpoints use the training stage's orbax format (best on the validation objective and
+latest), so a fine-tuned model loads like any other:
+``rdjax simulate --controller neural --checkpoint runs/paper/models/deeponet-lstm-finetuned``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from rdjax.errors import UserError
+from rdjax.kernels import gains
+from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    steps: int = 300
+    batch: int = 16
+    lr: float = 2e-4
+    clip_norm: float = 1.0
+    w_tail: float = 2e-3
+    w_effort: float = 0.0
+    tail_eps: float = 1e-14
+    val_every: int = 25
+    n_val: int = 48
+    seed: int = 0
+
+
+def _objective(U, l2, U_bs, l2_bs, dt, fc: FinetuneConfig):
+    n = l2.shape[-1]
+    trap = lambda f: dt * (jnp.sum(f, -1) - 0.5 * (f[..., 0] + f[..., -1]))
+    E_U2 = trap((U - U_bs) ** 2) / trap(U_bs**2)
+    tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs**2)
+    effort = trap(U**2) / trap(U_bs**2)
+    tail_term = jnp.log10(tail + fc.tail_eps)
+    total = E_U2 + fc.w_tail * tail_term + fc.w_effort * effort
+    return total, {"E_U": jnp.sqrt(E_U2), "tail": tail, "l2T": l2[..., -1]}
+
+
+def make_loss(controller, sim: SimConfig, every: int, fc: FinetuneConfig):
+    ncfg = replace(sim, control_every=every)
+
+    def case(net, norm, lam, u0):
+        k1, g1 = gains(lam, sim.kernel)
+        ref = simulate_with_gains(lam, k1, g1, u0, cfg=sim, controller=BACKSTEPPING)
+        ref = jax.tree.map(jax.lax.stop_gradient, ref)
+        tr = simulate_with_gains(lam, k1, g1, u0, cfg=ncfg, controller=controller,
+                                 params={"net": net, "norm": norm}, remat=True)
+        return _objective(tr.U, tr.l2, ref.U, ref.l2, sim.dt_sample, fc)
+
+    def loss(net, norm, lams, u0s):
+        tot, aux = jax.vmap(case, in_axes=(None, None, 0, 0))(net, norm, lams, u0s)
+        return jnp.mean(tot), aux
+
+    return loss
+
+
+def finetune(
+    loaded,
+    train_cases: tuple[np.ndarray, np.ndarray],
+    val_cases: tuple[np.ndarray, np.ndarray],
+    *,
+    sim: SimConfig,
+    fc: FinetuneConfig,
+    on_eval=None,
+):
+    """Fine-tune ``loaded`` (rdjax.neural.LoadedController) on cases (lams (N,nx), u0s (N,nx)).
+
+    Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
+    validation (record: step, train objective, val objective, val median E_U, val max l2T)."""
+    controller, params = loaded.controller, loaded.params
+    every = int(round(loaded.dt_sample / sim.dt_sample))
+    loss = make_loss(controller, sim, every, fc)
+    sched = optax.cosine_decay_schedule(fc.lr, fc.steps, alpha=0.05)
+    tx = optax.chain(optax.clip_by_global_norm(fc.clip_norm), optax.adam(sched))
+    net, norm = params["net"], params["norm"]
+    opt = tx.init(net)
+
+    @jax.jit
+    def step(net, opt, lams, u0s):
+        (val, aux), g = jax.value_and_grad(loss, has_aux=True)(net, norm, lams, u0s)
+        upd, opt = tx.update(g, opt, net)
+        return optax.apply_updates(net, upd), opt, val, aux
+
+    val_fn = jax.jit(loss)
+    lt, ut = (np.asarray(a) for a in train_cases)
+    lv, uv = (np.asarray(a)[: fc.n_val] for a in val_cases)
+    key = jax.random.PRNGKey(fc.seed)
+
+    def validate(net):
+        v, aux = val_fn(net, norm, jnp.asarray(lv), jnp.asarray(uv))
+        return float(v), aux
+
+    v0, aux0 = validate(net)
+    best = (v0, net)
+    history = [{"step": 0, "val": v0, "val_E_U_median": float(np.median(aux0["E_U"])),
+                "val_l2T_max": float(np.max(aux0["l2T"]))}]
+    if on_eval:
+        on_eval(history[-1], net)
+    t0 = time.perf_counter()
+    for s in range(1, fc.steps + 1):
+        key, sub = jax.random.split(key)
+        idx = np.asarray(jax.random.choice(sub, lt.shape[0], (fc.batch,), replace=False))
+        net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]))
+        if not np.isfinite(float(val)):
+            raise UserError(f"fine-tuning objective is {float(val)} at step {s}; stopped "
+                            f"(the best checkpoint so far is kept)")
+        if s % fc.val_every == 0 or s == fc.steps:
+            v, aux = validate(net)
+            rec = {"step": s, "train": float(val), "val": v,
+                   "val_E_U_median": float(np.median(aux["E_U"])),
+                   "val_l2T_max": float(np.max(aux["l2T"])),
+                   "seconds": time.perf_counter() - t0}
+            history.append(rec)
+            if v < best[0]:
+                best = (v, net)
+            if on_eval:
+                on_eval(rec, net)
+    return best[1], history, time.perf_counter() - t0
+
+
+def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig) -> Path:
+    """Write ``net`` as an rdjax checkpoint (best and latest) under out_dir/checkpoints,
+    carrying the source model's metadata (config, normaliser) plus the fine-tuning record."""
+    from rdjax.io import atomic_write_text
+    from rdjax.train import _manager, find_checkpoint_root, read_meta, save_checkpoint
+
+    src_root = find_checkpoint_root(src_dir)
+    got = read_meta(src_root, "best") or read_meta(src_root, "latest")
+    if got is None:
+        raise UserError(f"no checkpoint in {src_root}")
+    meta, step = got
+    meta = dict(meta)
+    meta["finetune"] = {"from": str(src_dir), "config": dataclasses.asdict(fc),
+                        "final": history[-1] if history else None}
+    out = Path(out_dir)
+    root = out / "checkpoints"
+    for which in ("best", "latest"):
+        mngr = _manager(root / which, create=True)
+        save_checkpoint(mngr, step, net, np.zeros(1), meta)
+    import json
+
+    atomic_write_text(out / "finetune_history.jsonl",
+                      "".join(json.dumps(r) + "\n" for r in history))
+    return out
