@@ -29,6 +29,8 @@ def cmd_finetune(args) -> None:
         raise UserError("--steps and --batch must be >= 1")
     if not (0 < args.T <= cfg.data.T):
         raise UserError(f"--T must be in (0, {cfg.data.T}], got {args.T}")
+    if out.exists() and not args.overwrite:
+        raise UserError(f"{out} exists; pass --overwrite to replace it")
     loaded = load_neural_controller(src, kind="neural")
     d = cfg.data
     try:
@@ -52,10 +54,8 @@ def cmd_finetune(args) -> None:
         (va.lam, np.asarray(initial_condition(va.u0_coeffs, x))),
         sim=sim, fc=fc, on_eval=log,
     )
-    if out.exists() and args.overwrite:
+    if out.exists():
         shutil.rmtree(out)
-    elif out.exists():
-        raise UserError(f"{out} exists; pass --overwrite to replace it")
     save_finetuned(src, out, net, hist, fc)
     for f in ("config.json", "history.jsonl", "loss.png"):
         if (src / f).is_file():
