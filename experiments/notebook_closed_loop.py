@@ -1,0 +1,91 @@
+# %% [markdown]
+# # rdjax from a notebook: kernels, closed loop, the neural controller
+#
+# A script with cells (`# %%`): open it in VS Code / Jupyter (jupytext) or run it whole:
+#
+#     python experiments/notebook_closed_loop.py [MODEL_DIR] [--out FIG.png]
+#
+# MODEL_DIR is a trained DeepONet-LSTM model directory (default
+# runs/quick/models/deeponet-lstm-mod, made by `make data train`; or pretrained/paper-mod).
+# The tests run this file on a tiny model.
+
+# %%
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rdjax  # noqa: F401  (enables float64 for the numerics)
+from rdjax.evaluate import compare
+from rdjax.kernels import gains
+from rdjax.lam import chebyshev_lam
+from rdjax.neural import load_neural_controller
+from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
+
+ap = argparse.ArgumentParser()
+ap.add_argument("model", nargs="?", default="runs/quick/models/deeponet-lstm-mod")
+ap.add_argument("--nu", type=float, default=6.5)
+ap.add_argument("--out", default=None, help="save the figure here (PNG)")
+args = ap.parse_args(sys.argv[1:] if "ipykernel" not in sys.modules else [])
+
+# %% Kernels for a batch of reaction coefficients: one jitted, vmapped call
+x = np.linspace(0.0, 1.0, 101)
+lams = chebyshev_lam(jnp.linspace(4.0, 9.0, 64), x)
+k1s, g1s = jax.jit(jax.vmap(gains))(lams)
+print("kernels:", k1s.shape, "k(1,1) for nu=4..9:", np.asarray(k1s[::16, -1]).round(3))
+
+# %% The closed loop under backstepping (exact observer + control law)
+lam = chebyshev_lam(args.nu, x)
+u0 = jnp.sin(jnp.pi * jnp.asarray(x))
+k1, g1 = jax.jit(gains)(lam)
+cfg = SimConfig()
+sim = jax.jit(simulate_with_gains, static_argnames=("cfg", "controller", "save_fields"))
+bs = sim(lam, k1, g1, u0, cfg=cfg, controller=BACKSTEPPING, save_fields=True)
+print(f"backstepping: ||u(T)|| = {float(bs.l2[-1]):.3e}, max|U| = {float(jnp.abs(bs.U).max()):.2f}")
+
+# %% The neural controller in the same loop (zero-order hold at its own sample period)
+loaded = load_neural_controller(args.model, kind="neural")
+every = int(round(loaded.dt_sample / cfg.dt_sample))
+ncfg = SimConfig(T=cfg.T, dt_sample=cfg.dt_sample, control_every=every)
+nn = sim(lam, k1, g1, u0, cfg=ncfg, controller=loaded.controller, params=loaded.params,
+         save_fields=True)
+m = compare(nn, bs, cfg)
+print(f"neural: ||u(T)|| = {float(m.l2T):.3e}, E_u = {float(m.E_u):.3e}, E_U = {float(m.E_U):.3e}")
+
+# %% Gradient of a closed-loop cost with respect to the network weights (fine-tuning's core)
+def cost(params):
+    tr = simulate_with_gains(lam, k1, g1, u0, cfg=ncfg, controller=loaded.controller,
+                             params=params)
+    return jnp.sum(tr.l2**2) * cfg.dt_sample
+
+
+grads = jax.jit(jax.grad(cost))(loaded.params)
+gnorm = float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree.leaves(grads["net"]))))
+print(f"|d cost / d weights| = {gnorm:.3e}")
+
+# %% Plot
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg" if args.out else matplotlib.get_backend())
+import matplotlib.pyplot as plt  # noqa: E402
+
+fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+t = np.asarray(bs.t)
+ax[0].plot(t, bs.U, "k--", label="backstepping")
+ax[0].plot(t, nn.U, "r", label="DeepONet-LSTM")
+ax[0].set_xlabel("t")
+ax[0].set_ylabel("U(t)")
+ax[0].legend()
+ax[1].semilogy(t, bs.l2, "k--", t, nn.l2, "r")
+ax[1].set_xlabel("t")
+ax[1].set_ylabel("||u(t)||")
+fig.tight_layout()
+if args.out:
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=100)
+    print("figure:", args.out)
+else:
+    plt.show()

@@ -1,0 +1,100 @@
+"""The whole job on the tiny preset: data -> train (mse, mod, ablation) -> eval -> simulate
+with the neural controller -> the notebook example.  One module-scoped run (~1 min)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def rdjax(*args, check=True):
+    r = subprocess.run([sys.executable, "-m", "rdjax", *map(str, args)], capture_output=True,
+                       text=True, cwd=ROOT)
+    if check and r.returncode != 0:
+        raise AssertionError(f"rdjax {' '.join(map(str, args))} failed:\n{r.stderr[-3000:]}")
+    return r
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    wd = tmp_path_factory.mktemp("tiny")
+    rdjax("data", "--config", "tiny", "--workdir", wd)
+    rdjax("train", "--config", "tiny", "--loss", "mse", "--workdir", wd)
+    rdjax("train", "--config", "tiny", "--loss", "mod", "--workdir", wd)
+    rdjax("train", "--config", "tiny", "--loss", "mod", "--model", "deeponet", "--workdir", wd)
+    r = rdjax("eval", "--config", "tiny", "--workdir", wd)
+    return wd, r
+
+
+def test_eval_writes_table_stats_figures_report(run_dir):
+    wd, r = run_dir
+    rows = json.loads((wd / "eval" / "table1.json").read_text())
+    names = {row["controller"] for row in rows}
+    assert {"backstepping", "mse", "mod", "deeponet", "open-loop"} <= names
+    assert {row["nu"] for row in rows} == {4.3, 6.5, 8.8}
+    for row in rows:
+        assert set(row) == {"nu", "ic", "controller", "l2T", "E_u", "E_U"}
+        if row["controller"] == "backstepping":
+            assert row["l2T"] < 1e-1
+        else:
+            assert np.isfinite(row["E_U"]) and row["E_U"] > 0
+    stats = json.loads((wd / "eval" / "test_stats.json").read_text())
+    assert stats["backstepping"]["E_U_max"] == 0.0
+    assert stats["backstepping"]["frac_stabilised"] == 1.0
+    for f in ("surfaces.png", "control.png", "l2.png", "open_loop.png", "loss.png"):
+        assert (wd / "eval" / f).stat().st_size > 10_000, f
+    report = (wd / "report.md").read_text()
+    assert "eval/control.png" in report and "| 6.5 | mod |" in report
+
+
+def test_simulate_with_neural_checkpoint(run_dir, tmp_path):
+    wd, _ = run_dir
+    out = tmp_path / "nn.npz"
+    rdjax("simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "neural", "--checkpoint",
+          wd / "models" / "deeponet-lstm-mod", "--T", "0.5", "--out", out)
+    z = np.load(out, allow_pickle=False)
+    assert {"t", "U", "p", "l2", "l2hat", "l2err", "x", "uT"} <= set(z.files)
+    assert np.all(np.isfinite(z["U"]))
+    # wrong kind of model for the controller: one line, exit 2, no file
+    bad = tmp_path / "bad.npz"
+    r = rdjax("simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "deeponet",
+              "--checkpoint", wd / "models" / "deeponet-lstm-mod", "--T", "0.5", "--out", bad,
+              check=False)
+    assert r.returncode == 2 and not bad.exists()
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_notebook_example_runs(run_dir, tmp_path):
+    wd, _ = run_dir
+    fig = tmp_path / "nb.png"
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "notebook_closed_loop.py"),
+         str(wd / "models" / "deeponet-lstm-mod"), "--out", str(fig)],
+        capture_output=True, text=True, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "E_U" in r.stdout and fig.stat().st_size > 5000
+
+
+def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
+    wd, _ = run_dir
+    out = tmp_path / "ft"
+    r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "2", "--batch", "2",
+              "--T", "0.5", "--n-val", "2", "--out", out)
+    assert "fine-tuned 2 steps" in r.stdout
+    hist = [json.loads(line) for line in (out / "finetune_history.jsonl").read_text().splitlines()]
+    assert hist[0]["step"] == 0 and hist[-1]["step"] == 2
+    assert all(np.isfinite(h["val"]) for h in hist)
+    from rdjax.neural import load_neural_controller
+
+    ld = load_neural_controller(out, kind="neural")
+    assert ld.stride >= 1
+    # refuses to overwrite without --overwrite
+    r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch", "1",
+              "--T", "0.5", "--n-val", "1", "--out", out, check=False)
+    assert r.returncode == 2 and "--overwrite" in r.stderr
