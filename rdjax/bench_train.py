@@ -9,15 +9,15 @@ import jax
 import numpy as np
 
 from rdjax.config import get_config, replace
-from rdjax.model import build_model, param_counts, split
+from rdjax.model import init_params, param_counts
 from rdjax.train import data_mesh, make_optimizer, make_steps
 
 
 def _train_rate(cfg, kind: str, *, batch: int, length: int, repeats: int = 3):
     mesh = data_mesh()
-    g, params = split(build_model(cfg.model, kind, key=jax.random.key(0)))
+    g, params = init_params(cfg.model, kind, key=jax.random.key(0))
     tx, _ = make_optimizer(cfg, 100, 10)
-    opt = tx.init(params)
+    opt = jax.jit(tx.init)(params)
     step, _ = make_steps(g, tx, alpha=cfg.train.alpha, beta=cfg.train.beta, mesh=mesh)
     rng = np.random.default_rng(0)
     lam = rng.normal(size=(batch, cfg.model.n_sensors)).astype(np.float32)

@@ -39,35 +39,43 @@ class ModelConfig:
     """DeepONet-LSTM sizes (paper section IV) and the memoryless DeepONet ablation."""
 
     n_sensors: int = 101  # lam sensor points N_x (subsampled from the data grid)
-    width: int = 160  # hidden width of branch / trunk / embedding MLPs
+    width: int = 208  # hidden width of branch / trunk / embedding MLPs
     depth: int = 2  # hidden layers of the branch and trunk MLPs
-    m: int = 72  # DeepONet basis size
+    m: int = 64  # DeepONet basis size
     embed_depth: int = 2  # hidden layers of the embedding MLP E (eta -> z_lam)
     d_lam: int = 32  # coefficient embedding z_lam
-    lstm_hidden: int = 128
+    lstm_hidden: int = 64
     q_width: int = 128  # output net Q hidden width
     q_depth: int = 1  # hidden layers of Q
+    zero_preserving: bool = True  # p = 0 -> U = 0 exactly (rdjax.model.LSTMCell); False: the
+    #                               paper's unconstrained LSTM
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 200
+    epochs: int = 60
     batch_size: int = 64
-    lr: float = 1e-3
+    lr: float = 2e-3
     lr_final_frac: float = 0.02  # cosine decay to lr * lr_final_frac
     warmup_epochs: int = 2
     clip_norm: float = 1.0
     weight_decay: float = 0.0
     alpha: float = 5e-3  # modified loss weights (used when loss == "mod")
     beta: float = 1e-7
-    stride: int = 5  # controller sample period = stride * data dt_sample
-    norm_floor: float = 1e-3  # time weight of the normaliser (rdjax.train); 1 = paper's plain
+    stride: int = 2  # controller sample period = stride * data dt_sample
+    norm_floor: float = 1.0  # time weight of the normaliser (rdjax.train); 1 = paper's plain
     hold_mean: bool = True  # targets: mean of U over each hold interval (False: U(t_j))
     mix_prob: float = 0.0  # probability a training sequence is replaced by a random
     #                        combination of the sequences sharing its lam (exact: p -> U is linear)
     excite_per_lam: int = 0  # extra disturbed closed loops per training lam (rdjax.train)
     excite_sigma: tuple[float, float] = (0.1, 3.0)  # disturbance amplitude range (units of U)
     excite_decay_max: float = 8.0  # disturbance envelope e^{-r t}, r ~ U[0, this]
+    early_weight: float = 0.0  # L_U sample weights 1 + early_weight exp(-t / early_tau)
+    early_tau: float = 0.02  # s
+    rel_weight: float = 0.5  # weigh sequences by (mean U~^2)^-rel_weight (1: relative error)
+    full_every: int = 4  # every n-th optimiser step uses whole sequences, the others ...
+    prefix_frac: float = 0.125  # ... their first prefix_frac of the horizon (from t = 0)
+    ckpt_seconds: float = 30.0  # write checkpoints at most this often (and at the end / on exit)
     seed: int = 0
 
 
@@ -93,14 +101,15 @@ PRESETS: dict[str, Config] = {
         name="quick",
         data=DataConfig(n_lam=100, n_ic=4, chunk_lam=50),
         model=ModelConfig(width=64, m=32, d_lam=16, lstm_hidden=64, q_width=64),
-        train=TrainConfig(epochs=60, batch_size=32, lr=2e-3, stride=5),
+        train=TrainConfig(epochs=200, batch_size=16, lr=3e-3, warmup_epochs=5),
         eval=EvalConfig(max_test=40),
     ),
     # a few seconds end to end: for tests and smoke runs
     "tiny": Config(
         name="tiny",
         data=DataConfig(n_lam=10, n_ic=2, chunk_lam=5, T=0.5, dt_sample=1e-3),
-        model=ModelConfig(n_sensors=21, width=16, m=8, d_lam=4, lstm_hidden=16, q_width=16),
+        model=ModelConfig(n_sensors=21, width=16, m=8, d_lam=4, lstm_hidden=16, q_width=16,
+                          q_depth=1),
         train=TrainConfig(epochs=3, batch_size=4, stride=10),
         eval=EvalConfig(max_test=2),
     ),

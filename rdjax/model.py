@@ -89,12 +89,15 @@ def sensor_matrix(nx: int, n_sensors: int) -> np.ndarray:
 class MLP(nnx.Module):
     """in -> [width] * depth -> out, SiLU between layers, linear output."""
 
-    def __init__(self, n_in: int, width: int, depth: int, n_out: int, *, rngs: nnx.Rngs):
+    def __init__(self, n_in: int, width: int, depth: int, n_out: int, *, rngs: nnx.Rngs,
+                 out_bias: bool = True):
         sizes = [n_in] + [width] * depth + [n_out]
+        n = len(sizes) - 1
         self.layers = nnx.List(
             [
-                nnx.Linear(a, b, dtype=F32, param_dtype=F32, rngs=rngs)
-                for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+                nnx.Linear(a, b, use_bias=out_bias or i < n - 1, dtype=F32, param_dtype=F32,
+                           rngs=rngs)
+                for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True))
             ]
         )
 
@@ -107,24 +110,43 @@ class MLP(nnx.Module):
 
 class LSTMCell(nnx.Module):
     """Standard LSTM cell (gates i, f, g, o), input projection split into a constant part
-    (the embedding z) and the scalar measurement p.  Forget-gate bias starts at 1."""
+    (the embedding z) and the scalar measurement p.  Forget-gate bias starts at 1.
 
-    def __init__(self, d_const: int, hidden: int, *, rngs: nnx.Rngs):
+    ``zero_preserving``: the cell candidate g sees only [p, h] (no z weights, no bias), so a
+    zero measurement history leaves the state at exactly zero whatever z_lam does to the
+    gates i, f, o.  With the output taken as Q(h) - Q(0) the network then maps p = 0 to U = 0
+    exactly, as the (linear) output-feedback operator does: no learned offset remains for the
+    closed loop to integrate late in the horizon."""
+
+    def __init__(self, d_const: int, hidden: int, *, zero_preserving: bool = False,
+                 rngs: nnx.Rngs):
         H = hidden
         n_in = d_const + 1
         glorot = nnx.initializers.glorot_uniform()
         ortho = nnx.initializers.orthogonal()
         wx = glorot(rngs.params(), (n_in, 4 * H), F32)
-        self.w_z = nnx.Param(wx[:d_const])
+        b = jnp.zeros((4 * H,), F32).at[H : 2 * H].set(1.0)
+        if zero_preserving:  # drop the g block (columns 2H:3H) of the z weights and the bias
+            keep = np.r_[0 : 2 * H, 3 * H : 4 * H]
+            self.w_z = nnx.Param(wx[:d_const][:, keep])
+            self.b = nnx.Param(b[keep])
+        else:
+            self.w_z = nnx.Param(wx[:d_const])
+            self.b = nnx.Param(b)
         self.w_p = nnx.Param(wx[d_const])
         wh = jnp.concatenate([ortho(rngs.params(), (H, H), F32) for _ in range(4)], axis=1)
         self.w_h = nnx.Param(wh)
-        self.b = nnx.Param(jnp.zeros((4 * H,), F32).at[H : 2 * H].set(1.0))
         self.hidden = H
+        self.zero_preserving = zero_preserving
 
     def const_gates(self, z):
-        """W_z z + b: the time-invariant part of the gate pre-activations."""
-        return jnp.asarray(z, F32) @ self.w_z[...] + self.b[...]
+        """W_z z + b: the time-invariant part of the gate pre-activations (..., 4H)."""
+        gz = jnp.asarray(z, F32) @ self.w_z[...] + self.b[...]
+        if self.zero_preserving:
+            H = self.hidden
+            zero = jnp.zeros((*gz.shape[:-1], H), F32)
+            gz = jnp.concatenate([gz[..., : 2 * H], zero, gz[..., 2 * H :]], axis=-1)
+        return gz
 
     @staticmethod
     def _cell(w_p, w_h, gz, carry, p):
@@ -170,8 +192,17 @@ class DeepONetLSTM(nnx.Module):
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         self.encoder = DeepONetEncoder(cfg, rngs=rngs)
         self.embed = MLP(cfg.n_sensors, cfg.width, cfg.embed_depth, cfg.d_lam, rngs=rngs)
-        self.lstm = LSTMCell(cfg.d_lam, cfg.lstm_hidden, rngs=rngs)
-        self.q = MLP(cfg.lstm_hidden, cfg.q_width, cfg.q_depth, 1, rngs=rngs)
+        self.lstm = LSTMCell(cfg.d_lam, cfg.lstm_hidden, zero_preserving=cfg.zero_preserving,
+                             rngs=rngs)
+        self.q = MLP(cfg.lstm_hidden, cfg.q_width, cfg.q_depth, 1, rngs=rngs,
+                     out_bias=not cfg.zero_preserving)  # a bias would cancel in Q(h) - Q(0)
+        self.zero_preserving = cfg.zero_preserving
+
+    def _out(self, h):
+        U = self.q(h)[..., 0]
+        if self.zero_preserving:
+            U = U - self.q(jnp.zeros((1, h.shape[-1]), F32))[0, 0]
+        return U
 
     def encode(self, lam):
         """lam (..., n_sensors) normalised -> z_lam (..., d_lam)."""
@@ -186,34 +217,46 @@ class DeepONetLSTM(nnx.Module):
         """One sample: state from ``init_state``, p (...,) -> (state, U (...,))."""
         gz, carry = state
         carry, h = self.lstm.step(gz, carry, p)
-        return (gz, carry), self.q(h)[..., 0]
+        return (gz, carry), self._out(h)
 
     def __call__(self, lam, p):
         """Whole sequences: lam (..., n_sensors), p (..., T) -> U (..., T)."""
         gz = self.lstm.const_gates(self.encode(lam))
         hs = self.lstm.scan(gz, p)
-        return self.q(hs)[..., 0]
+        return self._out(hs)
 
 
 class DeepONet(nnx.Module):
-    """Memoryless ablation: U_j = sum_k B_k(lam) T_k(p_j) + b0."""
+    """Memoryless ablation: U_j = sum_k B_k(lam) T_k(p_j) + b0 (with ``zero_preserving``:
+    T_k(p) - T_k(0) and no b0, so that p = 0 gives U = 0)."""
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         self.branch = MLP(cfg.n_sensors, cfg.width, cfg.depth, cfg.m, rngs=rngs)
-        self.trunk = MLP(1, cfg.width, cfg.depth, cfg.m, rngs=rngs)
-        self.bias = nnx.Param(jnp.zeros((), F32))
+        # with zero_preserving the trunk's output bias would cancel in T(p) - T(0)
+        self.trunk = MLP(1, cfg.width, cfg.depth, cfg.m, rngs=rngs,
+                         out_bias=not cfg.zero_preserving)
+        self.zero_preserving = cfg.zero_preserving
+        if not cfg.zero_preserving:
+            self.bias = nnx.Param(jnp.zeros((), F32))
+
+    def _bias(self):
+        return 0.0 if self.zero_preserving else self.bias[...]
 
     def init_state(self, lam):
         return self.branch(lam)
 
-    def step(self, state, p):
+    def _trunk(self, p):
         t = self.trunk(jnp.asarray(p, F32)[..., None])
-        return state, jnp.sum(state * t, axis=-1) + self.bias[...]
+        if self.zero_preserving:  # U(lam, p = 0) = 0 exactly
+            t = t - self.trunk(jnp.zeros((1,), F32))
+        return t
+
+    def step(self, state, p):
+        return state, jnp.sum(state * self._trunk(p), axis=-1) + self._bias()
 
     def __call__(self, lam, p):
         b = self.branch(lam)[..., None, :]  # (..., 1, m)
-        t = self.trunk(jnp.asarray(p, F32)[..., None])  # (..., T, m)
-        return jnp.sum(b * t, axis=-1) + self.bias[...]
+        return jnp.sum(b * self._trunk(p), axis=-1) + self._bias()
 
 
 _CLASSES = {ModelKind.DEEPONET_LSTM: DeepONetLSTM, ModelKind.DEEPONET: DeepONet}
@@ -224,6 +267,20 @@ def build_model(cfg: ModelConfig, kind: ModelKind | str, *, key: jax.Array) -> n
     kind = model_kind(kind)
     check_model_config(cfg)
     return _CLASSES[kind](cfg, rngs=nnx.Rngs(params=key))
+
+
+@functools.lru_cache(maxsize=32)
+def _jitted_init(cfg: ModelConfig, kind: ModelKind):
+    return jax.jit(lambda key: nnx.split(_CLASSES[kind](cfg, rngs=nnx.Rngs(params=key)),
+                                         nnx.Param)[1])
+
+
+def init_params(cfg: ModelConfig, kind: ModelKind | str, *, key: jax.Array) -> Split:
+    """(graphdef, freshly initialised parameters) like ``split(build_model(...))``, with the
+    initialisation compiled once per (cfg, kind) instead of run op by op (much faster)."""
+    kind = model_kind(kind)
+    check_model_config(cfg)
+    return Split(abstract_split(cfg, kind).graphdef, _jitted_init(cfg, kind)(key))
 
 
 def check_model_config(cfg: ModelConfig) -> None:

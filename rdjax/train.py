@@ -8,17 +8,26 @@ only and stored with every checkpoint (``Normaliser``):
 
     lam~ = (S lam - mean_i) / std                  S: data grid -> sensors; per-sensor mean,
                                                    one global std (lam(1) = 50 for every nu)
-    p~_j = p_j exp(c t_j) / s_p,   U~_j = U_j exp(c t_j) / s_U,    t_j = j dt
+    p~_j = p_j w_j / s_p,   U~_j = U_j w_j / s_U,  t_j = j dt,  dt = stride * dt_sample
 
-with dt = stride * dt_sample the controller's sample period and c = ``TrainConfig.norm_rate``.
-p and U are scaled, never centred, so that a zero measurement history maps to zero.  Under
-backstepping everything decays like e^{-pi^2 t} (DESIGN.md section 7): with c = 0 (the paper's
-plain normalisation) the last second of the horizon lies 4-8 decades below float32 resolution
-of the network's O(1) activations, and the learned controller cannot keep driving U to 0.  The
-exponential weight keeps p~ and U~ O(1) over the whole horizon; since the backstepping output
-feedback operator p -> U is linear and time invariant for a fixed lam, it stays time invariant
-under the weight (its kernel K(tau) becomes e^{c tau} K(tau)).  s_p and s_U are the training-set
-RMS of the weighted signals.
+p and U are scaled, never centred, so that a zero measurement history maps to zero.  The time
+weight w_j (``time_weight``, ``TrainConfig.norm_floor``) is 1 for norm_floor = 1 (the paper's
+plain normalisation); smaller floors undo the e^{-pi^2 t} decay of the training envelope down
+to that fraction of its peak.  s_p and s_U are the training-set RMS of the weighted signals.
+
+What makes the closed loop accurate (measured on the quick set, see the report of issue 4):
+- the loop integrates any offset of the controller late in the horizon: a bias of 0.02 in U
+  holds ||u|| near 0.1 for ever.  ``ModelConfig.zero_preserving`` removes it structurally
+  (p = 0 gives U = 0 exactly, as for the linear operator); then plain normalisation works and
+  ||u(T)|| reaches 1e-5..1e-3;
+- the loop amplifies early errors: +5% on U over the first 50 ms alone costs E_U = 6% at
+  nu = 6.5.  The early transient is what the loss must get right, hence ``prefix_frac`` /
+  ``full_every`` (most steps on the first part of the horizon, a valid causal example from
+  t = 0, and cheaper) and ``hold_mean`` targets (the best held value over each sample period);
+- the controller holds U for dt: the period itself costs E_U (sampled backstepping at nu = 6.5:
+  10.7% at 5 ms, 3.6% at 2 ms);
+- ``excite_per_lam`` adds disturbed backstepping loops labelled exactly by the operator
+  T[lam, p], teaching the response to p off the data set's trajectories.
 
 Losses (paper eqs. for L_U, L_dU, L_amp), all in the normalised units above, averaged over the
 sequences of a batch and the samples of each sequence:
@@ -42,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import json
 import math
 import time
@@ -59,7 +69,7 @@ from jax.sharding import PartitionSpec as P
 
 from rdjax.config import Config, check_matches, from_dict, to_dict
 from rdjax.errors import UserError
-from rdjax.model import ModelKind, abstract_split, build_model, model_kind, sensor_matrix, split
+from rdjax.model import ModelKind, abstract_split, init_params, model_kind, sensor_matrix
 
 F32 = jnp.float32
 CHECKPOINT_FORMAT = "rdjax-checkpoint-1"
@@ -447,14 +457,42 @@ def _effective_batch(batch_size: int, n_train: int, n_dev: int) -> int:
     return b
 
 
-def make_steps(graphdef, tx, *, alpha: float, beta: float, mesh):
-    """Jitted train and evaluation steps: params replicated, batches sharded on 'data'."""
+def seq_weights(U, gamma: float, eps: float = 1e-4) -> np.ndarray:
+    """Per-sequence loss weights (mean_k U~_k^2 + eps)^(-gamma), normalised targets U (B, T):
+    gamma = 0 is the paper's plain mean; gamma = 1 weighs every trajectory by its relative
+    error, like the metric E_U (small-control lam such as nu ~ 9 count as much as the rest)."""
+    if gamma == 0:
+        return np.ones(U.shape[0], np.float32)
+    return (np.mean(np.asarray(U, np.float64) ** 2, axis=1) + eps) ** (-gamma)
+
+
+def early_weight(n: int, dt: float, a: float, tau: float) -> np.ndarray:
+    """Per-sample weights 1 + a exp(-t_j / tau) over a horizon of n samples, mean 1: the loop
+    amplifies errors of the first tens of ms (see the module notes)."""
+    w = 1.0 + a * np.exp(-np.arange(n) * dt / tau) if a > 0 else np.ones(n)
+    return (w / w.mean()).astype(np.float32)
+
+
+def make_steps(graphdef, tx, *, alpha: float, beta: float, mesh, rel_weight: float = 0.0,
+               time_w=None):
+    """Jitted train and evaluation steps: params replicated, batches sharded on 'data'.
+
+    The objective weighs sequences by w (``seq_weights``) and, with ``time_w`` (n_t,), the
+    samples of the L_U term; the reported terms are the plain unweighted losses."""
     repl = NamedSharding(mesh, P())
+    tw = None if time_w is None else np.asarray(time_w, np.float32)
 
     def loss_fn(params, lam, p, U, w):
         pred = nnx.merge(graphdef, params)(lam, p)
-        terms = loss_terms(pred, U, w, alpha=alpha, beta=beta)
-        return terms["total"], terms
+        terms = loss_terms(pred, U, (w > 0).astype(pred.dtype), alpha=alpha, beta=beta)
+        if rel_weight == 0 and tw is None:
+            return terms["total"], terms
+        obj = loss_terms(pred, U, w, alpha=alpha, beta=beta)
+        if tw is None:
+            return obj["total"], terms
+        e2 = (pred - U) ** 2 * jnp.asarray(tw[: pred.shape[-1]])
+        mse_w = jnp.sum(w * jnp.mean(e2, axis=-1)) / jnp.maximum(jnp.sum(w), 1e-30)
+        return obj["total"] - obj["mse"] + mse_w, terms
 
     @jax.jit
     def train_step(params, opt_state, lam, p, U, w):
@@ -469,6 +507,26 @@ def make_steps(graphdef, tx, *, alpha: float, beta: float, mesh):
         return loss_fn(params, lam, p, U, w)[1]
 
     return train_step, eval_step
+
+
+@functools.lru_cache(maxsize=16)
+def _steps_for(graphdef, train_cfg, spe, n_epochs, alpha, beta, devices, loss_fn, dt, n_t):
+    """Optimiser and jitted steps, reused by later calls with the same setting (one
+    compilation per shape); ``loss_fn`` is part of the key so that a replaced
+    ``loss_terms`` (tests) is picked up."""
+    tx, sched = make_optimizer(Config(train=train_cfg), spe, n_epochs)
+    tw = None
+    if train_cfg.early_weight > 0:
+        tw = early_weight(n_t, dt, train_cfg.early_weight, train_cfg.early_tau)
+    train_step, eval_step = make_steps(graphdef, tx, alpha=alpha, beta=beta,
+                                       mesh=data_mesh(devices), rel_weight=train_cfg.rel_weight,
+                                       time_w=tw)
+    return tx, sched, train_step, eval_step
+
+
+@functools.lru_cache(maxsize=16)
+def _jit_init(tx):
+    return jax.jit(tx.init)
 
 
 def _put(mesh, *arrays):
@@ -769,6 +827,14 @@ def train_model(
     if tr.p.shape[0] < 1 or va.p.shape[0] < 1:
         raise UserError("the train and val splits must each hold at least one trajectory")
     dt = t_cfg.stride * cfg.data.dt_sample
+    n_t = int(round(cfg.data.T / dt)) + 1
+    for name, s in (("train", tr), ("val", va)):
+        if s.lam.shape[1] != cfg.data.nx or s.p.shape[1] != n_t:
+            raise UserError(
+                f"the {name} sequences (lam on {s.lam.shape[1]} points, {s.p.shape[1]} "
+                f"samples) do not fit the config (nx={cfg.data.nx}, T={cfg.data.T} at "
+                f"{dt:g} s: {n_t} samples)"
+            )
     mdir = model_dir(workdir, kind, loss)
     root = mdir / "checkpoints"
     hist_path = mdir / "history.jsonl"
@@ -781,23 +847,20 @@ def train_model(
         cb("excite", {"per_lam": t_cfg.excite_per_lam})
         ex = excitation_sequences(cfg, tr.lam, key=k_excite, per_lam=t_cfg.excite_per_lam)
         ex = subsample(*ex, stride=t_cfg.stride, hold_mean=t_cfg.hold_mean)
-        if ex.p.shape[1] != tr.p.shape[1]:
-            raise UserError(
-                f"the data's sequences ({tr.p.shape[1]} samples) do not span the config's "
-                f"horizon T={cfg.data.T} ({ex.p.shape[1]} samples at stride {t_cfg.stride})"
-            )
         tr = Sequences(*(np.concatenate([a, b]) for a, b in zip(tr, ex, strict=True)))
 
     mesh = data_mesh(devices)
     n_dev = mesh.devices.size
     B = _effective_batch(t_cfg.batch_size, tr.p.shape[0], n_dev)
     spe = steps_per_epoch(tr.p.shape[0], B)
-    tx, sched = make_optimizer(cfg, spe, n_epochs)
     alpha, beta = loss_weights(cfg, loss)
 
-    model = build_model(cfg.model, kind, key=k_init)
-    graphdef, params = split(model)
-    opt_state = tx.init(params)
+    graphdef, params = init_params(cfg.model, kind, key=k_init)
+    tx, sched, train_step, eval_step = _steps_for(
+        graphdef, cfg.train, spe, n_epochs, alpha, beta, tuple(mesh.devices.flat), loss_terms,
+        dt, n_t,
+    )
+    opt_state = _jit_init(tx)(params)
 
     start_epoch, step, best_val, best_epoch, history = 0, 0, math.inf, 0, []
     latest = read_meta(root, "latest") if root.is_dir() else None
@@ -809,6 +872,11 @@ def train_model(
                 f"{what} holds a {meta.get('model')}/{meta.get('loss')} model, "
                 f"not {kind.value}/{loss.value}"
             )
+        stored = meta.get("data", {})
+        for k, v in (("nx", cfg.data.nx), ("n_t", n_t)):
+            if stored.get(k) != v:
+                raise UserError(f"{what} was trained on data with {k}={stored.get(k)!r}, "
+                                f"the data given have {k}={v}")
         r = restore_checkpoint(root, "latest", opt_template=opt_state)
         params, opt_state = r.params, r.opt_state
         nrm = Normaliser.from_json(meta["normaliser"])
@@ -820,8 +888,6 @@ def train_model(
             tr_bs.lam, tr_bs.p, tr_bs.U, n_sensors=cfg.model.n_sensors, dt=dt,
             floor=t_cfg.norm_floor
         )
-    if tr.p.shape[1] != va.p.shape[1]:
-        raise UserError("train and val sequences differ in length")
     from rdjax.io import atomic_write_json
 
     mdir.mkdir(parents=True, exist_ok=True)
@@ -835,7 +901,6 @@ def train_model(
     repl = NamedSharding(mesh, P())
     params = jax.device_put(params, repl)
     opt_state = jax.device_put(opt_state, repl)
-    train_step, eval_step = make_steps(graphdef, tx, alpha=alpha, beta=beta, mesh=mesh)
     n_params = int(sum(np.prod(a.shape) for a in jax.tree.leaves(params)))
 
     data_rec = {
@@ -872,49 +937,79 @@ def train_model(
     t_start = time.perf_counter()
     last_good = start_epoch
     N = ntr.p.shape[0]
-    for epoch in range(start_epoch + 1, n_epochs + 1):
-        t0 = time.perf_counter()
-        k_epoch = jax.random.fold_in(k_shuffle, epoch)
-        perm = np.asarray(jax.random.permutation(k_epoch, N))
-        rng = np.random.default_rng(np.asarray(jax.random.key_data(k_epoch)).ravel().tolist())
-        acc = None
-        w = np.ones(B, np.float32)
-        for b in range(spe):
-            idx = perm[b * B : (b + 1) * B]
-            batch = mix_batch(rng, idx, ntr, groups, t_cfg.mix_prob)
-            params, opt_state, terms = train_step(params, opt_state, *_put(mesh, *batch, w))
-            acc = terms if acc is None else jax.tree.map(jnp.add, acc, terms)
-            step += 1
-            cb("step", {"epoch": epoch, "step": step})
-        train_terms = {k: float(v) / spe for k, v in acc.items()}
-        _check_finite(train_terms["total"], "training", epoch, last_good, root)
-        val_terms = evaluate(eval_step, params, nva, batch=B, mesh=mesh)
-        _check_finite(val_terms["total"], "validation", epoch, last_good, root)
-        improved = val_terms["total"] < best_val
-        if improved:
-            best_val, best_epoch = val_terms["total"], epoch
-        meta = meta_for(epoch, val_terms["total"], val_terms["mse"])
-        save_checkpoint(mngr_latest, epoch, params, opt_state, meta)
-        if improved:
-            save_checkpoint(mngr_best, epoch, params, opt_state, meta)
-        last_good = epoch
-        rec = {
-            "epoch": epoch,
-            "train_loss": train_terms["total"],
-            "val_loss": val_terms["total"],
-            "train_mse": train_terms["mse"],
-            "val_mse": val_terms["mse"],
-            "train_du": train_terms["du"],
-            "train_amp": train_terms["amp"],
-            "lr": float(sched(step - 1)),
-            "seconds": time.perf_counter() - t0,
-        }
-        history.append(rec)
-        with open(hist_path, "a") as fh:
-            fh.write(json.dumps(rec) + "\n")
-        cb("epoch", dict(rec, epochs=n_epochs, best_val=best_val, best_epoch=best_epoch))
-    mngr_latest.close()
-    mngr_best.close()
+    n_prefix = max(2, int(round(t_cfg.prefix_frac * ntr.p.shape[1])))
+    seq_scale = 1.0 / float(np.mean(seq_weights(ntr.U, t_cfg.rel_weight)))  # mean weight 1
+    # Checkpoints are written at most every ckpt_seconds, at the end, and on any exit through
+    # an exception (Ctrl-C, NaN stop): a kill -9 loses at most ckpt_seconds of training.
+    pending = {"latest": None, "best": None}
+    last_write = time.perf_counter()
+
+    def flush():
+        for which, mngr in (("latest", mngr_latest), ("best", mngr_best)):
+            snap = pending[which]
+            if snap is not None:
+                save_checkpoint(mngr, *snap)
+                pending[which] = None
+
+    try:
+        for epoch in range(start_epoch + 1, n_epochs + 1):
+            t0 = time.perf_counter()
+            k_epoch = jax.random.fold_in(k_shuffle, epoch)
+            perm = np.asarray(jax.random.permutation(k_epoch, N))
+            seed_words = np.asarray(jax.random.key_data(k_epoch)).ravel().tolist()
+            rng = np.random.default_rng(seed_words)
+            acc, n_acc = None, 0
+            for b in range(spe):
+                idx = perm[b * B : (b + 1) * B]
+                lam_b, p_b, U_b = mix_batch(rng, idx, ntr, groups, t_cfg.mix_prob)
+                w = (seq_weights(U_b, t_cfg.rel_weight) * seq_scale).astype(np.float32)
+                full = step % t_cfg.full_every == 0
+                if not full:  # a prefix from t = 0 is a valid causal example, and cheaper
+                    p_b, U_b = p_b[:, :n_prefix], U_b[:, :n_prefix]
+                params, opt_state, terms = train_step(
+                    params, opt_state, *_put(mesh, lam_b, p_b, U_b, w)
+                )
+                if full:  # the reported training loss is over whole sequences
+                    acc = terms if acc is None else jax.tree.map(jnp.add, acc, terms)
+                    n_acc += 1
+                step += 1
+                cb("step", {"epoch": epoch, "step": step})
+            if acc is None:
+                acc, n_acc = terms, 1
+            train_terms = {k: float(v) / n_acc for k, v in acc.items()}
+            _check_finite(train_terms["total"], "training", epoch, last_good, root)
+            val_terms = evaluate(eval_step, params, nva, batch=B, mesh=mesh)
+            _check_finite(val_terms["total"], "validation", epoch, last_good, root)
+            improved = val_terms["total"] < best_val
+            if improved:
+                best_val, best_epoch = val_terms["total"], epoch
+            meta = meta_for(epoch, val_terms["total"], val_terms["mse"])
+            pending["latest"] = (epoch, params, opt_state, meta)
+            if improved:
+                pending["best"] = (epoch, params, opt_state, meta)
+            last_good = epoch
+            rec = {
+                "epoch": epoch,
+                "train_loss": train_terms["total"],
+                "val_loss": val_terms["total"],
+                "train_mse": train_terms["mse"],
+                "val_mse": val_terms["mse"],
+                "train_du": train_terms["du"],
+                "train_amp": train_terms["amp"],
+                "lr": float(sched(step - 1)),
+                "seconds": time.perf_counter() - t0,
+            }
+            history.append(rec)
+            with open(hist_path, "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+            if time.perf_counter() - last_write >= t_cfg.ckpt_seconds or epoch == n_epochs:
+                flush()
+                last_write = time.perf_counter()
+            cb("epoch", dict(rec, epochs=n_epochs, best_val=best_val, best_epoch=best_epoch))
+    finally:
+        flush()
+        mngr_latest.close()
+        mngr_best.close()
     return TrainResult(
         model_dir=mdir,
         epochs_done=max(start_epoch, n_epochs),

@@ -22,6 +22,9 @@ from rdjax.model import (
 
 SMALL = ModelConfig(n_sensors=11, width=12, depth=2, m=6, embed_depth=1, d_lam=5,
                     lstm_hidden=7, q_width=9, q_depth=1)
+ZP = ModelConfig(**{**SMALL.__dict__, "zero_preserving": True})
+VARIANTS = [(k, c) for k in ModelKind for c in (SMALL, ZP)]
+IDS = [f"{k.value}{'-zp' if c.zero_preserving else ''}" for k, c in VARIANTS]
 
 
 def _inputs(B=3, T=17, n_s=11, seed=0):
@@ -52,9 +55,9 @@ def test_embedding_shape():
     assert m.encode(lam).shape == (3, SMALL.d_lam)
 
 
-@pytest.mark.parametrize("kind", list(ModelKind))
-def test_sequence_and_step_paths_agree(kind):
-    m = build_model(SMALL, kind, key=jax.random.key(1))
+@pytest.mark.parametrize(("kind", "cfg"), VARIANTS, ids=IDS)
+def test_sequence_and_step_paths_agree(kind, cfg):
+    m = build_model(cfg, kind, key=jax.random.key(1))
     lam, p = _inputs(B=2, T=40)
     U_seq = np.asarray(m(lam, p))
     state = m.init_state(lam)
@@ -76,9 +79,9 @@ def test_lstm_is_causal_and_uses_memory():
     assert np.all(np.abs(U1[:, 21:] - U2[:, 21:]) > 0)  # memory carries the change forward
 
 
-@pytest.mark.parametrize("kind", list(ModelKind))
-def test_every_parameter_gets_a_gradient(kind):
-    m = build_model(SMALL, kind, key=jax.random.key(3))
+@pytest.mark.parametrize(("kind", "cfg"), VARIANTS, ids=IDS)
+def test_every_parameter_gets_a_gradient(kind, cfg):
+    m = build_model(cfg, kind, key=jax.random.key(3))
     g, params = split(m)
     lam, p = _inputs(B=4, T=12)
     target = np.random.default_rng(5).normal(size=p.shape)
@@ -94,6 +97,25 @@ def test_every_parameter_gets_a_gradient(kind):
         if a.ndim == 2 and path[-1] != "w_z":
             # every column of every weight matrix matters
             assert np.all(np.any(a != 0, axis=0)), f"dead outputs in {path}"
+
+
+@pytest.mark.parametrize("kind", list(ModelKind))
+def test_zero_preserving_maps_zero_history_to_zero(kind):
+    m = build_model(ZP, kind, key=jax.random.key(4))
+    lam, p = _inputs(B=3, T=25)
+    np.testing.assert_array_equal(np.asarray(m(lam, np.zeros_like(p))), 0.0)
+    state = m.init_state(lam)
+    for _ in range(3):
+        state, u = m.step(state, np.zeros(3))
+        np.testing.assert_array_equal(np.asarray(u), 0.0)
+    assert np.all(np.asarray(m(lam, p))[:, 1:] != 0)  # ... and still responds to p
+    if kind is ModelKind.DEEPONET_LSTM:  # the paper's form is driven by z_lam alone
+        plain = build_model(SMALL, kind, key=jax.random.key(4))
+        assert np.all(np.asarray(plain(lam, np.zeros_like(p))) != 0)
+    n_zp = param_counts(ZP, kind)["total"]
+    n = param_counts(SMALL, kind)["total"]
+    drop = (ZP.d_lam + 1) * ZP.lstm_hidden + 1 if kind is ModelKind.DEEPONET_LSTM else 1 + ZP.m
+    assert n - n_zp == drop
 
 
 def test_paper_size_is_about_238k():

@@ -13,7 +13,7 @@ from rdjax.config import get_config, replace
 from rdjax.errors import UserError
 from rdjax.kernels import gains
 from rdjax.lam import chebyshev_lam
-from rdjax.model import ModelKind, build_model, split
+from rdjax.model import ModelKind, init_params
 from rdjax.neural import NeuralController, load_neural_controller, neural_controller
 from rdjax.simulate import SimConfig, simulate_with_gains
 
@@ -33,7 +33,7 @@ def _normaliser(floor=1e-2):
 
 
 def _controller(kind=ModelKind.DEEPONET_LSTM, seed=0):
-    g, params = split(build_model(CFG.model, kind, key=jax.random.key(seed)))
+    g, params = init_params(CFG.model, kind, key=jax.random.key(seed))
     return neural_controller(g, params, _normaliser(), kind)
 
 
@@ -118,10 +118,10 @@ def trained(tmp_path_factory):
     """One-epoch tiny models of both kinds, written by the training stage."""
     from test_train import make_sequences
 
-    lam, p, U = make_sequences(CFG, n_lam=4, n_ic=2)
+    lam, p, U = make_sequences(CFG, n_lam=8, n_ic=2)  # shared with test_train (cached)
     s, h = CFG.train.stride, CFG.train.hold_mean
     data = {"train": T.subsample(lam[:6], p[:6], U[:6], stride=s, hold_mean=h),
-            "val": T.subsample(lam[6:], p[6:], U[6:], stride=s, hold_mean=h)}
+            "val": T.subsample(lam[6:8], p[6:8], U[6:8], stride=s, hold_mean=h)}
     wd = tmp_path_factory.mktemp("neural")
     cfg = replace(CFG, train=replace(CFG.train, epochs=1))
     return {k: T.train_model(cfg, workdir=wd, kind=k, data=data).model_dir

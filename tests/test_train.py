@@ -1,6 +1,7 @@
 """Training: loss formulas, normaliser, data handling, learning, checkpoints, resume, NaN guard,
 mismatch refusal, data parallelism, CLI."""
 
+import functools
 import json
 import os
 import subprocess
@@ -19,7 +20,7 @@ from rdjax.config import get_config, replace
 from rdjax.errors import UserError
 from rdjax.kernels import gains
 from rdjax.lam import chebyshev_lam, sine_series
-from rdjax.model import build_model, split
+from rdjax.model import init_params
 from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_with_gains
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,8 +31,9 @@ def tiny_cfg(**train):
     return replace(cfg, train=replace(cfg.train, **train)) if train else cfg
 
 
+@functools.lru_cache(maxsize=4)
 def make_sequences(cfg, n_lam=6, n_ic=2, seed=0):
-    """Closed-loop backstepping data on cfg's grid, subsampled like the train stage does."""
+    """Closed-loop backstepping data (lam, p, U) on cfg's grid (cached: treat as read-only)."""
     d = cfg.data
     rng = np.random.default_rng(seed)
     x = np.linspace(0, 1, d.nx)
@@ -78,6 +80,23 @@ def test_loss_terms_against_hand_values():
     assert float(t2["mse"]) == pytest.approx((5 / 3 + 81) / 2)
     assert float(t2["du"]) == pytest.approx(du / 2)
     assert float(t2["total"]) == float(t2["mse"])  # MSE model: alpha = beta = 0
+
+
+def test_relative_sequence_weights():
+    U = np.array([[1.0, -1.0], [10.0, 10.0]])
+    np.testing.assert_array_equal(T.seq_weights(U, 0.0), [1.0, 1.0])
+    w = T.seq_weights(U, 1.0, eps=0.0)
+    np.testing.assert_allclose(w, [1.0, 0.01])
+    pred = U * 1.1  # 10% relative error on both: equal weighted contributions
+    per = np.mean((pred - U) ** 2, axis=1) * w
+    assert per[0] == pytest.approx(per[1])
+
+
+def test_early_weight():
+    w = T.early_weight(101, 0.01, a=9.0, tau=0.1)
+    assert w.mean() == pytest.approx(1.0, rel=1e-6)
+    assert w[0] / w[-1] == pytest.approx((1 + 9) / (1 + 9 * np.exp(-10)), rel=1e-5)
+    np.testing.assert_array_equal(T.early_weight(5, 0.01, a=0.0, tau=0.1), 1.0)
 
 
 def test_loss_weights_by_kind():
@@ -210,9 +229,9 @@ def test_a_few_hundred_steps_lower_the_loss(tiny_data):
     nrm = T.fit_normaliser(tr.lam, tr.p, tr.U, n_sensors=cfg.model.n_sensors, dt=0.01,
                            floor=cfg.train.norm_floor)
     n = T.normalise(nrm, tr)
-    g, params = split(build_model(cfg.model, "deeponet-lstm", key=jax.random.key(0)))
+    g, params = init_params(cfg.model, "deeponet-lstm", key=jax.random.key(0))
     tx, _ = T.make_optimizer(replace(cfg, train=replace(cfg.train, lr=3e-3)), 300, 1)
-    opt = tx.init(params)
+    opt = jax.jit(tx.init)(params)
     mesh = T.data_mesh()
     step, ev = T.make_steps(g, tx, alpha=0.0, beta=0.0, mesh=mesh)
     w = np.ones(n.p.shape[0], np.float32)
@@ -233,11 +252,15 @@ def _params_equal(a, b):
 
 def test_checkpoint_round_trip(tmp_path):
     cfg = tiny_cfg()
-    g, params = split(build_model(cfg.model, "deeponet-lstm", key=jax.random.key(3)))
+    g, params = init_params(cfg.model, "deeponet-lstm", key=jax.random.key(3))
     tx, _ = T.make_optimizer(cfg, 4, 2)
-    opt = tx.init(params)
-    grads = jax.tree.map(jnp.ones_like, params)
-    _, opt = tx.update(grads, opt, params)  # non-trivial optimiser state
+
+    @jax.jit
+    def opt_after_one_update(params):
+        opt = tx.init(params)
+        return tx.update(jax.tree.map(jnp.ones_like, params), opt, params)[1]
+
+    opt = opt_after_one_update(params)  # a non-trivial optimiser state
     nrm = T.Normaliser(*(jnp.asarray(v, jnp.float64) for v in
                          (np.arange(21.0), 2.0, 3.0, 4.0, np.linspace(0, 1, 6), 0.01)))
     meta = {"format": T.CHECKPOINT_FORMAT, "model": "deeponet-lstm", "loss": "mse", "epoch": 5,
@@ -256,7 +279,7 @@ def test_checkpoint_round_trip(tmp_path):
 
 
 def test_train_writes_layout_and_resumes_like_uninterrupted(tmp_path, tiny_data):
-    cfg = tiny_cfg(epochs=4)
+    cfg = tiny_cfg(epochs=4, full_every=2, prefix_frac=0.5)  # prefix steps included
     full = T.train_model(cfg, workdir=tmp_path / "a", loss="mod", data=tiny_data)
     mdir = full.model_dir
     assert mdir == tmp_path / "a" / "models" / "deeponet-lstm-mod"
@@ -325,8 +348,13 @@ def test_mismatched_or_corrupt_checkpoint_is_refused(tmp_path, tiny_data):
     with pytest.raises(UserError, match="lstm_hidden"):
         T.train_model(bigger, workdir=tmp_path, data=tiny_data)
     other_stride = replace(cfg, train=replace(cfg.train, stride=5))
-    with pytest.raises(UserError, match="stride"):
+    with pytest.raises(UserError, match="do not fit the config"):  # data at stride 10
         T.train_model(other_stride, workdir=tmp_path, data=tiny_data)
+    lam, p, U = make_sequences(tiny_cfg(), n_lam=8, n_ic=2)
+    at5 = {"train": T.subsample(lam[:12], p[:12], U[:12], stride=5),
+           "val": T.subsample(lam[12:], p[12:], U[12:], stride=5)}
+    with pytest.raises(UserError, match="stride"):  # data fit, the checkpoint does not
+        T.train_model(other_stride, workdir=tmp_path, data=at5)
     root = T.model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints"
     # damage every stored array file of the best checkpoint
     step_dir = next((root / "best").iterdir())
@@ -346,18 +374,20 @@ def test_mismatched_or_corrupt_checkpoint_is_refused(tmp_path, tiny_data):
 # ----------------------------------------------------------------------------- devices
 
 
-def test_data_parallel_two_devices_matches_one(tmp_path):
+def test_data_parallel_two_devices_matches_one(tmp_path, tiny_data):
+    """Batch sharded over 2 forced host devices: the same losses as on one device."""
+    np.savez(tmp_path / "d.npz", **{f"{s}_{k}": getattr(tiny_data[s], k)
+                                    for s in ("train", "val") for k in ("lam", "p", "U")})
     script = textwrap.dedent(
         """
         import json, sys, numpy as np, jax
-        sys.path.insert(0, %r)
         import rdjax.train as T
-        from test_train import make_sequences, tiny_cfg
+        from rdjax.config import get_config, replace
         assert len(jax.devices()) == 2, jax.devices()
-        cfg = tiny_cfg(epochs=2, batch_size=4)
-        lam, p, U = make_sequences(cfg, n_lam=4, n_ic=2)
-        data = {"train": T.subsample(lam[:6], p[:6], U[:6], stride=10, hold_mean=True),
-                "val": T.subsample(lam[6:], p[6:], U[6:], stride=10, hold_mean=True)}
+        z = np.load(sys.argv[1] + "/d.npz")
+        data = {s: T.Sequences(z[s + "_lam"], z[s + "_p"], z[s + "_U"]) for s in ("train", "val")}
+        cfg = get_config("tiny")
+        cfg = replace(cfg, train=replace(cfg.train, epochs=2, batch_size=4))
         out = {}
         for n in (1, 2):
             r = T.train_model(cfg, workdir=sys.argv[1] + f"/d{n}", data=data,
@@ -365,10 +395,9 @@ def test_data_parallel_two_devices_matches_one(tmp_path):
             out[n] = [(h["train_loss"], h["val_loss"]) for h in r.history]
         print(json.dumps(out))
         """
-        % str(REPO / "tests")
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
+               JAX_PLATFORMS="cpu", PJRT_NPROC=str((os.cpu_count() or 1) + 2))
     r = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True,
                        text=True, env=env, cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
