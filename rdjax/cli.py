@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = getattr(args, "out", None)
     try:
-        if out is not None and Path(out).is_dir():
+        if args.command in ("kernels", "simulate") and out is not None and Path(out).is_dir():
             raise UserError(f"--out {out} is a directory")
         args.func(args)
     except UserError as e:
