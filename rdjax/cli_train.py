@@ -74,7 +74,9 @@ def cmd_train(args) -> None:
         msg = f"already trained to epoch {res.epochs_done}"
     else:
         msg = f"epochs {res.resumed_from + 1}-{res.epochs_done} in {res.seconds:.0f} s"
-    print(f"{res.model_dir}: {msg}; best validation loss {res.best_val:.4g} at epoch "
+    what = ("closed-loop validation score" if get_config(args.config).train.cl_val_every > 0
+            else "validation loss")
+    print(f"{res.model_dir}: {msg}; best {what} {res.best_val:.4g} at epoch "
           f"{res.best_epoch} ({res.n_params} parameters)")
 
 

@@ -75,6 +75,8 @@ class TrainConfig:
     rel_weight: float = 0.5  # weigh sequences by (mean U~^2)^-rel_weight (1: relative error)
     full_every: int = 4  # every n-th optimiser step uses whole sequences, the others ...
     prefix_frac: float = 0.125  # ... their first prefix_frac of the horizon (from t = 0)
+    cl_val_every: int = 5  # > 0: every this many epochs run val cases in closed loop and keep
+    cl_val_cases: int = 16  # the best on that score (rdjax.train.closed_loop_score)
     ckpt_seconds: float = 30.0  # write checkpoints at most this often (and at the end / on exit)
     seed: int = 0
 
@@ -101,7 +103,7 @@ PRESETS: dict[str, Config] = {
         name="quick",
         data=DataConfig(n_lam=100, n_ic=4, chunk_lam=50),
         model=ModelConfig(width=64, m=32, d_lam=16, lstm_hidden=64, q_width=64),
-        train=TrainConfig(epochs=200, batch_size=16, lr=3e-3, warmup_epochs=5),
+        train=TrainConfig(epochs=200, batch_size=16, lr=3e-3, warmup_epochs=5, cl_val_every=10),
         eval=EvalConfig(max_test=40),
     ),
     # a few seconds end to end: for tests and smoke runs
@@ -110,7 +112,7 @@ PRESETS: dict[str, Config] = {
         data=DataConfig(n_lam=10, n_ic=2, chunk_lam=5, T=0.5, dt_sample=1e-3),
         model=ModelConfig(n_sensors=21, width=16, m=8, d_lam=4, lstm_hidden=16, q_width=16,
                           q_depth=1),
-        train=TrainConfig(epochs=3, batch_size=4, stride=10),
+        train=TrainConfig(epochs=3, batch_size=4, stride=10, cl_val_every=0),
         eval=EvalConfig(max_test=2),
     ),
 }

@@ -261,6 +261,58 @@ def load_sequences(workdir, cfg: Config, split_name: str) -> Sequences:
     return subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean)
 
 
+class ClosedLoopCases(NamedTuple):
+    """Validation cases run in closed loop with the network (float64, data grid)."""
+
+    lam: np.ndarray  # (n, nx)
+    k1: np.ndarray  # (n, nx)
+    g1: np.ndarray  # (n, nx)
+    u0: np.ndarray  # (n, nx)
+    U: np.ndarray  # (n, n_t) backstepping reference at the data's sample period
+
+
+def load_closed_loop_cases(workdir, cfg: Config, n: int) -> ClosedLoopCases:
+    """Up to n validation trajectories spread over the val split's lam, with their u0."""
+    from rdjax.data import initial_condition, load_split
+
+    ts = load_split(workdir, cfg, "val")
+    idx = np.unique(np.linspace(0, ts.lam.shape[0] - 1, min(n, ts.lam.shape[0])).astype(int))
+    u0 = initial_condition(ts.u0_coeffs[idx], ts.x)
+    return ClosedLoopCases(ts.lam[idx], ts.k1[idx], ts.g1[idx], u0, ts.U[idx])
+
+
+def make_closed_loop_eval(graphdef, cfg: Config, nrm: Normaliser, kind: ModelKind):
+    """Jitted params -> (E_U (n,), ||u(T)|| (n,)) of the network in closed loop on the cases,
+    on the data's output grid with the controller held for ``stride`` samples (as the
+    evaluation stage measures it)."""
+    from rdjax.neural import NeuralController
+    from rdjax.simulate import SimConfig, simulate_with_gains
+
+    d = cfg.data
+    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample,
+                    control_every=cfg.train.stride)
+    ctrl = NeuralController(graphdef, kind)
+
+    @jax.jit
+    def run(params, cases: ClosedLoopCases):
+        def one(lam, k1, g1, u0, U_ref):
+            tr = simulate_with_gains(lam, k1, g1, u0, cfg=sim, controller=ctrl,
+                                     params={"net": params, "norm": nrm})
+            e = jnp.sqrt(jnp.sum((tr.U - U_ref) ** 2) / jnp.sum(U_ref**2))
+            return jnp.where(jnp.isfinite(e), e, jnp.inf), tr.l2[-1]
+
+        return jax.vmap(one)(*cases)
+
+    return run
+
+
+def closed_loop_score(E_U, l2T) -> float:
+    """Selection score: mean of min(E_U, 1), +1 for each case not stabilised (||u(T)|| > 1e-2)."""
+    E_U, l2T = np.asarray(E_U), np.asarray(l2T)
+    bad = ~np.isfinite(l2T) | (l2T > 1e-2)
+    return float(np.mean(np.minimum(np.nan_to_num(E_U, nan=1.0, posinf=1.0), 1.0) + bad))
+
+
 # ----------------------------------------------------------------------------- excitation data
 #
 # The data set holds only backstepping closed loops: for each lam the measurement histories
@@ -563,7 +615,7 @@ def model_dir(workdir, kind, loss) -> Path:
 # Fields of the resolved config that a checkpoint must share with the config it is used with.
 _MATCH_KEYS = {
     "model": None,  # every model field
-    "train": ("stride", "norm_floor", "hold_mean"),
+    "train": ("stride", "norm_floor", "hold_mean", "cl_val_every"),
     "data": ("nx", "dt_sample", "T"),
 }
 
@@ -821,8 +873,13 @@ def train_model(
     if n_epochs < 1:
         raise UserError(f"epochs must be >= 1, got {n_epochs}")
     cb = callback or (lambda ev, info: None)
+    cases = None
     if data is None:
         data = {s: load_sequences(workdir, cfg, s) for s in ("train", "val")}
+        if t_cfg.cl_val_every > 0:
+            cases = load_closed_loop_cases(workdir, cfg, t_cfg.cl_val_cases)
+    elif t_cfg.cl_val_every > 0:
+        cases = data.get("closed_loop")
     tr, va = data["train"], data["val"]
     if tr.p.shape[0] < 1 or va.p.shape[0] < 1:
         raise UserError("the train and val splits must each hold at least one trajectory")
@@ -857,7 +914,8 @@ def train_model(
 
     graphdef, params = init_params(cfg.model, kind, key=k_init)
     tx, sched, train_step, eval_step = _steps_for(
-        graphdef, cfg.train, spe, n_epochs, alpha, beta, tuple(mesh.devices.flat), loss_terms,
+        graphdef, dataclasses.replace(t_cfg, epochs=n_epochs), spe, n_epochs, alpha, beta,
+        tuple(mesh.devices.flat), loss_terms,
         dt, n_t,
     )
     opt_state = _jit_init(tx)(params)
@@ -898,6 +956,10 @@ def train_model(
 
     ntr, nva = normalise(nrm, tr), normalise(nrm, va)
     groups = lam_groups(tr.lam)
+    cl_eval = None
+    if cases is not None:
+        cases = ClosedLoopCases(*(jnp.asarray(a) for a in cases))
+        cl_eval = make_closed_loop_eval(graphdef, cfg, nrm, kind)
     repl = NamedSharding(mesh, P())
     params = jax.device_put(params, repl)
     opt_state = jax.device_put(opt_state, repl)
@@ -980,9 +1042,18 @@ def train_model(
             _check_finite(train_terms["total"], "training", epoch, last_good, root)
             val_terms = evaluate(eval_step, params, nva, batch=B, mesh=mesh)
             _check_finite(val_terms["total"], "validation", epoch, last_good, root)
-            improved = val_terms["total"] < best_val
+            cl = None
+            if cl_eval is not None and (epoch % t_cfg.cl_val_every == 0 or epoch == n_epochs):
+                E_U, l2T = cl_eval(params, cases)
+                cl = {"cl_score": closed_loop_score(E_U, l2T),
+                      "cl_E_U_median": float(np.median(np.asarray(E_U)))}
+            if cl_eval is None:
+                score = val_terms["total"]
+            else:  # select on the closed-loop score, where it was measured
+                score = cl["cl_score"] if cl is not None else math.inf
+            improved = score < best_val
             if improved:
-                best_val, best_epoch = val_terms["total"], epoch
+                best_val, best_epoch = score, epoch
             meta = meta_for(epoch, val_terms["total"], val_terms["mse"])
             pending["latest"] = (epoch, params, opt_state, meta)
             if improved:
@@ -998,6 +1069,7 @@ def train_model(
                 "train_amp": train_terms["amp"],
                 "lr": float(sched(step - 1)),
                 "seconds": time.perf_counter() - t0,
+                **(cl or {}),
             }
             history.append(rec)
             with open(hist_path, "a") as fh:

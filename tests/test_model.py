@@ -21,10 +21,14 @@ from rdjax.model import (
 )
 
 SMALL = ModelConfig(n_sensors=11, width=12, depth=2, m=6, embed_depth=1, d_lam=5,
-                    lstm_hidden=7, q_width=9, q_depth=1)
+                    lstm_hidden=7, q_width=9, q_depth=1, zero_preserving=False)
 ZP = ModelConfig(**{**SMALL.__dict__, "zero_preserving": True})
-VARIANTS = [(k, c) for k in ModelKind for c in (SMALL, ZP)]
-IDS = [f"{k.value}{'-zp' if c.zero_preserving else ''}" for k, c in VARIANTS]
+# the presets' zero-preserving form in the default tier, the paper's unconstrained one in slow
+VARIANTS = [
+    pytest.param(k, c, id=f"{k.value}{'-zp' if c.zero_preserving else ''}",
+                 marks=() if c.zero_preserving else pytest.mark.slow)
+    for k in ModelKind for c in (SMALL, ZP)
+]
 
 
 def _inputs(B=3, T=17, n_s=11, seed=0):
@@ -55,7 +59,7 @@ def test_embedding_shape():
     assert m.encode(lam).shape == (3, SMALL.d_lam)
 
 
-@pytest.mark.parametrize(("kind", "cfg"), VARIANTS, ids=IDS)
+@pytest.mark.parametrize(("kind", "cfg"), VARIANTS)
 def test_sequence_and_step_paths_agree(kind, cfg):
     m = build_model(cfg, kind, key=jax.random.key(1))
     lam, p = _inputs(B=2, T=40)
@@ -79,7 +83,7 @@ def test_lstm_is_causal_and_uses_memory():
     assert np.all(np.abs(U1[:, 21:] - U2[:, 21:]) > 0)  # memory carries the change forward
 
 
-@pytest.mark.parametrize(("kind", "cfg"), VARIANTS, ids=IDS)
+@pytest.mark.parametrize(("kind", "cfg"), VARIANTS)
 def test_every_parameter_gets_a_gradient(kind, cfg):
     m = build_model(cfg, kind, key=jax.random.key(3))
     g, params = split(m)
@@ -124,7 +128,8 @@ def test_paper_size_is_about_238k():
     assert abs(c["total"] - 2.38e5) <= 0.05 * 2.38e5
     assert sum(c["parts"].values()) == c["total"]
     H, d = cfg.lstm_hidden, cfg.d_lam
-    assert c["parts"]["lstm"] == 4 * ((d + 1) * H + H * H + H)
+    full = 4 * ((d + 1) * H + H * H + H)  # i, f, g, o on [z, p, h] + biases
+    assert c["parts"]["lstm"] == (full - (d + 1) * H if cfg.zero_preserving else full)
     assert set(c["parts"]) == {"encoder.branch", "encoder.trunk", "encoder.bias", "embed",
                                "lstm", "q"}
     # counting the built model agrees with the abstract count

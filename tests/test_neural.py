@@ -62,7 +62,8 @@ def test_controller_is_hashable_and_static():
     assert all(a.dtype == jnp.float32 for a in jax.tree.leaves(_controller()[1]["net"]))
 
 
-@pytest.mark.parametrize("kind", list(ModelKind))
+@pytest.mark.parametrize("kind", [
+    ModelKind.DEEPONET_LSTM, pytest.param(ModelKind.DEEPONET, marks=pytest.mark.slow)])
 def test_closed_loop_matches_sequence_model_on_its_own_p(case, kind):
     ctrl, params = _controller(kind)
     run = jax.jit(_sim, static_argnums=(0,))
@@ -93,7 +94,7 @@ def test_gradient_through_the_closed_loop_matches_finite_differences():
     assert all(np.all(np.isfinite(np.asarray(a))) for a in leaves)
     assert sum(float(jnp.sum(jnp.abs(a))) for a in leaves) > 0
     f = jax.jit(loss)
-    for path, idx in ((("lstm", "w_p"), 3), (("q", "layers", 1, "bias"), 0)):
+    for path, idx in ((("lstm", "w_p"), 3), (("q", "layers", 1, "kernel"), 0)):
         leaf = params["net"]
         gl = g["net"]
         for k in path:
@@ -118,12 +119,13 @@ def trained(tmp_path_factory):
     """One-epoch tiny models of both kinds, written by the training stage."""
     from test_train import make_sequences
 
-    lam, p, U = make_sequences(CFG, n_lam=8, n_ic=2)  # shared with test_train (cached)
+    # the same data and shapes as test_train's tiny model: its compiled steps are reused
+    lam, p, U = make_sequences(CFG, n_lam=8, n_ic=2)
     s, h = CFG.train.stride, CFG.train.hold_mean
-    data = {"train": T.subsample(lam[:6], p[:6], U[:6], stride=s, hold_mean=h),
-            "val": T.subsample(lam[6:8], p[6:8], U[6:8], stride=s, hold_mean=h)}
+    data = {"train": T.subsample(lam[:12], p[:12], U[:12], stride=s, hold_mean=h),
+            "val": T.subsample(lam[12:], p[12:], U[12:], stride=s, hold_mean=h)}
     wd = tmp_path_factory.mktemp("neural")
-    cfg = replace(CFG, train=replace(CFG.train, epochs=1))
+    cfg = replace(CFG, train=replace(CFG.train, epochs=2))
     return {k: T.train_model(cfg, workdir=wd, kind=k, data=data).model_dir
             for k in ("deeponet-lstm", "deeponet")}
 

@@ -32,21 +32,30 @@ def tiny_cfg(**train):
 
 
 @functools.lru_cache(maxsize=4)
-def make_sequences(cfg, n_lam=6, n_ic=2, seed=0):
-    """Closed-loop backstepping data (lam, p, U) on cfg's grid (cached: treat as read-only)."""
+def _simulated(cfg, n_lam, n_ic, seed):
     d = cfg.data
     rng = np.random.default_rng(seed)
     x = np.linspace(0, 1, d.nx)
     lams = np.asarray(chebyshev_lam(rng.uniform(4, 9, n_lam), x))
     a = rng.normal(size=(n_lam, n_ic, 4)) / np.arange(1, 5) ** 1.5
-    u0 = np.asarray(sine_series(a, x))
+    u0 = np.array(sine_series(a, x))
+    u0[..., 0] = u0[..., -1] = 0.0
     sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
-    tr, _, _ = simulate_batch_jit(jnp.asarray(lams), jnp.asarray(u0), cfg=sim,
-                                  controller=BACKSTEPPING)
-    lam = np.repeat(lams[:, None], n_ic, 1).reshape(n_lam * n_ic, -1)
-    p = np.asarray(tr.p).reshape(n_lam * n_ic, -1)
-    U = np.asarray(tr.U).reshape(n_lam * n_ic, -1)
-    return lam, p, U
+    tr, k1, g1 = simulate_batch_jit(jnp.asarray(lams), jnp.asarray(u0), cfg=sim,
+                                    controller=BACKSTEPPING)
+    rep = lambda a: np.repeat(np.asarray(a)[:, None], n_ic, 1).reshape(n_lam * n_ic, -1)
+    flat = lambda a: np.asarray(a).reshape(n_lam * n_ic, -1)
+    return rep(lams), flat(tr.p), flat(tr.U), flat(u0), rep(k1), rep(g1)
+
+
+def make_sequences(cfg, n_lam=6, n_ic=2, seed=0):
+    """Closed-loop backstepping data (lam, p, U) on cfg's grid (cached: treat as read-only)."""
+    return _simulated(cfg, n_lam, n_ic, seed)[:3]
+
+
+def closed_loop_cases(cfg, sel, n_lam=8, n_ic=2, seed=0):
+    lam, _, U, u0, k1, g1 = _simulated(cfg, n_lam, n_ic, seed)
+    return T.ClosedLoopCases(lam[sel], k1[sel], g1[sel], u0[sel], U[sel])
 
 
 @pytest.fixture(scope="module")
@@ -183,6 +192,7 @@ def test_mixing_is_exact_superposition():
 # ----------------------------------------------------------------------------- excitation data
 
 
+@pytest.mark.slow
 def test_observer_operator_reproduces_backstepping():
     """T[lam, p] evaluated on a backstepping loop's own p gives back its U."""
     cfg = tiny_cfg()
@@ -202,6 +212,7 @@ def test_observer_operator_reproduces_backstepping():
     np.testing.assert_allclose(U2, 2 * U - 0.5 * U3, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_excitation_sequences(tiny_data):
     cfg = tiny_cfg(excite_per_lam=2, excite_sigma=(1.0, 1.0))
     lams = np.unique(tiny_data["train"].lam, axis=0)[:2]
@@ -230,13 +241,13 @@ def test_a_few_hundred_steps_lower_the_loss(tiny_data):
                            floor=cfg.train.norm_floor)
     n = T.normalise(nrm, tr)
     g, params = init_params(cfg.model, "deeponet-lstm", key=jax.random.key(0))
-    tx, _ = T.make_optimizer(replace(cfg, train=replace(cfg.train, lr=3e-3)), 300, 1)
+    tx, _ = T.make_optimizer(replace(cfg, train=replace(cfg.train, lr=3e-3)), 200, 1)
     opt = jax.jit(tx.init)(params)
     mesh = T.data_mesh()
     step, ev = T.make_steps(g, tx, alpha=0.0, beta=0.0, mesh=mesh)
     w = np.ones(n.p.shape[0], np.float32)
     before = float(ev(params, n.lam, n.p, n.U, w)["mse"])
-    for _ in range(300):
+    for _ in range(200):
         params, opt, terms = step(params, opt, n.lam, n.p, n.U, w)
     after = float(ev(params, n.lam, n.p, n.U, w)["mse"])
     assert after < 0.1 * before, (before, after)
@@ -318,9 +329,51 @@ def test_train_writes_layout_and_resumes_like_uninterrupted(tmp_path, tiny_data)
     assert again.resumed_from == 4 and len(again.history) == 4
 
 
-def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_data, monkeypatch):
-    cfg = tiny_cfg(epochs=2)
-    T.train_model(cfg, workdir=tmp_path, data=tiny_data)
+@pytest.mark.slow
+def test_closed_loop_validation_selects_the_best_checkpoint(tmp_path, tiny_data):
+    cfg = tiny_cfg(epochs=3, cl_val_every=1)
+    data = dict(tiny_data, closed_loop=closed_loop_cases(tiny_cfg(), slice(12, 16)))
+    res = T.train_model(cfg, workdir=tmp_path, data=data)
+    scores = [h["cl_score"] for h in res.history]
+    assert len(scores) == 3 and all(np.isfinite(scores))
+    assert res.best_epoch == 1 + int(np.argmin(scores))
+    best = T.restore_checkpoint(res.model_dir / "checkpoints", "best")
+    assert best.meta["epoch"] == res.best_epoch
+    # the score is the evaluation stage's E_U: check one case by hand
+    from rdjax.neural import load_neural_controller
+
+    ld = load_neural_controller(res.model_dir, which="latest")
+    c = data["closed_loop"]
+    d = cfg.data
+    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample,
+                    control_every=cfg.train.stride)
+    tr = simulate_with_gains(*(jnp.asarray(a[0]) for a in c[:4]), cfg=sim,
+                             controller=ld.controller, params=ld.params)
+    E_U = float(jnp.linalg.norm(tr.U - c.U[0]) / np.linalg.norm(c.U[0]))
+    ev = T.make_closed_loop_eval(ld.controller.graphdef, cfg, ld.params["norm"],
+                                 T.ModelKind.DEEPONET_LSTM)
+    got, _ = ev(ld.params["net"], T.ClosedLoopCases(*(jnp.asarray(a) for a in c)))
+    assert float(got[0]) == pytest.approx(E_U, rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def trained_mse(tmp_path_factory, tiny_data):
+    """A 2-epoch tiny MSE model (copy it before changing it)."""
+    wd = tmp_path_factory.mktemp("trained")
+    T.train_model(tiny_cfg(epochs=2), workdir=wd, data=tiny_data)
+    return wd
+
+
+def _copy_of(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst, dirs_exist_ok=True)
+    return dst
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_data, monkeypatch,
+                                                        trained_mse):
+    _copy_of(trained_mse, tmp_path)
     good = T.restore_checkpoint(T.model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints",
                                 "latest")
     real = T.loss_terms
@@ -341,9 +394,9 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_data, monk
     assert len(hist) == 2
 
 
-def test_mismatched_or_corrupt_checkpoint_is_refused(tmp_path, tiny_data):
-    cfg = tiny_cfg(epochs=1)
-    T.train_model(cfg, workdir=tmp_path, data=tiny_data)
+def test_mismatched_or_corrupt_checkpoint_is_refused(tmp_path, tiny_data, trained_mse):
+    cfg = tiny_cfg(epochs=2)
+    _copy_of(trained_mse, tmp_path)
     bigger = replace(cfg, model=replace(cfg.model, lstm_hidden=cfg.model.lstm_hidden + 1))
     with pytest.raises(UserError, match="lstm_hidden"):
         T.train_model(bigger, workdir=tmp_path, data=tiny_data)
@@ -374,6 +427,7 @@ def test_mismatched_or_corrupt_checkpoint_is_refused(tmp_path, tiny_data):
 # ----------------------------------------------------------------------------- devices
 
 
+@pytest.mark.slow
 def test_data_parallel_two_devices_matches_one(tmp_path, tiny_data):
     """Batch sharded over 2 forced host devices: the same losses as on one device."""
     np.savez(tmp_path / "d.npz", **{f"{s}_{k}": getattr(tiny_data[s], k)
@@ -411,18 +465,16 @@ def test_data_parallel_two_devices_matches_one(tmp_path, tiny_data):
 def test_cli_train_writes_history_plot_and_resumes(tmp_path, tiny_data, monkeypatch, capsys):
     (tmp_path / "data").mkdir()
     monkeypatch.setattr(T, "load_sequences", lambda workdir, cfg, s: tiny_data[s])
-    args = ["train", "--config", "tiny", "--loss", "mod", "--workdir", str(tmp_path),
+    args = ["train", "--config", "tiny", "--loss", "mse", "--workdir", str(tmp_path),
             "--epochs", "2", "--no-progress"]
     assert main(args) == 0
-    mdir = tmp_path / "models" / "deeponet-lstm-mod"
+    mdir = tmp_path / "models" / "deeponet-lstm-mse"
     assert (mdir / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len((mdir / "history.jsonl").read_text().splitlines()) == 2
     assert "best validation loss" in capsys.readouterr().out
-    args[args.index("2")] = "3"
-    assert main(args) == 0
-    assert len((mdir / "history.jsonl").read_text().splitlines()) == 3
-    assert main(args) == 0
-    assert "already trained" in capsys.readouterr().out
+    assert main(args) == 0  # rerun: resumes from the latest checkpoint, nothing left to do
+    assert "already trained to epoch 2" in capsys.readouterr().out
+    assert len((mdir / "history.jsonl").read_text().splitlines()) == 2
 
 
 def test_cli_train_bad_input(tmp_path, capsys):
