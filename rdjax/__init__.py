@@ -3,9 +3,22 @@
 The numerical core (``rdjax.grid``, ``rdjax.kernels``, ``rdjax.simulate``) runs in float64;
 import ``rdjax`` enables ``jax_enable_x64`` so that the numerics default to double precision.
 The neural parts cast to float32 explicitly.
+
+On the CPU, jaxlib 0.10.2 can deadlock (the process sleeps forever, intermittently) when one
+jitted program runs two independent closed-loop scans side by side, as an evaluator holding a
+reference and a controller run would.  rdjax's own programs run one scan each; on import,
+rdjax also adds ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to XLA_FLAGS
+(unless the user set that flag), which removed the hang in the reproducer at no measured cost.
+Import rdjax before running any jax computation for the flag to take effect.
 """
 
-import jax
+import os
+
+_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
+if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --{_FLAG}=false").strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

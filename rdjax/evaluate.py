@@ -53,31 +53,32 @@ def compare(tr, ref, cfg: SimConfig) -> Metrics:
 
 
 def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]]):
-    """A jitted function (lam, u0, params_by_name) -> ({name: Metrics}, {name: Trajectory
-    without fields}) for one case, vmappable over cases.  ``controllers`` maps a name to
-    (controller, control_every); backstepping is always run as the reference."""
-    names = tuple(controllers)
+    """Jitted, vmapped functions for a batch of cases (leading axis):
 
-    def one(lam, u0, params):
+        reference(lams, u0s) -> (k1, g1, backstepping Trajectory with fields)
+        run[name](lams, k1, g1, u0s, params, ref) -> (Metrics, Trajectory with fields)
+
+    ``controllers`` maps a name to (controller, control_every); backstepping is always the
+    reference.  Each controller is its own program, called one after another: jaxlib 0.10.2
+    on the CPU can deadlock when one program runs two closed-loop scans side by side."""
+
+    def ref_one(lam, u0):
         k1, g1 = gains(lam, cfg.kernel)
-        ref = simulate_with_gains(
-            lam, k1, g1, u0, cfg=cfg, controller=BACKSTEPPING, save_fields=True
-        )
-        metrics, trajs = {}, {}
-        for name in names:
-            ctrl, every = controllers[name]
-            c = replace(cfg, control_every=every)
-            tr = simulate_with_gains(
-                lam, k1, g1, u0, cfg=c, controller=ctrl, params=params.get(name),
-                save_fields=True,
-            )
-            metrics[name] = compare(tr, ref, cfg)
-            trajs[name] = tr
-        trajs["backstepping"] = ref
-        metrics["backstepping"] = compare(ref, ref, cfg)
-        return metrics, trajs
+        return k1, g1, simulate_with_gains(lam, k1, g1, u0, cfg=cfg, controller=BACKSTEPPING,
+                                           save_fields=True)
 
-    return one
+    def run_one(ctrl, every):
+        c = replace(cfg, control_every=every)
+
+        def one(lam, k1, g1, u0, params, ref):
+            tr = simulate_with_gains(lam, k1, g1, u0, cfg=c, controller=ctrl, params=params,
+                                     save_fields=True)
+            return compare(tr, ref, cfg), tr
+
+        return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0)))
+
+    runs = {name: run_one(*controllers[name]) for name in controllers}
+    return jax.jit(jax.vmap(ref_one)), runs
 
 
 def evaluate_cases(
@@ -94,16 +95,13 @@ def evaluate_cases(
     """Metrics for many (lam, u0) cases (arrays (N, nx)), chunked to bound memory.
 
     Returns ({name: Metrics of arrays (N,)}, trajectories) where trajectories (fields included
-    only with keep_fields) are numpy arrays with leading axis N."""
-    one = make_evaluator(cfg, controllers)
+    only with keep_fields) are numpy arrays with leading axis N; "backstepping" is included."""
+    reference, runs = make_evaluator(cfg, controllers)
+    self_compare = jax.jit(jax.vmap(lambda r: compare(r, r, cfg)))
 
     def strip(tr):
         return tr if keep_fields else tr._replace(u_xt=None, uhat_xt=None)
 
-    fn = jax.jit(
-        jax.vmap(lambda l, u, p: (lambda m, t: (m, {k: strip(v) for k, v in t.items()}))(
-            *one(l, u, p)), in_axes=(0, 0, None))
-    )
     n = lams.shape[0]
     out_m, out_t = [], []
     for s in range(0, n, chunk):
@@ -113,10 +111,16 @@ def evaluate_cases(
         if pad:
             lb = jnp.concatenate([lb, jnp.repeat(lb[-1:], pad, 0)])
             ub = jnp.concatenate([ub, jnp.repeat(ub[-1:], pad, 0)])
-        m, t = fn(lb, ub, params)
         cut = lambda a, k=e - s: np.asarray(a)[:k]
-        out_m.append(jax.tree.map(cut, m))
-        out_t.append(jax.tree.map(cut, t))
+        k1, g1, ref = reference(lb, ub)
+        ms, ts = {}, {}
+        for name, run in runs.items():
+            m, tr = run(lb, k1, g1, ub, params.get(name), ref)
+            ms[name], ts[name] = jax.tree.map(cut, m), jax.tree.map(cut, strip(tr))
+        ms["backstepping"] = jax.tree.map(cut, self_compare(ref))
+        ts["backstepping"] = jax.tree.map(cut, strip(ref))
+        out_m.append(ms)
+        out_t.append(ts)
         if progress is not None:
             progress(e - s)
     cat = lambda *xs: np.concatenate(xs, axis=0)

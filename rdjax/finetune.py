@@ -25,6 +25,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,19 +65,42 @@ def _objective(U, l2, U_bs, l2_bs, dt, fc: FinetuneConfig):
 def make_loss(controller, sim: SimConfig, every: int, fc: FinetuneConfig):
     ncfg = replace(sim, control_every=every)
 
-    def case(net, norm, lam, u0):
-        k1, g1 = gains(lam, sim.kernel)
-        ref = simulate_with_gains(lam, k1, g1, u0, cfg=sim, controller=BACKSTEPPING)
-        ref = jax.tree.map(jax.lax.stop_gradient, ref)
-        tr = simulate_with_gains(lam, k1, g1, u0, cfg=ncfg, controller=controller,
+    def case(net, norm, lam, u0, ref):
+        tr = simulate_with_gains(lam, ref.k1, ref.g1, u0, cfg=ncfg, controller=controller,
                                  params={"net": net, "norm": norm}, remat=True)
         return _objective(tr.U, tr.l2, ref.U, ref.l2, sim.dt_sample, fc)
 
-    def loss(net, norm, lams, u0s):
-        tot, aux = jax.vmap(case, in_axes=(None, None, 0, 0))(net, norm, lams, u0s)
+    def loss(net, norm, lams, u0s, refs):
+        tot, aux = jax.vmap(case, in_axes=(None, None, 0, 0, 0))(net, norm, lams, u0s, refs)
         return jnp.mean(tot), aux
 
     return loss
+
+
+class Reference(NamedTuple):
+    k1: jax.Array
+    g1: jax.Array
+    U: jax.Array
+    l2: jax.Array
+
+
+def make_reference(sim: SimConfig):
+    """Jitted (lams, u0s) -> Reference: gains and the backstepping U, ||u|| of each case.  Its
+    own program, run before the loss: jaxlib 0.10.2 on the CPU can deadlock when one program
+    runs two closed-loop scans side by side."""
+
+    def one(lam, u0):
+        k1, g1 = gains(lam, sim.kernel)
+        ref = simulate_with_gains(lam, k1, g1, u0, cfg=sim, controller=BACKSTEPPING)
+        return Reference(k1, g1, ref.U, ref.l2)
+
+    return jax.jit(jax.vmap(one))
+
+
+def _chunked(fn, lams, u0s, chunk: int = 200):
+    parts = [fn(jnp.asarray(lams[s:s + chunk]), jnp.asarray(u0s[s:s + chunk]))
+             for s in range(0, lams.shape[0], chunk)]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *parts)
 
 
 def finetune(
@@ -101,8 +125,8 @@ def finetune(
     opt = tx.init(net)
 
     @jax.jit
-    def step(net, opt, lams, u0s):
-        (val, aux), g = jax.value_and_grad(loss, has_aux=True)(net, norm, lams, u0s)
+    def step(net, opt, lams, u0s, refs):
+        (val, aux), g = jax.value_and_grad(loss, has_aux=True)(net, norm, lams, u0s, refs)
         upd, opt = tx.update(g, opt, net)
         return optax.apply_updates(net, upd), opt, val, aux
 
@@ -110,9 +134,12 @@ def finetune(
     lt, ut = (np.asarray(a) for a in train_cases)
     lv, uv = (np.asarray(a)[: fc.n_val] for a in val_cases)
     key = jax.random.PRNGKey(fc.seed)
+    reference = make_reference(sim)
+    ref_t = jax.tree.map(np.asarray, _chunked(reference, lt, ut))
+    ref_v = _chunked(reference, lv, uv)
 
     def validate(net):
-        v, aux = val_fn(net, norm, jnp.asarray(lv), jnp.asarray(uv))
+        v, aux = val_fn(net, norm, jnp.asarray(lv), jnp.asarray(uv), ref_v)
         return float(v), aux
 
     v0, aux0 = validate(net)
@@ -125,7 +152,8 @@ def finetune(
     for s in range(1, fc.steps + 1):
         key, sub = jax.random.split(key)
         idx = np.asarray(jax.random.choice(sub, lt.shape[0], (fc.batch,), replace=False))
-        net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]))
+        net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]),
+                                jax.tree.map(lambda a: jnp.asarray(a[idx]), ref_t))
         if not np.isfinite(float(val)):
             raise UserError(f"fine-tuning objective is {float(val)} at step {s}; stopped "
                             f"(the best checkpoint so far is kept)")

@@ -720,6 +720,14 @@ def read_meta(root: Path, which: str) -> tuple[dict, int] | None:
     return meta, int(step)
 
 
+def stored_config(meta: dict) -> Config:
+    """The resolved config of a checkpoint.  Fields added since it was written take the value
+    that reproduces the model it holds (zero_preserving did not exist: the paper's LSTM)."""
+    d = json.loads(json.dumps(meta["config"]))
+    d.setdefault("model", {}).setdefault("zero_preserving", False)
+    return from_dict(d)
+
+
 def restore_checkpoint(root: Path, which: str, *, opt_template=None) -> Restored:
     """Restore params (and the optimiser state if a template is given) of root/which."""
     got = read_meta(root, which)
@@ -727,7 +735,7 @@ def restore_checkpoint(root: Path, which: str, *, opt_template=None) -> Restored
         raise UserError(f"no checkpoint in {root / which}")
     meta, step = got
     try:
-        cfg = from_dict(meta["config"])
+        cfg = stored_config(meta)
         kind = model_kind(meta["model"])
     except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"checkpoint {root / which} has an invalid config record: {e}") from None
@@ -1098,7 +1106,7 @@ def load_trained(path, *, which: str = "best"):
     """(cfg, kind, loss, graphdef, params, normaliser, meta) of a trained model directory."""
     root = find_checkpoint_root(path)
     r = restore_checkpoint(root, which)
-    cfg = from_dict(r.meta["config"])
+    cfg = stored_config(r.meta)
     kind = model_kind(r.meta["model"])
     graphdef = abstract_split(cfg.model, kind).graphdef
     nrm = Normaliser.from_json(r.meta["normaliser"])

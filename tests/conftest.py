@@ -1,3 +1,4 @@
+import rdjax  # noqa: F401  (sets XLA_FLAGS before any jax backend starts)
 import jax
 
 jax.config.update("jax_enable_x64", True)

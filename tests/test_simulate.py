@@ -284,3 +284,38 @@ def test_sampled_backstepping_converges_to_continuous_at_first_order():
     slopes = np.log(np.asarray(errs[:-1]) / np.asarray(errs[1:])) / np.log(2.0)
     assert np.all(np.abs(slopes - 1.0) < 0.25), (errs, slopes)
     assert 0.8e-2 < errs[1] < 2.0e-2, errs
+
+
+_TWO_SCANS = """
+import rdjax, jax, jax.numpy as jnp, numpy as np
+from rdjax.kernels import gains
+from rdjax.lam import chebyshev_lam
+from rdjax.simulate import BACKSTEPPING, OPEN_LOOP, SimConfig, simulate_with_gains
+cfg = SimConfig(T=0.05)
+lams = chebyshev_lam(jnp.asarray([4.3, 6.5]), cfg.x)
+u0 = jnp.asarray(np.repeat(np.sin(np.pi * cfg.x)[None], 2, 0)).at[:, -1].set(0.0)
+def one(lam, u0):
+    k1, g1 = gains(lam, cfg.kernel)
+    return [simulate_with_gains(lam, k1, g1, u0, cfg=cfg, controller=c, save_fields=True).l2
+            for c in (BACKSTEPPING, OPEN_LOOP)]
+r = jax.jit(jax.vmap(one))(lams, u0)
+print(float(r[0][0, -1]), float(r[1][1, -1]))
+"""
+
+
+def test_two_field_saving_scans_in_one_vmapped_program_do_not_deadlock():
+    """jaxlib 0.10.2 CPU: this program could sleep forever, intermittently (rdjax/__init__.py
+    sets the XLA flag that removed it; the evaluator also runs one scan per program)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    try:
+        r = subprocess.run([sys.executable, "-c", _TWO_SCANS], capture_output=True, text=True,
+                           timeout=120, env=env)
+    except subprocess.TimeoutExpired:
+        pytest.fail("two vmapped field-saving scans deadlocked")
+    assert r.returncode == 0, r.stderr[-2000:]
+    bs, ol = map(float, r.stdout.split())
+    assert np.isfinite(bs) and np.isfinite(ol) and ol > 1.0  # open loop nu=6.5 grows

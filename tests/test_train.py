@@ -289,6 +289,13 @@ def test_checkpoint_round_trip(tmp_path):
     np.testing.assert_array_equal(np.asarray(back.log_w), np.linspace(0, 1, 6))
 
 
+def test_stored_config_of_an_older_checkpoint():
+    d = T.to_dict(tiny_cfg())
+    del d["model"]["zero_preserving"]  # written before the option existed
+    assert T.stored_config({"config": d}).model.zero_preserving is False
+    assert T.stored_config({"config": T.to_dict(tiny_cfg())}) == tiny_cfg()
+
+
 def test_train_writes_layout_and_resumes_like_uninterrupted(tmp_path, tiny_data):
     cfg = tiny_cfg(epochs=4, full_every=2, prefix_frac=0.5)  # prefix steps included
     full = T.train_model(cfg, workdir=tmp_path / "a", loss="mod", data=tiny_data)
