@@ -34,6 +34,7 @@ train: setup
 	$(BIN)/python -m rdjax train --config $(CONFIG) --loss mse --workdir $(WORKDIR)
 	$(BIN)/python -m rdjax train --config $(CONFIG) --loss mod --workdir $(WORKDIR)
 	$(BIN)/python -m rdjax train --config $(CONFIG) --loss mod --model deeponet --workdir $(WORKDIR)
+	$(BIN)/python -m rdjax kernel-operator --config $(CONFIG) --workdir $(WORKDIR) --overwrite
 
 eval: setup
 	$(BIN)/python -m rdjax eval --config $(CONFIG) --workdir $(WORKDIR)

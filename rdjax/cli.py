@@ -17,7 +17,8 @@ import numpy as np
 from rdjax.errors import UserError
 
 # Stage modules each expose ``register(subparsers)``; they add their own commands.
-_STAGE_MODULES = ("rdjax.cli_data", "rdjax.cli_train", "rdjax.cli_eval", "rdjax.cli_finetune")
+_STAGE_MODULES = ("rdjax.cli_data", "rdjax.cli_train", "rdjax.cli_eval", "rdjax.cli_finetune",
+                  "rdjax.cli_kernel_op")
 
 
 class _Parser(argparse.ArgumentParser):

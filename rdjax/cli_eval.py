@@ -18,7 +18,8 @@ ROLES = {
     "deeponet": ("deeponet-mod", "deeponet"),
 }
 ORDER = (
-    "backstepping", "sampled-backstepping", "mse", "mod", "finetuned", "deeponet", "open-loop"
+    "backstepping", "sampled-backstepping", "mse", "mod", "finetuned", "deeponet", "kernel-operator",
+    "open-loop",
 )
 
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
@@ -37,12 +38,15 @@ PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
 def _role_of(spec: str) -> tuple[str, str]:
     if "=" in spec:
         role, path = spec.split("=", 1)
-        if role not in (*ROLES, "finetuned"):
+        if role not in (*ROLES, "finetuned", "kernel-operator"):
             raise UserError(
-                f"--checkpoint {spec}: unknown role {role!r}; use mse, mod, deeponet or finetuned"
+                f"--checkpoint {spec}: unknown role {role!r}; use mse, mod, deeponet, finetuned "
+                f"or kernel-operator"
             )
         return role, path
     name = Path(spec.rstrip("/")).name
+    if "kernel-operator" in name:
+        return "kernel-operator", spec
     if "finetune" in name:
         return "finetuned", spec
     if "mse" in name:
@@ -94,23 +98,32 @@ def stats_markdown(stats: dict) -> str:
 
 
 def load_controllers(workdir: Path, specs: list[str] | None):
-    todo = []
+    """{role: (path, LoadedController)} of the neural models, and (path, kernel operator) or
+    None.  Without specs, the default model directories under workdir/models that exist."""
+    from rdjax.cli_kernel_op import DIRNAME
+
+    todo, kop = [], None
     if specs:
         for spec in specs:
             role, path = _role_of(spec)
-            todo.append((role, path, "deeponet" if role == "deeponet" else "neural"))
+            if role == "kernel-operator":
+                kop = path
+            else:
+                todo.append((role, path, "deeponet" if role == "deeponet" else "neural"))
     else:
         for role, (dirname, kind) in ROLES.items():
             path = workdir / "models" / dirname
             if path.exists():
                 todo.append((role, str(path), kind))
+        if (workdir / "models" / DIRNAME).exists():
+            kop = str(workdir / "models" / DIRNAME)
     found = {}
     if todo:
         from rdjax.neural import load_neural_controller
 
         for role, path, kind in todo:
             found[role] = (path, load_neural_controller(path, kind=kind))
-    return found
+    return found, kop
 
 
 def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log) -> dict:
@@ -124,7 +137,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
 
     d = cfg.data
     sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
-    loaded = load_controllers(workdir, specs)
+    loaded, kop_path = load_controllers(workdir, specs)
     if not loaded:
         log("note: no trained models found; evaluating backstepping and open loop only")
     controllers, params, sources = {}, {}, {}
@@ -138,9 +151,19 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
         controllers[role] = (ld.controller, int(round(every)))
         params[role] = ld.params
         sources[role] = path
+    if kop_path is not None:
+        from rdjax.cli_kernel_op import load_checked
+        from rdjax.kernel_operator import predict_gains
+        from rdjax.simulate import BACKSTEPPING
+
+        kop = load_checked(kop_path, sim.nx)
+        gains_fn = lambda pr, lam, op=kop: predict_gains(op.graphdef, pr[0], pr[1], lam, op.cfg)
+        controllers["kernel-operator"] = (BACKSTEPPING, 1, gains_fn)
+        params["kernel-operator"] = (kop.params, kop.nrm)
+        sources["kernel-operator"] = kop_path
     controllers["open-loop"] = (OPEN_LOOP, 1)
     # the exact law sampled and held at the learned controllers' period: their E_U floor
-    periods = sorted({every for _, every in controllers.values()})
+    periods = sorted({c[1] for c in controllers.values()})
     controllers["sampled-backstepping"] = (SAMPLED_BACKSTEPPING, periods[-1])
     out = workdir / "eval"
     out.mkdir(parents=True, exist_ok=True)

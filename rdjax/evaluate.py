@@ -58,8 +58,9 @@ def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]
         reference(lams, u0s) -> (k1, g1, backstepping Trajectory with fields)
         run[name](lams, k1, g1, u0s, params, ref) -> (Metrics, Trajectory with fields)
 
-    ``controllers`` maps a name to (controller, control_every); backstepping is always the
-    reference.  Each controller is its own program, called one after another: jaxlib 0.10.2
+    ``controllers`` maps a name to (controller, control_every) or (controller, control_every,
+    gains_fn): gains_fn(params, lam) -> (k1, g1) replaces the solved gains (the kernel-operator
+    baseline runs the exact law on learned gains).  Backstepping is always the reference.  Each controller is its own program, called one after another: jaxlib 0.10.2
     on the CPU can deadlock when one program runs two closed-loop scans side by side."""
 
     def ref_one(lam, u0):
@@ -67,10 +68,13 @@ def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]
         return k1, g1, simulate_with_gains(lam, k1, g1, u0, cfg=cfg, controller=BACKSTEPPING,
                                            save_fields=True)
 
-    def run_one(ctrl, every):
+    def run_one(ctrl, every, gains_fn=None):
         c = replace(cfg, control_every=every)
 
         def one(lam, k1, g1, u0, params, ref):
+            if gains_fn is not None:  # e.g. the kernel operator: learned gains, exact law
+                k1, g1 = gains_fn(params, lam)
+                params = None
             tr = simulate_with_gains(lam, k1, g1, u0, cfg=c, controller=ctrl, params=params,
                                      save_fields=True)
             return compare(tr, ref, cfg), tr

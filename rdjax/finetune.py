@@ -153,7 +153,7 @@ def finetune(
         key, sub = jax.random.split(key)
         idx = np.asarray(jax.random.choice(sub, lt.shape[0], (fc.batch,), replace=False))
         net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]),
-                                jax.tree.map(lambda a: jnp.asarray(a[idx]), ref_t))
+                                jax.tree.map(lambda a, i=idx: jnp.asarray(a[i]), ref_t))
         if not np.isfinite(float(val)):
             raise UserError(f"fine-tuning objective is {float(val)} at step {s}; stopped "
                             f"(the best checkpoint so far is kept)")

@@ -156,10 +156,14 @@ def train_kernel_operator(
     return TrainedKernelOperator(cfg, graphdef, params, nrm, history, time.perf_counter() - t0)
 
 
+def _value(v):
+    return v.get_value() if hasattr(v, "get_value") else v
+
+
 def save_kernel_operator(path, op: TrainedKernelOperator) -> None:
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    flat = {"/".join(map(str, k)): np.asarray(v.value if hasattr(v, "value") else v)
+    flat = {"/".join(map(str, k)): np.asarray(_value(v))
             for k, v in nnx.to_flat_state(op.params)}
     atomic_save_npz(path / "params.npz", **flat)
     atomic_write_json(path / "kernel_operator.json", {
@@ -185,7 +189,7 @@ def load_kernel_operator(path) -> TrainedKernelOperator:
     leaves = []
     for k, v in nnx.to_flat_state(abstract):
         name = "/".join(map(str, k))
-        shape = (v.value if hasattr(v, "value") else v).shape
+        shape = _value(v).shape
         if name not in flat or flat[name].shape != shape:
             raise UserError(f"{path}: parameter {name} missing or of the wrong shape")
         leaves.append((k, jnp.asarray(flat[name], F32)))

@@ -27,6 +27,7 @@ def run_dir(tmp_path_factory):
     rdjax("train", "--config", "tiny", "--loss", "mse", "--workdir", wd)
     rdjax("train", "--config", "tiny", "--loss", "mod", "--workdir", wd)
     rdjax("train", "--config", "tiny", "--loss", "mod", "--model", "deeponet", "--workdir", wd)
+    rdjax("kernel-operator", "--config", "tiny", "--epochs", "50", "--workdir", wd)
     r = rdjax("eval", "--config", "tiny", "--workdir", wd)
     return wd, r
 
@@ -35,7 +36,7 @@ def test_eval_writes_table_stats_figures_report(run_dir):
     wd, r = run_dir
     rows = json.loads((wd / "eval" / "table1.json").read_text())
     names = {row["controller"] for row in rows}
-    assert {"backstepping", "mse", "mod", "deeponet", "open-loop"} <= names
+    assert {"backstepping", "mse", "mod", "deeponet", "kernel-operator", "open-loop"} <= names
     assert {row["nu"] for row in rows} == {4.3, 6.5, 8.8}
     for row in rows:
         assert set(row) == {"nu", "ic", "controller", "l2T", "E_u", "E_U"}
@@ -45,7 +46,13 @@ def test_eval_writes_table_stats_figures_report(run_dir):
             assert np.isfinite(row["E_U"]) and row["E_U"] > 0
     stats = json.loads((wd / "eval" / "test_stats.json").read_text())
     assert stats["backstepping"]["E_U_max"] == 0.0
-    assert stats["backstepping"]["frac_stabilised"] == 1.0
+    # T = 0.5 s: whether backstepping is below 1e-2 yet is the data set's own record
+    from rdjax.config import get_config
+    from rdjax.data import load_split
+
+    ts = load_split(wd, get_config("tiny"), "test")
+    n = stats["backstepping"]["n"]
+    assert stats["backstepping"]["frac_stabilised"] == np.mean(ts.l2T[:n] <= 1e-2)
     for f in ("surfaces.png", "control.png", "l2.png", "open_loop.png", "loss.png"):
         assert (wd / "eval" / f).stat().st_size > 10_000, f
     report = (wd / "report.md").read_text()
