@@ -18,8 +18,8 @@ ROLES = {
     "deeponet": ("deeponet-mod", "deeponet"),
 }
 ORDER = (
-    "backstepping", "sampled-backstepping", "mse", "mod", "finetuned", "deeponet", "kernel-operator",
-    "open-loop",
+    "backstepping", "sampled-backstepping", "mse", "mod", "finetuned", "deeponet",
+    "kernel-operator", "open-loop",
 )
 
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)

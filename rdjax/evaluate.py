@@ -60,8 +60,9 @@ def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]
 
     ``controllers`` maps a name to (controller, control_every) or (controller, control_every,
     gains_fn): gains_fn(params, lam) -> (k1, g1) replaces the solved gains (the kernel-operator
-    baseline runs the exact law on learned gains).  Backstepping is always the reference.  Each controller is its own program, called one after another: jaxlib 0.10.2
-    on the CPU can deadlock when one program runs two closed-loop scans side by side."""
+    baseline runs the exact law on learned gains).  Backstepping is always the reference.  Each
+    controller is its own program, called one after another: jaxlib 0.10.2 on the CPU can
+    deadlock when one program runs two closed-loop scans side by side."""
 
     def ref_one(lam, u0):
         k1, g1 = gains(lam, cfg.kernel)
