@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/$(CONFIG)
 export XLA_PYTHON_CLIENT_PREALLOCATE := false
 
-.PHONY: setup test test-slow bench data train eval finetune all lint clean
+.PHONY: setup test test-slow bench data train eval finetune robustness all lint clean
 
 setup: $(STAMP)
 
@@ -41,6 +41,9 @@ eval: setup
 
 finetune: setup
 	$(BIN)/python -m rdjax finetune --config $(CONFIG) --workdir $(WORKDIR) --overwrite
+
+robustness: setup
+	$(BIN)/python -m rdjax robustness --config $(CONFIG) --workdir $(WORKDIR)
 
 all: data train eval
 

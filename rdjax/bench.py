@@ -1,7 +1,7 @@
 """``make bench``: prints one JSON line {"name", "value", "unit"} per measurement.
 
 Each stage contributes a module with ``run() -> Iterable[dict]``; run one with
-``python -m rdjax.bench core`` (names: core, data, train)."""
+``python -m rdjax.bench core`` (names: core, data, train, speed)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import importlib
 import json
 import sys
 
-_MODULES = {"core": "rdjax.bench_core", "data": "rdjax.bench_data", "train": "rdjax.bench_train"}
+_MODULES = {"core": "rdjax.bench_core", "data": "rdjax.bench_data", "train": "rdjax.bench_train",
+            "speed": "rdjax.bench_speed"}
 
 
 def main(argv=None) -> int:

@@ -126,17 +126,12 @@ def load_controllers(workdir: Path, specs: list[str] | None):
     return found, kop
 
 
-def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log) -> dict:
-    import jax.numpy as jnp
+def build_controllers(cfg, sim, workdir: Path, specs: list[str] | None, log):
+    """({name: (controller, control_every[, gains_fn])}, {name: params}, {name: source path})
+    of the trained models (see load_controllers), the kernel operator if there is one, the open
+    loop and the exact law sampled and held at the learned controllers' period."""
+    from rdjax.simulate import OPEN_LOOP, SAMPLED_BACKSTEPPING
 
-    from rdjax import plots
-    from rdjax.evaluate import evaluate_cases, summary_stats
-    from rdjax.io import atomic_write_json, atomic_write_text
-    from rdjax.lam import chebyshev_lam
-    from rdjax.simulate import OPEN_LOOP, SAMPLED_BACKSTEPPING, SimConfig
-
-    d = cfg.data
-    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
     loaded, kop_path = load_controllers(workdir, specs)
     if not loaded:
         log("note: no trained models found; evaluating backstepping and open loop only")
@@ -165,6 +160,21 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     # the exact law sampled and held at the learned controllers' period: their E_U floor
     periods = sorted({c[1] for c in controllers.values()})
     controllers["sampled-backstepping"] = (SAMPLED_BACKSTEPPING, periods[-1])
+    return controllers, params, sources
+
+
+def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log) -> dict:
+    import jax.numpy as jnp
+
+    from rdjax import plots
+    from rdjax.evaluate import evaluate_cases, summary_stats
+    from rdjax.io import atomic_write_json, atomic_write_text
+    from rdjax.lam import chebyshev_lam
+    from rdjax.simulate import SimConfig
+
+    d = cfg.data
+    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    controllers, params, sources = build_controllers(cfg, sim, workdir, specs, log)
     out = workdir / "eval"
     out.mkdir(parents=True, exist_ok=True)
 

@@ -19,10 +19,14 @@ import numpy as np
 
 from rdjax.errors import UserError
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 def _tmp_in(path: Path, suffix: str):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
     return fd, Path(tmp)
 
 

@@ -21,6 +21,7 @@ COLORS = {
     "open-loop": "tab:gray",
     "finetuned": "tab:purple",
     "sampled-backstepping": "tab:orange",
+    "kernel-operator": "tab:brown",
 }
 LABELS = {
     "backstepping": "backstepping",
@@ -30,6 +31,7 @@ LABELS = {
     "open-loop": "open loop",
     "finetuned": "DeepONet-LSTM (closed-loop fine-tuned)",
     "sampled-backstepping": "backstepping, sampled and held",
+    "kernel-operator": "kernel operator (learned k1, g1; exact law)",
 }
 
 
@@ -117,5 +119,20 @@ def training_losses(histories: dict[str, list[dict]], path: Path) -> None:
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss (normalised units)")
     ax.set_title("Training and validation loss")
+    ax.legend(fontsize=7)
+    save(fig, path)
+
+
+def l2T_vs_nu(nus, l2T: dict[str, np.ndarray], path: Path, *, lo: float, hi: float) -> None:
+    fig, ax = plt.subplots(figsize=(7.0, 4.0))
+    for name, v in l2T.items():
+        v = np.where(np.isfinite(v), v, 1e30)
+        ax.semilogy(nus, np.maximum(v, 1e-300), "o-", color=COLORS.get(name),
+                    label=LABELS.get(name, name), lw=1.0, ms=4)
+    ax.axvspan(lo, hi, color="0.92", zorder=0, label="training range of nu")
+    ax.axhline(1e-2, color="0.5", lw=0.8, ls="--")
+    ax.set_xlabel("nu")
+    ax.set_ylabel("||u(., T)||_L2")
+    ax.set_title("Final state norm across nu (u0 = sin(pi x))")
     ax.legend(fontsize=7)
     save(fig, path)
