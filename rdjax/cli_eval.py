@@ -16,6 +16,7 @@ ROLES = {
     "mse": ("deeponet-lstm-mse", "neural"),
     "mod": ("deeponet-lstm-mod", "neural"),
     "deeponet": ("deeponet-mod", "deeponet"),
+    "finetuned": ("deeponet-lstm-finetuned", "neural"),
 }
 ORDER = (
     "backstepping", "sampled-backstepping", "mse", "mod", "finetuned", "deeponet",
@@ -38,7 +39,7 @@ PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
 def _role_of(spec: str) -> tuple[str, str]:
     if "=" in spec:
         role, path = spec.split("=", 1)
-        if role not in (*ROLES, "finetuned", "kernel-operator"):
+        if role not in (*ROLES, "kernel-operator"):
             raise UserError(
                 f"--checkpoint {spec}: unknown role {role!r}; use mse, mod, deeponet, finetuned "
                 f"or kernel-operator"

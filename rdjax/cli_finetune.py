@@ -82,7 +82,8 @@ def register(subparsers) -> None:
                    help="output model (default <workdir>/models/deeponet-lstm-finetuned)")
     p.add_argument("--steps", type=int, default=200, help="optimiser steps (default 200)")
     p.add_argument("--batch", type=int, default=8, help="closed loops per step (default 8)")
-    p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (default 2e-4)")
+    p.add_argument("--lr", type=float, default=3e-5,
+                   help="peak learning rate (default 3e-5; 2e-4 destabilised the quick model)")
     p.add_argument("--T", type=float, default=1.0,
                    help="horizon of the training closed loops in s (default 1; truncation "
                    "bounds cost and memory)")

@@ -55,7 +55,7 @@ class ModelConfig:
 class TrainConfig:
     epochs: int = 60
     batch_size: int = 64
-    lr: float = 2e-3
+    lr: float = 1e-3  # 2e-3 blew the paper-size LSTM up at epoch 9 (loss x100, no recovery)
     lr_final_frac: float = 0.02  # cosine decay to lr * lr_final_frac
     warmup_epochs: int = 2
     clip_norm: float = 1.0

@@ -41,7 +41,7 @@ from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 class FinetuneConfig:
     steps: int = 300
     batch: int = 16
-    lr: float = 2e-4
+    lr: float = 3e-5  # 2e-4 destabilised the quick model within 20 steps (val x170)
     clip_norm: float = 1.0
     w_tail: float = 2e-3
     w_effort: float = 0.0
