@@ -79,6 +79,15 @@ def control_inputs(t, Us: dict[str, np.ndarray], path: Path, *, title: str) -> N
     sel = t >= 0.15 * t[-1]
     for name, U in Us.items():
         ins.plot(t[sel], U[sel], color=COLORS.get(name), lw=1.0)
+    # scale the inset to the controllers that track backstepping (the ablation and unstable
+    # runs would otherwise hide the differences that matter)
+    ref = Us.get("backstepping")
+    if ref is not None:
+        span = max(np.max(np.abs(ref[sel])), 1e-12)
+        close = [U[sel] for U in Us.values() if np.max(np.abs(U[sel])) <= 5 * span]
+        lo, hi = min(np.min(c) for c in close), max(np.max(c) for c in close)
+        pad = 0.1 * (hi - lo + 1e-12)
+        ins.set_ylim(lo - pad, hi + pad)
     ins.set_title("magnified: t >= %.2f s" % (0.15 * t[-1]), fontsize=7)
     ins.tick_params(labelsize=6)
     save(fig, path)
