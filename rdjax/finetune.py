@@ -119,7 +119,11 @@ def finetune(
     controller, params = loaded.controller, loaded.params
     every = int(round(loaded.dt_sample / sim.dt_sample))
     loss = make_loss(controller, sim, every, fc)
-    sched = optax.cosine_decay_schedule(fc.lr, fc.steps, alpha=0.05)
+    # a linear warm-up: a fresh Adam moves every weight by ~lr from the first step, which
+    # destabilised an already fine-tuned paper model within 25 steps (val norm u(T) 7e-5 -> 6e13)
+    warm = max(1, min(50, fc.steps // 10))
+    sched = optax.warmup_cosine_decay_schedule(0.0, fc.lr, warm, max(fc.steps, warm + 1),
+                                               end_value=0.05 * fc.lr)
     tx = optax.chain(optax.clip_by_global_norm(fc.clip_norm), optax.adam(sched))
     net, norm = params["net"], params["norm"]
     opt = tx.init(net)
