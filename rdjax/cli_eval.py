@@ -168,13 +168,13 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     import jax.numpy as jnp
 
     from rdjax import plots
+    from rdjax.data import validate
     from rdjax.evaluate import evaluate_cases, summary_stats
     from rdjax.io import atomic_write_json, atomic_write_text
     from rdjax.lam import chebyshev_lam
-    from rdjax.simulate import SimConfig
 
     d = cfg.data
-    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    sim = validate(d)  # the simulator the data config implies
     controllers, params, sources = build_controllers(cfg, sim, workdir, specs, log)
     out = workdir / "eval"
     out.mkdir(parents=True, exist_ok=True)

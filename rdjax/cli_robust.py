@@ -14,17 +14,17 @@ def cmd_robustness(args) -> None:
     from rdjax import plots
     from rdjax.cli_eval import build_controllers
     from rdjax.config import get_config
+    from rdjax.data import validate
     from rdjax.errors import UserError
     from rdjax.io import atomic_write_json, atomic_write_text
     from rdjax.robustness import markdown, run_study
-    from rdjax.simulate import SimConfig
 
     cfg = get_config(args.config)
     workdir = Path(args.workdir or f"runs/{cfg.name}")
     if not args.T > 0:
         raise UserError(f"--T must be > 0, got {args.T}")
     d = cfg.data
-    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    sim = validate(d)  # the simulator the data config implies
     log = lambda s: print(s, file=sys.stderr, flush=True)
     controllers, params, sources = build_controllers(cfg, sim, workdir, args.checkpoint, log)
     t0 = time.perf_counter()

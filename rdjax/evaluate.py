@@ -52,11 +52,17 @@ def compare(tr, ref, cfg: SimConfig) -> Metrics:
     return Metrics(l2T=tr.l2[-1], E_u=E_u, E_U=E_U, max_abs_U=jnp.max(jnp.abs(tr.U)))
 
 
-def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]]):
+def _no_fields(tr):
+    return tr._replace(u_xt=None, uhat_xt=None)
+
+
+def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]], *,
+                   keep_fields: bool = True):
     """Jitted, vmapped functions for a batch of cases (leading axis):
 
         reference(lams, u0s) -> (k1, g1, backstepping Trajectory with fields)
-        run[name](lams, k1, g1, u0s, params, ref) -> (Metrics, Trajectory with fields)
+        run[name](lams, k1, g1, u0s, params, ref) -> (Metrics, Trajectory, with fields only
+                                                      if keep_fields)
 
     ``controllers`` maps a name to (controller, control_every) or (controller, control_every,
     gains_fn): gains_fn(params, lam) -> (k1, g1) replaces the solved gains (the kernel-operator
@@ -78,7 +84,7 @@ def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]
                 params = None
             tr = simulate_with_gains(lam, k1, g1, u0, cfg=c, controller=ctrl, params=params,
                                      save_fields=True)
-            return compare(tr, ref, cfg), tr
+            return compare(tr, ref, cfg), tr if keep_fields else _no_fields(tr)
 
         return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0)))
 
@@ -101,11 +107,8 @@ def evaluate_cases(
 
     Returns ({name: Metrics of arrays (N,)}, trajectories) where trajectories (fields included
     only with keep_fields) are numpy arrays with leading axis N; "backstepping" is included."""
-    reference, runs = make_evaluator(cfg, controllers)
+    reference, runs = make_evaluator(cfg, controllers, keep_fields=keep_fields)
     self_compare = jax.jit(jax.vmap(lambda r: compare(r, r, cfg)))
-
-    def strip(tr):
-        return tr if keep_fields else tr._replace(u_xt=None, uhat_xt=None)
 
     n = lams.shape[0]
     out_m, out_t = [], []
@@ -121,9 +124,9 @@ def evaluate_cases(
         ms, ts = {}, {}
         for name, run in runs.items():
             m, tr = run(lb, k1, g1, ub, params.get(name), ref)
-            ms[name], ts[name] = jax.tree.map(cut, m), jax.tree.map(cut, strip(tr))
+            ms[name], ts[name] = jax.tree.map(cut, m), jax.tree.map(cut, tr)
         ms["backstepping"] = jax.tree.map(cut, self_compare(ref))
-        ts["backstepping"] = jax.tree.map(cut, strip(ref))
+        ts["backstepping"] = jax.tree.map(cut, ref if keep_fields else _no_fields(ref))
         out_m.append(ms)
         out_t.append(ts)
         if progress is not None:
