@@ -18,7 +18,7 @@ from rdjax.errors import UserError
 
 # Stage modules each expose ``register(subparsers)``; they add their own commands.
 _STAGE_MODULES = ("rdjax.cli_data", "rdjax.cli_train", "rdjax.cli_eval", "rdjax.cli_finetune",
-                  "rdjax.cli_kernel_op", "rdjax.cli_robust")
+                  "rdjax.cli_kernel_op", "rdjax.cli_robust", "rdjax.cli_dagger")
 
 
 class _Parser(argparse.ArgumentParser):

@@ -17,9 +17,10 @@ ROLES = {
     "mod": ("deeponet-lstm-mod", "neural"),
     "deeponet": ("deeponet-mod", "deeponet"),
     "finetuned": ("deeponet-lstm-finetuned", "neural"),
+    "dagger": ("deeponet-lstm-dagger", "neural"),
 }
 ORDER = (
-    "backstepping", "sampled-backstepping", "mse", "mod", "finetuned", "deeponet",
+    "backstepping", "sampled-backstepping", "mse", "mod", "dagger", "finetuned", "deeponet",
     "kernel-operator", "open-loop",
 )
 
@@ -41,8 +42,8 @@ def _role_of(spec: str) -> tuple[str, str]:
         role, path = spec.split("=", 1)
         if role not in (*ROLES, "kernel-operator"):
             raise UserError(
-                f"--checkpoint {spec}: unknown role {role!r}; use mse, mod, deeponet, finetuned "
-                f"or kernel-operator"
+                f"--checkpoint {spec}: unknown role {role!r}; use mse, mod, deeponet, dagger, "
+                f"finetuned or kernel-operator"
             )
         return role, path
     name = Path(spec.rstrip("/")).name
@@ -50,6 +51,8 @@ def _role_of(spec: str) -> tuple[str, str]:
         return "kernel-operator", spec
     if "finetune" in name:
         return "finetuned", spec
+    if "dagger" in name:
+        return "dagger", spec
     if "mse" in name:
         return "mse", spec
     if "deeponet-mod" in name or name.endswith("deeponet"):
@@ -306,7 +309,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--checkpoint", action="append", metavar="[ROLE=]DIR",
         help="model directory to evaluate instead of <workdir>/models/*; ROLE is mse, mod, "
-        "deeponet or finetuned (guessed from the folder name if left out); repeatable",
+        "deeponet, dagger, finetuned or kernel-operator (guessed from the folder name if left "
+        "out); repeatable",
     )
     p.add_argument("--no-test-split", action="store_true",
                    help="skip the held-out test-split statistics")

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from rdjax.errors import UserError
+from rdjax.io import atomic_dir
 
 
 def cmd_finetune(args) -> None:
@@ -41,8 +42,14 @@ def cmd_finetune(args) -> None:
         raise UserError(f"--T {args.T} is not a whole number of control periods")
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
     x = sim.x
+    for name in ("w_imit", "w_track", "w_tail", "w_effort"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     fc = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                        n_val=args.n_val)
+                        n_val=args.n_val, w_imit=args.w_imit, w_track=args.w_track,
+                        w_tail=args.w_tail, w_effort=args.w_effort,
+                        detach_plant=args.detach_plant)
     fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
 
     def log(rec, _net):
@@ -54,17 +61,18 @@ def cmd_finetune(args) -> None:
         (va.lam, np.asarray(initial_condition(va.u0_coeffs, x))),
         sim=sim, fc=fc, on_eval=log,
     )
-    if out.exists():
-        shutil.rmtree(out)
-    save_finetuned(src, out, net, hist, fc)
-    for f in ("config.json", "history.jsonl", "loss.png"):
-        if (src / f).is_file():
-            shutil.copy2(src / f, out / f)
+    with atomic_dir(out) as tmp:
+        save_finetuned(src, tmp, net, hist, fc)
+        for f in ("config.json", "history.jsonl", "loss.png"):
+            if (src / f).is_file():
+                shutil.copy2(src / f, tmp / f)
     print(f"fine-tuned {args.steps} steps in {sec:.0f} s; best validation objective "
           f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
 
 
 def register(subparsers) -> None:
+    from rdjax.finetune import FinetuneConfig
+
     p = subparsers.add_parser(
         "finetune",
         help="fine-tune a trained DeepONet-LSTM in closed loop (gradients through the scan)",
@@ -88,6 +96,20 @@ def register(subparsers) -> None:
                    help="horizon of the training closed loops in s (default 1; truncation "
                    "bounds cost and memory)")
     p.add_argument("--n-val", type=int, default=32, help="validation closed loops (default 32)")
+    p.add_argument("--w-imit", type=float, default=FinetuneConfig.w_imit,
+                   help=f"weight of closed-loop E_U^2 against the backstepping run (default "
+                   f"{FinetuneConfig.w_imit})")
+    p.add_argument("--w-track", type=float, default=FinetuneConfig.w_track,
+                   help=f"weight of the on-policy expert term, U against the backstepping law "
+                   f"on the network's own observer state (default {FinetuneConfig.w_track})")
+    p.add_argument("--detach-plant", action="store_true",
+                   help="no gradient through the plant: the network sees stop_gradient(p) "
+                   "(with --w-imit 0 --w-track 1: DAgger on the network's own closed loop)")
+    p.add_argument("--w-tail", type=float, default=FinetuneConfig.w_tail,
+                   help=f"weight of the log late-state penalty (default {FinetuneConfig.w_tail}; "
+                   "0: closed-loop imitation only)")
+    p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
+                   help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_finetune)

@@ -5,14 +5,13 @@ training lam; `rdjax eval` then runs it beside the DeepONet-LSTM."""
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
 from rdjax.errors import UserError
+from rdjax.io import atomic_dir
 
 DIRNAME = "kernel-operator"
 
@@ -72,9 +71,7 @@ def cmd_kernel_operator(args) -> None:
     op = train_kernel_operator(lt, kt, gt, lv, kv, gv, cfg=kc, progress=progress)
     pk, pg = jax.jit(op.gains)(lv)
     ek, eg = relative_errors(np.asarray(pk), kv), relative_errors(np.asarray(pg), gv)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
-    try:
+    with atomic_dir(out) as tmp:
         save_kernel_operator(tmp, op)
         meta = json.loads((tmp / "kernel_operator.json").read_text())
         meta["data_config"] = asdict(cfg.data)
@@ -82,13 +79,6 @@ def cmd_kernel_operator(args) -> None:
                        "g1_rel_err_median": float(np.median(eg)), "g1_rel_err_max": float(eg.max()),
                        "n_lam": int(len(lv))}
         (tmp / "kernel_operator.json").write_text(json.dumps(meta, indent=2))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.chmod(0o755)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     print(f"kernel operator: {op.n_params} parameters, {len(lt)} training lam, "
           f"{op.train_seconds:.1f} s; validation ({len(lv)} lam) max|err|/max|ref|: "
           f"k1 median {np.median(ek):.2e} max {ek.max():.2e}, g1 median {np.median(eg):.2e} "

@@ -99,6 +99,9 @@ class Config:
 
 PRESETS: dict[str, Config] = {
     "paper": Config(name="paper"),
+    # the paper's data and network with the controller at the data rate (1 ms, 2000 samples):
+    # half the zero-order-hold floor of the 2 ms "paper" controller, at twice the training cost
+    "paper-1ms": Config(name="paper-1ms", train=TrainConfig(stride=1)),
     "quick": Config(
         name="quick",
         data=DataConfig(n_lam=100, n_ic=4, chunk_lam=50),

@@ -4,10 +4,18 @@ Starting from a supervised model, the network weights are optimised by backpropa
 through the whole closed loop (plant + observer + neural controller, ``lax.scan`` with the
 LSTM stepped inside) over (lam, u0) pairs sampled from the training split:
 
-    L = mean over cases of   E_U^2                                  (imitation, in closed loop)
+    L = mean over cases of   w_imit E_U^2                           (imitation, in closed loop)
+                           + w_track int (U - sg(U_obs))^2 dt / int U_bs^2 dt
+                                                                    (on-policy expert)
                            + w_tail * log10( int_{T/2}^T ||u||^2 dt / int_0^T ||u_bs||^2 dt
                                              + eps )                (drive the late state to 0)
                            + w_effort * int U^2 dt / int U_bs^2 dt  (control effort)
+
+U_obs = int k1 uhat is what backstepping would apply on the network's own closed loop (its
+observer runs driven by the applied U); sg is stop-gradient.  The tracking term is DAgger's
+on-policy imitation done through the differentiable scan: it vanishes exactly when the
+network applies the backstepping law along its own trajectory (the loop is then the
+backstepping loop), and unlike E_U it never compares with a trajectory the network has left.
 
 E_U = ||U_nn - U_bs|| / ||U_bs|| is measured on the network's *own* closed-loop trajectory
 (not teacher-forced), so the optimiser sees what the evaluation sees.  The backstepping
@@ -43,32 +51,60 @@ class FinetuneConfig:
     batch: int = 16
     lr: float = 3e-5  # 2e-4 destabilised the quick model within 20 steps (val x170)
     clip_norm: float = 1.0
+    w_imit: float = 1.0
+    w_track: float = 0.0
     w_tail: float = 2e-3
     w_effort: float = 0.0
+    detach_plant: bool = False  # the network sees stop_gradient(p): no gradient through the
+    #                             plant (DAgger: teacher-forced on its own closed loop's p)
     tail_eps: float = 1e-14
     val_every: int = 25
     n_val: int = 48
     seed: int = 0
 
 
-def _objective(U, l2, U_bs, l2_bs, dt, fc: FinetuneConfig):
+def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     n = l2.shape[-1]
     trap = lambda f: dt * (jnp.sum(f, -1) - 0.5 * (f[..., 0] + f[..., -1]))
-    E_U2 = trap((U - U_bs) ** 2) / trap(U_bs**2)
+    ref = trap(U_bs**2)
+    E_U2 = trap((U - U_bs) ** 2) / ref
+    track = trap((U - jax.lax.stop_gradient(U_obs)) ** 2) / ref
     tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs**2)
-    effort = trap(U**2) / trap(U_bs**2)
+    effort = trap(U**2) / ref
     tail_term = jnp.log10(tail + fc.tail_eps)
-    total = E_U2 + fc.w_tail * tail_term + fc.w_effort * effort
-    return total, {"E_U": jnp.sqrt(E_U2), "tail": tail, "l2T": l2[..., -1]}
+    total = (fc.w_imit * E_U2 + fc.w_track * track + fc.w_tail * tail_term
+             + fc.w_effort * effort)
+    return total, {"E_U": jnp.sqrt(E_U2), "track": jnp.sqrt(track), "tail": tail,
+                   "l2T": l2[..., -1]}
+
+
+@dataclass(frozen=True)
+class DetachedInput:
+    """A controller that sees its measurement through stop_gradient: the closed loop runs as
+    before, but gradients reach the weights only through the network's own recurrence."""
+
+    inner: object
+
+    @property
+    def feedback(self):
+        return self.inner.feedback
+
+    def init(self, params, lam):
+        return self.inner.init(params, lam)
+
+    def step(self, params, state, p):
+        return self.inner.step(params, state, jax.lax.stop_gradient(p))
 
 
 def make_loss(controller, sim: SimConfig, every: int, fc: FinetuneConfig):
     ncfg = replace(sim, control_every=every)
+    if fc.detach_plant:
+        controller = DetachedInput(controller)
 
     def case(net, norm, lam, u0, ref):
         tr = simulate_with_gains(lam, ref.k1, ref.g1, u0, cfg=ncfg, controller=controller,
                                  params={"net": net, "norm": norm}, remat=True)
-        return _objective(tr.U, tr.l2, ref.U, ref.l2, sim.dt_sample, fc)
+        return _objective(tr.U, tr.l2, tr.U_obs, ref.U, ref.l2, sim.dt_sample, fc)
 
     def loss(net, norm, lams, u0s, refs):
         tot, aux = jax.vmap(case, in_axes=(None, None, 0, 0, 0))(net, norm, lams, u0s, refs)
@@ -149,6 +185,7 @@ def finetune(
     v0, aux0 = validate(net)
     best = (v0, net)
     history = [{"step": 0, "val": v0, "val_E_U_median": float(np.median(aux0["E_U"])),
+                "val_track_median": float(np.median(aux0["track"])),
                 "val_l2T_max": float(np.max(aux0["l2T"]))}]
     if on_eval:
         on_eval(history[-1], net)
@@ -165,6 +202,7 @@ def finetune(
             v, aux = validate(net)
             rec = {"step": s, "train": float(val), "val": v,
                    "val_E_U_median": float(np.median(aux["E_U"])),
+                   "val_track_median": float(np.median(aux["track"])),
                    "val_l2T_max": float(np.max(aux["l2T"])),
                    "seconds": time.perf_counter() - t0}
             history.append(rec)

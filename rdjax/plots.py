@@ -20,6 +20,7 @@ COLORS = {
     "deeponet": "tab:green",
     "open-loop": "tab:gray",
     "finetuned": "tab:purple",
+    "dagger": "tab:pink",
     "sampled-backstepping": "tab:orange",
     "kernel-operator": "tab:brown",
 }
@@ -30,6 +31,7 @@ LABELS = {
     "deeponet": "DeepONet, no memory (ablation)",
     "open-loop": "open loop",
     "finetuned": "DeepONet-LSTM (closed-loop fine-tuned)",
+    "dagger": "DeepONet-LSTM (modified loss + DAgger)",
     "sampled-backstepping": "backstepping, sampled and held",
     "kernel-operator": "kernel operator (learned k1, g1; exact law)",
 }

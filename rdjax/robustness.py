@@ -34,7 +34,7 @@ NOMINAL_NUS = (4.3, 6.5, 8.8)
 OUTSIDE_NUS = (3.0, 3.5, 9.5, 10.0)
 NOISE_SIGMAS = (0.01, 0.1, 0.5)
 STABLE_TOL = 1e-2
-ORDER = ("backstepping", "sampled-backstepping", "mse", "mod", "finetuned", "deeponet",
+ORDER = ("backstepping", "sampled-backstepping", "mse", "mod", "dagger", "finetuned", "deeponet",
          "kernel-operator", "open-loop")
 
 

@@ -156,6 +156,10 @@ class Trajectory(NamedTuple):
     uT: jax.Array  # (nx,) u(x, T) on the equispaced grid
     u_xt: jax.Array | None = None  # (n+1, nx) with save_fields
     uhat_xt: jax.Array | None = None
+    # (n+1,) the backstepping law on the current observer state, int k1 uhat(., t_k) with
+    # uhat(1) = the value it would set: what backstepping would apply now.  Equal to U under
+    # backstepping; under any other controller the on-policy expert label (rdjax.finetune)
+    U_obs: jax.Array | None = None
 
 
 class _Ops(NamedTuple):
@@ -195,6 +199,7 @@ class Propagator(NamedTuple):
     Kc: jax.Array  # (2m,)  U = Kc z + Kv * (Ks z_k + v_k), the bracket held over a period
     Kv: jax.Array  # ()     coefficient of the held part (1 unless the law contains U itself)
     Ks: jax.Array  # (2m,)  sampled (held) linear law
+    Kobs: jax.Array  # (2m,)  the backstepping law on the observer state (Trajectory.U_obs)
 
 
 def build_propagator(
@@ -237,7 +242,8 @@ def build_propagator(
     aug = jnp.zeros((2 * m + 1, 2 * m + 1), lam.dtype)
     aug = aug.at[: 2 * m, : 2 * m].set(Acl * dt).at[: 2 * m, 2 * m].set(Bv * dt)
     E = jax.scipy.linalg.expm(aug)
-    return Propagator(Phi=E[: 2 * m, : 2 * m], Gamma=E[: 2 * m, 2 * m], Kc=Kc, Kv=Kv, Ks=Ks)
+    return Propagator(Phi=E[: 2 * m, : 2 * m], Gamma=E[: 2 * m, 2 * m], Kc=Kc, Kv=Kv, Ks=Ks,
+                      Kobs=jnp.concatenate([zero, row]))
 
 
 def _l2(w_int, w_N, v_int, v_N):
@@ -281,6 +287,7 @@ def simulate_with_gains(
             l2=_l2(w_int, o.w_N, u, U),
             l2hat=_l2(w_int, o.w_N, uh, U),
             l2err=_l2(w_int, o.w_N, uh - u, jnp.zeros((), dtype)),
+            U_obs=prop.Kobs @ z,
         )
         if save_fields:
             out["u_xt"] = full(u, U)
@@ -332,6 +339,7 @@ def simulate_with_gains(
         uT=uT,
         u_xt=outs.get("u_xt"),
         uhat_xt=outs.get("uhat_xt"),
+        U_obs=outs["U_obs"],
     )
 
 

@@ -868,13 +868,16 @@ def train_model(
     data: dict[str, Sequences] | None = None,
     callback: Callback | None = None,
     devices=None,
+    init=None,
 ) -> TrainResult:
     """Train (or resume training of) one model; writes ``model_dir(workdir, kind, loss)``.
 
     ``data`` maps "train" and "val" to ``Sequences`` (already subsampled by train.stride); by
     default both splits are read from ``<workdir>/data`` with ``rdjax.data.load_split``.
     ``callback(event, info)`` receives "start", "step" and "epoch" events (the CLI's progress
-    bar); library code prints nothing."""
+    bar); library code prints nothing.  ``init = (params, normaliser)`` starts a new model
+    directory from those weights and that normaliser instead of a fresh initialisation
+    (rdjax.dagger: each aggregation round continues from the previous round's model)."""
     kind, loss = model_kind(kind), loss_kind(loss)
     t_cfg = cfg.train
     n_epochs = t_cfg.epochs if epochs is None else int(epochs)
@@ -949,6 +952,9 @@ def train_model(
         start_epoch, step = int(meta["epoch"]), int(meta["step"])
         best_val, best_epoch = float(meta["best_val"]), int(meta["best_epoch"])
         history = _read_history(hist_path, start_epoch)
+    elif init is not None:
+        params, nrm = init
+        opt_state = _jit_init(tx)(params)
     else:
         nrm = fit_normaliser(  # the data set's training split only
             tr_bs.lam, tr_bs.p, tr_bs.U, n_sensors=cfg.model.n_sensors, dt=dt,

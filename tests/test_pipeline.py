@@ -105,3 +105,32 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch", "1",
               "--T", "0.5", "--n-val", "1", "--out", out, check=False)
     assert r.returncode == 2 and "--overwrite" in r.stderr
+
+
+def test_dagger_writes_a_loadable_model_or_nothing(run_dir, tmp_path):
+    wd, _ = run_dir
+    out = tmp_path / "dg"
+    r = rdjax("dagger", "--config", "tiny", "--workdir", wd, "--rounds", "2", "--epochs", "1",
+              "--cl-cases", "2", "--out", out, check=False)
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name != "dg"]
+    assert leftovers == [], leftovers
+    if r.returncode == 0:
+        rec = json.loads((out / "dagger.json").read_text())
+        rounds = rec["rounds"]
+        assert [x["round"] for x in rounds] == [0, 1, 2] and rec["best_round"] in (1, 2)
+        best = rounds[rec["best_round"]]
+        assert (best["cl_score"], best["cl_E_U_median"]) < (rounds[0]["cl_score"],
+                                                            rounds[0]["cl_E_U_median"])
+        # the aggregate grows by the kept rollouts of each round
+        assert rounds[2]["n_train"] == rounds[1]["n_train"] + rounds[2]["rollouts_kept"]
+        from rdjax.neural import load_neural_controller
+
+        assert load_neural_controller(out, kind="neural").stride >= 1
+        assert not (out / "rounds").exists()
+    else:  # no round beat the source: one line, exit 2, nothing written
+        assert r.returncode == 2 and "no DAgger round beat" in r.stderr, r.stderr[-2000:]
+        assert not out.exists()
+    bad = rdjax("dagger", "--config", "tiny", "--workdir", wd, "--rounds", "0", "--out",
+                tmp_path / "dg0", check=False)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "dg0").exists()

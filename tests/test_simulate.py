@@ -286,6 +286,28 @@ def test_sampled_backstepping_converges_to_continuous_at_first_order():
     assert 0.8e-2 < errs[1] < 2.0e-2, errs
 
 
+
+def test_U_obs_is_the_backstepping_law_on_the_observer_state():
+    """Trajectory.U_obs = int k1 uhat: equal to U under backstepping at every sample, equal to
+    the held value at the control instants of sampled backstepping, and the observer's law
+    (not zero) under open loop, where U = 0."""
+    from rdjax.simulate import SAMPLED_BACKSTEPPING
+
+    lam = chebyshev_lam(6.5, X)
+    u0 = jnp.asarray(np.sin(np.pi * X))
+    cfg = SimConfig(T=0.3, dt_sample=1e-3)
+    bs = simulate_jit(lam, u0, cfg=cfg, controller=BACKSTEPPING)
+    atol = 1e-12 * float(jnp.max(jnp.abs(bs.U)))
+    np.testing.assert_allclose(bs.U_obs, bs.U, rtol=1e-10, atol=atol)
+    c = SimConfig(T=0.3, dt_sample=1e-3, control_every=4)
+    sb = simulate_jit(lam, u0, cfg=c, controller=SAMPLED_BACKSTEPPING)
+    scale = float(jnp.max(jnp.abs(sb.U)))
+    np.testing.assert_allclose(sb.U_obs[::4], sb.U[::4], rtol=1e-10, atol=1e-12 * scale)
+    assert float(jnp.max(jnp.abs(sb.U_obs[1::4] - sb.U[1::4]))) > 1e-4 * scale  # held between
+    ol = simulate_jit(lam, u0, cfg=cfg, controller=OPEN_LOOP)
+    assert float(jnp.max(jnp.abs(ol.U))) == 0.0 and float(jnp.max(jnp.abs(ol.U_obs))) > 1.0
+
+
 _TWO_SCANS = """
 import rdjax, jax, jax.numpy as jnp, numpy as np
 from rdjax.kernels import gains

@@ -1,0 +1,86 @@
+"""DAgger's expert: the backstepping law as a map p -> U = T[lam, p], applied to the measured
+histories of a closed loop (rdjax.dagger)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rdjax.config import get_config, replace
+from rdjax.dagger import DaggerConfig, _batched, make_labeller, on_policy_sequences
+from rdjax.data import load_split, make_dataset
+from rdjax.simulate import BACKSTEPPING, OPEN_LOOP
+from rdjax.train import subsample
+
+CFG = get_config("tiny")
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    wd = tmp_path_factory.mktemp("dagger")
+    make_dataset(CFG, seed=0, workdir=wd)
+    return load_split(wd, CFG, "train")
+
+
+def test_labels_of_backstepping_histories_are_backstepping_U(split):
+    U = _batched(make_labeller(CFG), (split.lam, split.k1, split.g1, split.p), 4)
+    err = np.linalg.norm(U - split.U, axis=1) / np.linalg.norm(split.U, axis=1)
+    assert err.max() < 5e-3, err  # first-order hold of p between the 1 ms samples
+    assert np.median(err) < 1e-3, err
+
+
+def test_on_policy_sequences_of_the_expert_reproduce_the_data(split):
+    """Rolled out with backstepping itself, the aggregate is the data set's own sequences."""
+    ld = SimpleNamespace(controller=BACKSTEPPING, params=None)
+    seq, keep, p = on_policy_sequences(ld, split, CFG, DaggerConfig(chunk=4))
+    assert keep.all()
+    np.testing.assert_allclose(p, split.p, rtol=1e-9, atol=1e-9 * np.abs(split.p).max())
+    ref = subsample(split.lam, split.p, split.U, stride=CFG.train.stride,
+                    hold_mean=CFG.train.hold_mean)
+    np.testing.assert_array_equal(seq.lam, ref.lam)
+    scale = np.abs(ref.U).max(axis=1, keepdims=True)
+    assert np.max(np.abs(seq.U - ref.U) / scale) < 5e-3
+
+
+def test_runaway_rollouts_are_left_out(split):
+    """Open loop over T = 0.5 grows for the unstable lam; those leave the aggregate."""
+    ld = SimpleNamespace(controller=OPEN_LOOP, params=None)
+    cfg = replace(CFG, train=replace(CFG.train, stride=1))
+    seq, keep, p = on_policy_sequences(ld, split, cfg, DaggerConfig(chunk=4, max_growth=1.0))
+    grew = np.max(np.abs(p), axis=1) > np.max(np.abs(split.p), axis=1)
+    np.testing.assert_array_equal(keep, ~grew)
+    assert grew.any()
+    if seq is not None:
+        assert seq.p.shape[0] == int(keep.sum())
+
+
+def test_digital_backstepping_converges_to_backstepping_at_first_order():
+    """The observer driven by samples of p (rdjax.digital): E_U against the continuous law
+    halves with the period (nu = 6.5: 6.3e-2 at 2 ms, 3.0e-2 at 1 ms measured), and
+    measurement noise reaches it, unlike backstepping's continuous observer."""
+    import jax.numpy as jnp
+
+    from rdjax.digital import DigitalBackstepping
+    from rdjax.lam import chebyshev_lam
+    from rdjax.robustness import NoisyController
+    from rdjax.simulate import SimConfig, simulate_jit
+
+    x = np.linspace(0, 1, 101)
+    lam = chebyshev_lam(6.5, x)
+    u0 = jnp.asarray(np.sin(np.pi * x)).at[-1].set(0.0)
+    base = SimConfig(T=1.0, dt_sample=5e-4)
+    bs = simulate_jit(lam, u0, cfg=base, controller=BACKSTEPPING)
+    errs = []
+    for every in (8, 4, 2):
+        c = replace(base, control_every=every)
+        tr = simulate_jit(lam, u0, cfg=c, controller=DigitalBackstepping(dt=c.dt_control))
+        errs.append(float(jnp.linalg.norm(tr.U - bs.U) / jnp.linalg.norm(bs.U)))
+        assert float(tr.l2[-1]) < 1e-2 * float(tr.l2[0])
+    slopes = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
+    assert np.all(np.abs(slopes - 1.0) < 0.3), (errs, slopes)
+    assert 2e-2 < errs[2] < 4e-2, errs
+    c = replace(base, control_every=2)
+    clean = simulate_jit(lam, u0, cfg=c, controller=DigitalBackstepping(dt=c.dt_control))
+    noisy = simulate_jit(lam, u0, cfg=c,
+                         controller=NoisyController(DigitalBackstepping(dt=c.dt_control), 0.1))
+    assert float(jnp.max(jnp.abs(noisy.U - clean.U))) > 1e-3
