@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from rdjax.errors import UserError
+from rdjax.evaluate import ORDER
 
 # role -> default model directory under <workdir>/models and the controller kind
 ROLES = {
@@ -19,10 +20,6 @@ ROLES = {
     "finetuned": ("deeponet-lstm-finetuned", "neural"),
     "dagger": ("deeponet-lstm-dagger", "neural"),
 }
-ORDER = (
-    "backstepping", "sampled-backstepping", "mse", "mod", "dagger", "finetuned", "deeponet",
-    "kernel-operator", "open-loop",
-)
 
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
     (4.3, "backstepping"): (7.828e-07, None, None),
@@ -164,6 +161,12 @@ def build_controllers(cfg, sim, workdir: Path, specs: list[str] | None, log):
     # the exact law sampled and held at the learned controllers' period: their E_U floor
     periods = sorted({c[1] for c in controllers.values()})
     controllers["sampled-backstepping"] = (SAMPLED_BACKSTEPPING, periods[-1])
+    # ... and implemented digitally: the observer fed the same samples of p as the networks
+    from rdjax.digital import DigitalBackstepping
+
+    controllers["digital-backstepping"] = (
+        DigitalBackstepping(dt=periods[-1] * sim.dt_sample, nx=sim.nx, n_cheb=sim.n_cheb,
+                            kernel=sim.kernel), periods[-1])
     return controllers, params, sources
 
 

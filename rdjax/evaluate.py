@@ -21,6 +21,12 @@ import numpy as np
 from rdjax.kernels import gains
 from rdjax.simulate import BACKSTEPPING, Controller, SimConfig, simulate_with_gains
 
+# the row order of every table (controllers not listed go last)
+ORDER = (
+    "backstepping", "sampled-backstepping", "digital-backstepping", "mse", "mod", "dagger",
+    "finetuned", "deeponet", "kernel-operator", "open-loop",
+)
+
 
 class Metrics(NamedTuple):
     l2T: jax.Array

@@ -21,6 +21,7 @@ COLORS = {
     "open-loop": "tab:gray",
     "finetuned": "tab:purple",
     "dagger": "tab:pink",
+    "digital-backstepping": "tab:olive",
     "sampled-backstepping": "tab:orange",
     "kernel-operator": "tab:brown",
 }
@@ -32,6 +33,7 @@ LABELS = {
     "open-loop": "open loop",
     "finetuned": "DeepONet-LSTM (closed-loop fine-tuned)",
     "dagger": "DeepONet-LSTM (modified loss + DAgger)",
+    "digital-backstepping": "backstepping, observer fed samples of p",
     "sampled-backstepping": "backstepping, sampled and held",
     "kernel-operator": "kernel operator (learned k1, g1; exact law)",
 }

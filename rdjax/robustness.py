@@ -6,9 +6,10 @@ backstepping on the same plant, grid and solver:
     nu           nu = 3, 3.5, 9.5, 10: outside the training range [4, 9] (u0 = sin(pi x))
     ic           unseen initial conditions (the training family is 6 decaying sine modes):
                  a bump 16 x^2 (1 - x)^2, 4 x (1 - x) e^x, and 0.5 sin(8 pi x)
-    noise        p_j + N(0, sigma^2) read by the sampled (neural) controllers, sigma = 0.01,
-                 0.1, 0.5 (p(0) = pi for sin(pi x)); backstepping's continuous observer and
-                 the sampled exact law are noise-free in this simulator
+    noise        p_j + N(0, sigma^2) read by the sampled controllers (the networks and digital
+                 backstepping, whose observer is fed the same samples), sigma = 0.01, 0.1,
+                 0.5 (p(0) = pi for sin(pi x)); backstepping's continuous observer and the
+                 sampled exact law (continuous observer) cannot see it
     period       the learned controllers held for twice their training period
     horizon      T = 5 s (practical stability: ||u|| settles at a level set by the
                  approximation error, paper Theorem 2); reported with max ||u|| over [T-1, T]
@@ -26,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rdjax.evaluate import evaluate_cases
+from rdjax.evaluate import ORDER, evaluate_cases
 from rdjax.lam import chebyshev_lam
 from rdjax.simulate import Controller, Feedback, SimConfig
 
@@ -34,8 +35,6 @@ NOMINAL_NUS = (4.3, 6.5, 8.8)
 OUTSIDE_NUS = (3.0, 3.5, 9.5, 10.0)
 NOISE_SIGMAS = (0.01, 0.1, 0.5)
 STABLE_TOL = 1e-2
-ORDER = ("backstepping", "sampled-backstepping", "mse", "mod", "dagger", "finetuned", "deeponet",
-         "kernel-operator", "open-loop")
 
 
 class NoisyState(NamedTuple):
