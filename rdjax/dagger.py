@@ -146,7 +146,7 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
     loaded = load_neural_controller(source, kind="neural")
     meta, _ = read_meta(find_checkpoint_root(source), "best") or read_meta(
         find_checkpoint_root(source), "latest")
-    check_config(meta.get("config", {}), cfg, what=f"the model in {source}")
+    check_config(meta.get("config", {}), cfg, what=f"the model in {source}", resume=False)
     ts = load_split(workdir, cfg, "train")
     base = subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean)
     data = {"val": load_sequences(workdir, cfg, "val"),

@@ -620,10 +620,14 @@ _MATCH_KEYS = {
 }
 
 
-def check_config(stored: dict, cfg: Config, *, what: str) -> None:
-    """UserError naming the first field where a checkpoint's config differs from cfg."""
+def check_config(stored: dict, cfg: Config, *, what: str, resume: bool = True) -> None:
+    """UserError naming the first field where a checkpoint's config differs from cfg.
+    ``resume=False`` checks only what defines the trained function (not how the best
+    checkpoint was selected), for stages that start a new model from it (rdjax.dagger)."""
     cur = to_dict(cfg)
     for section, keys in _MATCH_KEYS.items():
+        if not resume and keys is not None:
+            keys = tuple(k for k in keys if k != "cl_val_every")
         if section not in stored:
             raise UserError(f"{what} has no {section!r} section in its stored config")
         if keys is None:

@@ -84,3 +84,18 @@ def test_digital_backstepping_converges_to_backstepping_at_first_order():
     noisy = simulate_jit(lam, u0, cfg=c,
                          controller=NoisyController(DigitalBackstepping(dt=c.dt_control), 0.1))
     assert float(jnp.max(jnp.abs(noisy.U - clean.U))) > 1e-3
+
+
+def test_a_dagger_model_can_seed_another_round_but_not_a_resume():
+    """DAgger stores cl_val_every=1: how checkpoints were selected, not what was trained."""
+    from rdjax.config import to_dict
+    from rdjax.errors import UserError
+    from rdjax.train import check_config
+
+    stored = to_dict(replace(CFG, train=replace(CFG.train, cl_val_every=1, lr=3e-5)))
+    check_config(stored, CFG, what="m", resume=False)
+    with pytest.raises(UserError, match="cl_val_every"):
+        check_config(stored, CFG, what="m")
+    other = to_dict(replace(CFG, train=replace(CFG.train, stride=CFG.train.stride + 1)))
+    with pytest.raises(UserError, match="stride"):
+        check_config(other, CFG, what="m", resume=False)
