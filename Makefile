@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/$(CONFIG)
 export XLA_PYTHON_CLIENT_PREALLOCATE := false
 
-.PHONY: setup test test-slow bench data train eval finetune robustness all lint clean
+.PHONY: setup test test-slow bench data train eval dagger finetune robustness all lint clean
 
 setup: $(STAMP)
 
@@ -38,6 +38,9 @@ train: setup
 
 eval: setup
 	$(BIN)/python -m rdjax eval --config $(CONFIG) --workdir $(WORKDIR)
+
+dagger: setup
+	$(BIN)/python -m rdjax dagger --config $(CONFIG) --workdir $(WORKDIR) --overwrite
 
 finetune: setup
 	$(BIN)/python -m rdjax finetune --config $(CONFIG) --workdir $(WORKDIR) --overwrite

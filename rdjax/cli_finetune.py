@@ -24,7 +24,12 @@ def cmd_finetune(args) -> None:
 
     cfg = get_config(args.config)
     workdir = Path(args.workdir or f"runs/{cfg.name}")
-    src = Path(args.source or workdir / "models" / "deeponet-lstm-mod")
+    if args.source:
+        src = Path(args.source)
+    else:  # the DAgger model where `rdjax dagger` made one, else the supervised one
+        src = workdir / "models" / "deeponet-lstm-dagger"
+        if not src.is_dir():
+            src = workdir / "models" / "deeponet-lstm-mod"
     out = Path(args.out or workdir / "models" / "deeponet-lstm-finetuned")
     if args.steps < 1 or args.batch < 1:
         raise UserError("--steps and --batch must be >= 1")
@@ -85,7 +90,8 @@ def register(subparsers) -> None:
     p.add_argument("--config", default="quick", help="config preset (quick, paper, tiny)")
     p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
     p.add_argument("--from", dest="source", default=None,
-                   help="model to start from (default <workdir>/models/deeponet-lstm-mod)")
+                   help="model to start from (default <workdir>/models/deeponet-lstm-dagger if "
+                   "present, else <workdir>/models/deeponet-lstm-mod)")
     p.add_argument("--out", default=None,
                    help="output model (default <workdir>/models/deeponet-lstm-finetuned)")
     p.add_argument("--steps", type=int, default=200, help="optimiser steps (default 200)")

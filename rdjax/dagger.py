@@ -42,8 +42,8 @@ from rdjax.errors import UserError
 @dataclass(frozen=True)
 class DaggerConfig:
     rounds: int = 2
-    epochs: int = 6  # training epochs per round
-    lr: float = 2e-4  # peak learning rate of each round
+    epochs: int = 4  # training epochs per round
+    lr: float = 3e-5  # peak learning rate of each round (1e-4 gave no gain on the paper model)
     cl_cases: int = 64  # validation closed loops for the selection score
     max_growth: float = 5.0  # drop rollouts with max|p| > this x max|p| under backstepping
     chunk: int = 250  # closed loops per jitted batch

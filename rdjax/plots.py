@@ -77,7 +77,7 @@ def control_inputs(t, Us: dict[str, np.ndarray], path: Path, *, title: str) -> N
     ax.set_xlabel("t [s]")
     ax.set_ylabel("U(t) = u(1,t)")
     ax.set_title(title)
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # clear of the inset
     # magnified inset: the tail, where the learned controls must keep driving U to zero
     ins = ax.inset_axes([0.42, 0.18, 0.35, 0.35])
     sel = t >= 0.15 * t[-1]
@@ -105,7 +105,7 @@ def l2_norms(t, l2s: dict[str, np.ndarray], path: Path, *, title: str) -> None:
     ax.set_xlabel("t [s]")
     ax.set_ylabel("||u(., t)||_L2")
     ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     save(fig, path)
 
 
