@@ -16,9 +16,10 @@ network's own included.  Each round (Ross, Gordon & Bagnell's dataset aggregatio
 3. continue training from the current weights and normaliser (fresh Adam, warm-up and cosine
    decay to ``lr``), selecting on the closed-loop validation score every epoch.
 
-The model with the best closed-loop score over the source and all rounds is written out as an
-ordinary rdjax model directory (``rdjax eval --checkpoint mod=DIR`` and
-``--controller neural --checkpoint DIR`` load it), with ``dagger.json`` recording the rounds.
+The model with the best closed-loop score over the source and all rounds (the source itself,
+as round 0, where no round beats it) is written out as an ordinary rdjax model directory
+(``rdjax eval --checkpoint dagger=DIR`` and ``--controller neural --checkpoint DIR`` load it),
+with ``dagger.json`` recording the rounds.
 Rollouts that run away (non-finite, or max|p| beyond ``max_growth`` times that of the same
 case under backstepping) are left out of the aggregate and counted.
 """
@@ -182,11 +183,14 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
             log(json.dumps(rec))
             if (score, eu) < best[0]:
                 best = ((score, eu), mdir, r)
-        if best[1] is None:
-            raise UserError(f"no DAgger round beat the source model (closed-loop score "
-                            f"{score0:.4g}, E_U median {eu0:.4g}); nothing written")
-        for item in best[1].iterdir():
-            shutil.move(str(item), tmp / item.name)
+        if best[1] is None:  # no round beat the source: the output is the source itself
+            src_dir = find_checkpoint_root(source).parent
+            for item in src_dir.iterdir():
+                copy = shutil.copytree if item.is_dir() else shutil.copy2
+                copy(item, tmp / item.name)
+        else:
+            for item in best[1].iterdir():
+                shutil.move(str(item), tmp / item.name)
         shutil.rmtree(tmp / "rounds")
         record["best_round"] = best[2]
         record["seconds"] = time.perf_counter() - t0

@@ -107,30 +107,34 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     assert r.returncode == 2 and "--overwrite" in r.stderr
 
 
-def test_dagger_writes_a_loadable_model_or_nothing(run_dir, tmp_path):
+def test_dagger_writes_the_best_of_source_and_rounds(run_dir, tmp_path):
     wd, _ = run_dir
     out = tmp_path / "dg"
     r = rdjax("dagger", "--config", "tiny", "--workdir", wd, "--rounds", "2", "--epochs", "1",
-              "--cl-cases", "2", "--out", out, check=False)
-    leftovers = [p.name for p in tmp_path.iterdir() if p.name != "dg"]
-    assert leftovers == [], leftovers
-    if r.returncode == 0:
-        rec = json.loads((out / "dagger.json").read_text())
-        rounds = rec["rounds"]
-        assert [x["round"] for x in rounds] == [0, 1, 2] and rec["best_round"] in (1, 2)
-        best = rounds[rec["best_round"]]
-        assert (best["cl_score"], best["cl_E_U_median"]) < (rounds[0]["cl_score"],
-                                                            rounds[0]["cl_E_U_median"])
-        # the aggregate grows by the kept rollouts of each round
-        assert rounds[2]["n_train"] == rounds[1]["n_train"] + rounds[2]["rollouts_kept"]
-        from rdjax.neural import load_neural_controller
+              "--cl-cases", "2", "--out", out)
+    assert [p.name for p in tmp_path.iterdir()] == ["dg"]  # no temporary folder left
+    rec = json.loads((out / "dagger.json").read_text())
+    rounds = rec["rounds"]
+    assert [x["round"] for x in rounds] == [0, 1, 2]
+    key = lambda x: (x["cl_score"], x["cl_E_U_median"])
+    assert key(rounds[rec["best_round"]]) == min(key(x) for x in rounds)
+    # the aggregate grows by the kept rollouts of each round
+    assert rounds[2]["n_train"] == rounds[1]["n_train"] + rounds[2]["rollouts_kept"]
+    assert "DAgger: 2 rounds" in r.stdout and not (out / "rounds").exists()
+    from rdjax.neural import load_neural_controller
 
-        assert load_neural_controller(out, kind="neural").stride >= 1
-        assert not (out / "rounds").exists()
-    else:  # no round beat the source: one line, exit 2, nothing written
-        assert r.returncode == 2 and "no DAgger round beat" in r.stderr, r.stderr[-2000:]
-        assert not out.exists()
+    ld = load_neural_controller(out, kind="neural")
+    src = load_neural_controller(wd / "models" / "deeponet-lstm-mod", kind="neural")
+    same = all(np.array_equal(a, b) for a, b in zip(jax_leaves(ld.params["net"]),
+                                                     jax_leaves(src.params["net"])))
+    assert same == (rec["best_round"] == 0)
     bad = rdjax("dagger", "--config", "tiny", "--workdir", wd, "--rounds", "0", "--out",
                 tmp_path / "dg0", check=False)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "dg0").exists()
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
