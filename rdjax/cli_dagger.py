@@ -6,6 +6,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from rdjax.config import config_help
+
 
 def cmd_dagger(args) -> None:
     from rdjax.config import get_config
@@ -45,7 +47,7 @@ def register(subparsers) -> None:
             "validation score (the source included) is written as an rdjax model directory."
         ),
     )
-    p.add_argument("--config", default="quick", help="config preset (quick, paper, tiny)")
+    p.add_argument("--config", default="quick", help=config_help())
     p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
     p.add_argument("--from", dest="source", default=None,
                    help="model to start from (default <workdir>/models/deeponet-lstm-mod)")

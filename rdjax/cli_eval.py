@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rdjax.config import config_help
 from rdjax.errors import UserError
 from rdjax.evaluate import ORDER
 
@@ -307,7 +308,7 @@ def register(subparsers) -> None:
             "figures and <workdir>/report.md."
         ),
     )
-    p.add_argument("--config", default="quick", help="config preset (quick, paper, tiny)")
+    p.add_argument("--config", default="quick", help=config_help())
     p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
     p.add_argument(
         "--checkpoint", action="append", metavar="[ROLE=]DIR",

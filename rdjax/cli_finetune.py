@@ -7,6 +7,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from rdjax.config import config_help
 from rdjax.errors import UserError
 from rdjax.io import atomic_dir
 
@@ -87,7 +88,7 @@ def register(subparsers) -> None:
             "plus a log penalty on the late state energy. Writes an rdjax model directory."
         ),
     )
-    p.add_argument("--config", default="quick", help="config preset (quick, paper, tiny)")
+    p.add_argument("--config", default="quick", help=config_help())
     p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
     p.add_argument("--from", dest="source", default=None,
                    help="model to start from (default <workdir>/models/deeponet-lstm-dagger if "

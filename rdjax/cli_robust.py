@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+from rdjax.config import config_help
+
 MARK = "<!-- robustness -->"
 
 
@@ -64,7 +66,7 @@ def register(subparsers) -> None:
             "section of <workdir>/report.md."
         ),
     )
-    p.add_argument("--config", default="quick", help="config preset (quick, paper, tiny)")
+    p.add_argument("--config", default="quick", help=config_help())
     p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
     p.add_argument("--checkpoint", action="append", metavar="[ROLE=]DIR",
                    help="model directory (as for rdjax eval); repeatable")

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from rdjax.config import config_help
 from rdjax.errors import UserError
 
 
@@ -19,7 +20,7 @@ def register(subparsers) -> None:
             "from the latest checkpoint."
         ),
     )
-    p.add_argument("--config", default="quick", help="preset: quick (default), paper or tiny")
+    p.add_argument("--config", default="quick", help=config_help())
     p.add_argument("--loss", choices=["mse", "mod"], default="mse",
                    help="mse (L_U) or mod (L_U + alpha L_dU + beta L_amp)")
     p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm",
@@ -34,7 +35,7 @@ def register(subparsers) -> None:
         help="trainable parameter counts of a model as JSON",
         description='Print {"total": N, "parts": {name: count}} for a config preset.',
     )
-    p.add_argument("--config", default="quick", help="preset: quick (default), paper or tiny")
+    p.add_argument("--config", default="quick", help=config_help())
     p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm")
     p.set_defaults(func=cmd_model_info)
 

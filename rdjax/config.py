@@ -121,6 +121,12 @@ PRESETS: dict[str, Config] = {
 }
 
 
+def config_help() -> str:
+    """The --config help text of every command."""
+    return "config preset: " + ", ".join(
+        f"{n} (default)" if n == "quick" else n for n in sorted(PRESETS))
+
+
 def get_config(name: str) -> Config:
     try:
         return PRESETS[name]

@@ -20,8 +20,8 @@ The model with the best closed-loop score over the source and all rounds (the so
 as round 0, where no round beats it) is written out as an ordinary rdjax model directory
 (``rdjax eval --checkpoint dagger=DIR`` and ``--controller neural --checkpoint DIR`` load it),
 with ``dagger.json`` recording the rounds.
-Rollouts that run away (non-finite, or max|p| beyond ``max_growth`` times that of the same
-case under backstepping) are left out of the aggregate and counted.
+Rollouts that run away (non-finite, or max|p| or max|label| beyond ``max_growth`` times that
+of the same case under backstepping) are left out of the aggregate and counted.
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ class DaggerConfig:
     epochs: int = 4  # training epochs per round
     lr: float = 3e-5  # peak learning rate of each round (1e-4 gave no gain on the paper model)
     cl_cases: int = 64  # validation closed loops for the selection score
-    max_growth: float = 5.0  # drop rollouts with max|p| > this x max|p| under backstepping
+    max_growth: float = 5.0  # drop rollouts with max|p| (or max|label|) beyond this x
+    #                          backstepping's on the same case
     chunk: int = 250  # closed loops per jitted batch
 
 
@@ -87,6 +88,7 @@ def make_labeller(cfg: Config):
 
 def _batched(fn, arrays, chunk):
     n = arrays[0].shape[0]
+    chunk = max(1, min(chunk, n))
     out = []
     for s in range(0, n, chunk):
         idx = np.arange(s, s + chunk) % n  # pad the last chunk by wrapping: one compilation
@@ -108,9 +110,17 @@ def on_policy_sequences(loaded, ts, cfg: Config, dc: DaggerConfig):
     keep = np.all(np.isfinite(p), axis=1) & (np.max(np.abs(p), axis=1) <= bound)
     if not np.any(keep):
         return None, keep, p
-    U = _batched(make_labeller(cfg), (ts.lam[keep], ts.k1[keep], ts.g1[keep], p[keep]),
-                 dc.chunk)
-    seq = subsample(ts.lam[keep], p[keep], U, stride=cfg.train.stride,
+    U = np.full_like(p, np.nan)
+    U[keep] = _batched(make_labeller(cfg), (ts.lam[keep], ts.k1[keep], ts.g1[keep], p[keep]),
+                       dc.chunk)
+    # the compensator T[lam, .] is itself unstable for these plants: a history that left
+    # backstepping's manifold can get labels far beyond anything backstepping applies
+    U_bound = dc.max_growth * np.max(np.abs(ts.U), axis=1)
+    with np.errstate(invalid="ignore"):
+        keep &= np.all(np.isfinite(U), axis=1) & (np.max(np.abs(U), axis=1) <= U_bound)
+    if not np.any(keep):
+        return None, keep, p
+    seq = subsample(ts.lam[keep], p[keep], U[keep], stride=cfg.train.stride,
                     hold_mean=cfg.train.hold_mean)
     return Sequences(*seq), keep, p
 
@@ -145,8 +155,11 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
     if dc.rounds < 1 or dc.epochs < 1 or not (dc.lr > 0) or dc.cl_cases < 1:
         raise UserError("rounds, epochs and cl_cases must be >= 1 and lr > 0")
     loaded = load_neural_controller(source, kind="neural")
-    meta, _ = read_meta(find_checkpoint_root(source), "best") or read_meta(
-        find_checkpoint_root(source), "latest")
+    root = find_checkpoint_root(source)
+    got = read_meta(root, "best") or read_meta(root, "latest")
+    if got is None:
+        raise UserError(f"no checkpoint in {root}")
+    meta, _ = got
     check_config(meta.get("config", {}), cfg, what=f"the model in {source}", resume=False)
     ts = load_split(workdir, cfg, "train")
     base = subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean)
@@ -170,8 +183,12 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
             t_roll = time.perf_counter() - t1
             data["train"] = Sequences(*(np.concatenate(parts) for parts in zip(*agg, strict=True)))
             rdir = tmp / "rounds" / str(r)
-            res = train_model(rcfg, workdir=rdir, kind=loaded.kind, loss=loaded.loss, data=data,
-                              init=(loaded.params["net"], loaded.params["norm"]))
+            try:
+                res = train_model(rcfg, workdir=rdir, kind=loaded.kind, loss=loaded.loss,
+                                  data=data, init=(loaded.params["net"], loaded.params["norm"]))
+            except UserError as e:
+                raise UserError(f"DAgger round {r} stopped ({str(e).split(';')[0]}); nothing "
+                                f"written, try a lower --lr") from None
             mdir = model_dir(rdir, loaded.kind, loaded.loss)
             loaded = load_neural_controller(mdir, kind="neural")
             score, eu = _score(loaded, cfg, data["closed_loop"])
@@ -184,10 +201,12 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
             if (score, eu) < best[0]:
                 best = ((score, eu), mdir, r)
         if best[1] is None:  # no round beat the source: the output is the source itself
-            src_dir = find_checkpoint_root(source).parent
-            for item in src_dir.iterdir():
-                copy = shutil.copytree if item.is_dir() else shutil.copy2
-                copy(item, tmp / item.name)
+            if root.name == "checkpoints":  # a model directory: take all of it
+                for item in root.parent.iterdir():
+                    copy = shutil.copytree if item.is_dir() else shutil.copy2
+                    copy(item, tmp / item.name)
+            else:  # a bare folder holding best/ and latest/
+                shutil.copytree(root, tmp / "checkpoints")
         else:
             for item in best[1].iterdir():
                 shutil.move(str(item), tmp / item.name)

@@ -10,7 +10,8 @@ backstepping on the same plant, grid and solver:
                  backstepping, whose observer is fed the same samples), sigma = 0.01, 0.1,
                  0.5 (p(0) = pi for sin(pi x)); backstepping's continuous observer and the
                  sampled exact law (continuous observer) cannot see it
-    period       the learned controllers held for twice their training period
+    period       the learned controllers held for twice their training period (digital
+                 backstepping re-discretised for that period)
     horizon      T = 5 s (practical stability: ||u|| settles at a level set by the
                  approximation error, paper Theorem 2); reported with max ||u|| over [T-1, T]
 
@@ -147,7 +148,7 @@ def run_study(sim: SimConfig, controllers: dict, params: dict, *, log=print,
             rows += _rows(f"noise sigma={sigma}", NOMINAL_NUS, ["sin(pi x)"] * 3, m, tr, sim,
                           keep=set(noisy))
         log("robustness: measurement noise done")
-        slow = {n: (c[0], 2 * c[1], *c[2:]) for n, c in sampled.items()}
+        slow = {n: (_slowed(c[0]), 2 * c[1], *c[2:]) for n, c in sampled.items()}
         m, tr = cases(NOMINAL_NUS, np.repeat(sin1[None], 3, 0), ctrls=slow)
         rows += _rows("period x2", NOMINAL_NUS, ["sin(pi x)"] * 3, m, tr, sim, keep=set(slow))
         log("robustness: doubled sample period done")
@@ -158,6 +159,17 @@ def run_study(sim: SimConfig, controllers: dict, params: dict, *, log=print,
     figs["T5"] = (long.t, {k: np.asarray(v.l2)[1] for k, v in tr.items()})
     log(f"robustness: horizon T={horizon:g} done")
     return rows, figs
+
+
+def _slowed(ctrl):
+    """The controller held twice as long.  A learned one keeps its weights (it was trained
+    at the original period); digital backstepping is re-discretised for the new period, so
+    its row is the exact law sampled at twice the period."""
+    from rdjax.digital import DigitalBackstepping
+
+    if isinstance(ctrl, DigitalBackstepping):
+        return dataclasses.replace(ctrl, dt=2 * ctrl.dt)
+    return ctrl
 
 
 def _take(tree, sl):

@@ -144,3 +144,21 @@ def test_help_documents_every_option():
     for opt in ("--nu", "--lam", "--u0", "--u0-sine", "--controller", "--T", "--dt-sample",
                 "--save-fields", "--out", "--checkpoint"):
         assert opt in text
+
+
+def test_atomic_dir_replaces_on_success_and_keeps_the_old_output_on_failure(tmp_path):
+    from rdjax.io import atomic_dir
+
+    out = tmp_path / "model"
+    with atomic_dir(out) as d:
+        (d / "a.txt").write_text("first")
+    assert (out / "a.txt").read_text() == "first"
+    with pytest.raises(RuntimeError):
+        with atomic_dir(out) as d:
+            (d / "a.txt").write_text("half")
+            raise RuntimeError("killed")
+    assert (out / "a.txt").read_text() == "first"
+    with atomic_dir(out) as d:
+        (d / "b.txt").write_text("second")
+    assert sorted(p.name for p in out.iterdir()) == ["b.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["model"]  # no hidden leftovers
