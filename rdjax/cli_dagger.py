@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from rdjax.config import config_help
+from rdjax.config import add_run_args
 
 
 def cmd_dagger(args) -> None:
@@ -47,8 +47,7 @@ def register(subparsers) -> None:
             "validation score (the source included) is written as an rdjax model directory."
         ),
     )
-    p.add_argument("--config", default="quick", help=config_help())
-    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+    add_run_args(p)
     p.add_argument("--from", dest="source", default=None,
                    help="model to start from (default <workdir>/models/deeponet-lstm-mod)")
     p.add_argument("--out", default=None,

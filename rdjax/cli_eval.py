@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rdjax.config import config_help
+from rdjax.config import add_run_args
 from rdjax.errors import UserError
 from rdjax.evaluate import ORDER
 
@@ -308,8 +308,7 @@ def register(subparsers) -> None:
             "figures and <workdir>/report.md."
         ),
     )
-    p.add_argument("--config", default="quick", help=config_help())
-    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+    add_run_args(p)
     p.add_argument(
         "--checkpoint", action="append", metavar="[ROLE=]DIR",
         help="model directory to evaluate instead of <workdir>/models/*; ROLE is mse, mod, "

@@ -7,7 +7,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from rdjax.config import config_help
+from rdjax.config import add_run_args
 from rdjax.errors import UserError
 from rdjax.io import atomic_dir
 
@@ -88,8 +88,7 @@ def register(subparsers) -> None:
             "plus a log penalty on the late state energy. Writes an rdjax model directory."
         ),
     )
-    p.add_argument("--config", default="quick", help=config_help())
-    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+    add_run_args(p)
     p.add_argument("--from", dest="source", default=None,
                    help="model to start from (default <workdir>/models/deeponet-lstm-dagger if "
                    "present, else <workdir>/models/deeponet-lstm-mod)")

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rdjax.config import config_help
+from rdjax.config import add_run_args
 from rdjax.errors import UserError
 from rdjax.io import atomic_dir
 
@@ -96,8 +96,7 @@ def register(subparsers) -> None:
             "rdjax eval runs it inside the exact observer and control law."
         ),
     )
-    p.add_argument("--config", default="quick", help=config_help())
-    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+    add_run_args(p)
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default 3000)")
     p.add_argument("--out", default=None,
                    help=f"output directory (default <workdir>/models/{DIRNAME})")

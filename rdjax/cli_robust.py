@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from rdjax.config import config_help
+from rdjax.config import add_run_args
 
 MARK = "<!-- robustness -->"
 
@@ -66,8 +66,7 @@ def register(subparsers) -> None:
             "section of <workdir>/report.md."
         ),
     )
-    p.add_argument("--config", default="quick", help=config_help())
-    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+    add_run_args(p)
     p.add_argument("--checkpoint", action="append", metavar="[ROLE=]DIR",
                    help="model directory (as for rdjax eval); repeatable")
     p.add_argument("--T", type=float, default=5.0, help="the long horizon in s (default 5)")

@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from rdjax.config import config_help
+from rdjax.config import add_run_args
 from rdjax.errors import UserError
 
 
@@ -20,13 +20,12 @@ def register(subparsers) -> None:
             "from the latest checkpoint."
         ),
     )
-    p.add_argument("--config", default="quick", help=config_help())
+    add_run_args(p)
     p.add_argument("--loss", choices=["mse", "mod"], default="mse",
                    help="mse (L_U) or mod (L_U + alpha L_dU + beta L_amp)")
     p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm",
                    help="deeponet-lstm (default) or deeponet (memoryless ablation)")
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
-    p.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -35,7 +34,7 @@ def register(subparsers) -> None:
         help="trainable parameter counts of a model as JSON",
         description='Print {"total": N, "parts": {name: count}} for a config preset.',
     )
-    p.add_argument("--config", default="quick", help=config_help())
+    add_run_args(p, workdir=False)
     p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm")
     p.set_defaults(func=cmd_model_info)
 

@@ -127,6 +127,13 @@ def config_help() -> str:
         f"{n} (default)" if n == "quick" else n for n in sorted(PRESETS))
 
 
+def add_run_args(parser, *, workdir: bool = True) -> None:
+    """The --config (and --workdir) options every stage command shares."""
+    parser.add_argument("--config", default="quick", help=config_help())
+    if workdir:
+        parser.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+
+
 def get_config(name: str) -> Config:
     try:
         return PRESETS[name]

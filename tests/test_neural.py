@@ -169,9 +169,9 @@ def test_params_are_a_pure_pytree():
     assert isinstance(rebuilt["net"], nnx.State)
 
 
-def test_closed_loop_finetuning_lowers_its_objective():
-    """A few optimiser steps through the differentiable closed loop lower the closed-loop
-    objective of an untrained network on held-out cases (nu = 8.8: open-loop stable)."""
+def _finetune_untrained(**objective):
+    """30 fine-tuning steps of an untrained tiny network on nu near 8.8 (open-loop stable);
+    returns the validation history."""
     from pathlib import Path
 
     from rdjax.finetune import FinetuneConfig, finetune
@@ -184,30 +184,23 @@ def test_closed_loop_finetuning_lowers_its_objective():
     lams = np.asarray(chebyshev_lam(jnp.asarray([8.3, 8.8, 9.0, 8.6]), X))
     u0s = np.repeat(np.sin(np.pi * X)[None], 4, 0)
     u0s[:, -1] = 0.0
-    fc = FinetuneConfig(steps=30, batch=2, lr=3e-3, val_every=10, n_val=2, w_tail=0.0)
+    fc = FinetuneConfig(steps=30, batch=2, lr=3e-3, val_every=10, n_val=2, **objective)
     _, hist, _ = finetune(ld, (lams[:2], u0s[:2]), (lams[2:], u0s[2:]), sim=sim, fc=fc)
+    return hist
+
+
+def test_closed_loop_finetuning_lowers_its_objective():
+    """A few optimiser steps through the differentiable closed loop lower the closed-loop
+    objective of an untrained network on held-out cases (nu = 8.8: open-loop stable)."""
+    hist = _finetune_untrained(w_tail=0.0)
     vals = [h["val"] for h in hist]
     assert min(vals[1:]) < 0.5 * vals[0], vals
 
 
 def test_on_policy_tracking_finetune_lowers_its_objective():
     """The on-policy expert term alone (U against the backstepping law on the network's own
-    observer state, DAgger through the scan) is minimised by the same loop."""
-    from pathlib import Path
-
-    from rdjax.finetune import FinetuneConfig, finetune
-    from rdjax.neural import LoadedController
-
-    ctrl, params = _controller()
-    ld = LoadedController(ctrl, params, DT, CFG.data.nx, CFG, ModelKind.DEEPONET_LSTM, None,
-                          CFG.train.stride, 0, Path("."))
-    sim = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.2, dt_sample=CFG.data.dt_sample)
-    lams = np.asarray(chebyshev_lam(jnp.asarray([8.3, 8.8, 9.0, 8.6]), X))
-    u0s = np.repeat(np.sin(np.pi * X)[None], 4, 0)
-    u0s[:, -1] = 0.0
-    fc = FinetuneConfig(steps=30, batch=2, lr=3e-3, val_every=10, n_val=2, w_imit=0.0,
-                        w_track=1.0, w_tail=0.0)
-    _, hist, _ = finetune(ld, (lams[:2], u0s[:2]), (lams[2:], u0s[2:]), sim=sim, fc=fc)
+    observer state) is minimised by the same loop."""
+    hist = _finetune_untrained(w_imit=0.0, w_track=1.0, w_tail=0.0)
     vals = [h["val"] for h in hist]
     assert min(vals[1:]) < 0.5 * vals[0], vals
     assert min(h["val_track_median"] for h in hist[1:]) < 0.7 * hist[0]["val_track_median"]
