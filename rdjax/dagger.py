@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rdjax.config import Config, replace
+from rdjax.config import Config, replace, to_dict
 from rdjax.errors import UserError
 
 
@@ -52,11 +52,9 @@ class DaggerConfig:
 
 
 def _sim(cfg: Config):
-    from rdjax.simulate import SimConfig
+    from rdjax.data import validate
 
-    d = cfg.data
-    return SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample,
-                     control_every=cfg.train.stride)
+    return replace(validate(cfg.data), control_every=cfg.train.stride)
 
 
 def make_rollout(loaded, cfg: Config):
@@ -86,33 +84,23 @@ def make_labeller(cfg: Config):
     return jax.jit(jax.vmap(one))
 
 
-def _batched(fn, arrays, chunk):
-    n = arrays[0].shape[0]
-    chunk = max(1, min(chunk, n))
-    out = []
-    for s in range(0, n, chunk):
-        idx = np.arange(s, s + chunk) % n  # pad the last chunk by wrapping: one compilation
-        out.append(np.asarray(fn(*(jnp.asarray(a[idx]) for a in arrays)))[: min(n, s + chunk) - s])
-    return np.concatenate(out)
-
-
 def on_policy_sequences(loaded, ts, cfg: Config, dc: DaggerConfig):
     """The network's closed loops on the trajectories' (lam, u0), labelled by backstepping.
 
     ``ts``: rdjax.data.TrajectorySet.  Returns (Sequences at the controller period, kept mask,
     p at the data period)."""
     from rdjax.data import initial_condition
-    from rdjax.train import Sequences, subsample
+    from rdjax.train import Sequences, map_chunks, subsample
 
     u0 = initial_condition(ts.u0_coeffs, ts.x)
-    p = _batched(make_rollout(loaded, cfg), (ts.lam, ts.k1, ts.g1, u0), dc.chunk)
+    p = map_chunks(make_rollout(loaded, cfg), (ts.lam, ts.k1, ts.g1, u0), dc.chunk)
     bound = dc.max_growth * np.max(np.abs(ts.p), axis=1)
     keep = np.all(np.isfinite(p), axis=1) & (np.max(np.abs(p), axis=1) <= bound)
     if not np.any(keep):
         return None, keep, p
     U = np.full_like(p, np.nan)
-    U[keep] = _batched(make_labeller(cfg), (ts.lam[keep], ts.k1[keep], ts.g1[keep], p[keep]),
-                       dc.chunk)
+    U[keep] = map_chunks(make_labeller(cfg),
+                         (ts.lam[keep], ts.k1[keep], ts.g1[keep], p[keep]), dc.chunk)
     # the compensator T[lam, .] is itself unstable for these plants: a history that left
     # backstepping's manifold can get labels far beyond anything backstepping applies
     U_bound = dc.max_growth * np.max(np.abs(ts.U), axis=1)
@@ -147,7 +135,6 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
         load_closed_loop_cases,
         load_sequences,
         model_dir,
-        read_meta,
         subsample,
         train_model,
     )
@@ -156,11 +143,7 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
         raise UserError("rounds, epochs and cl_cases must be >= 1 and lr > 0")
     loaded = load_neural_controller(source, kind="neural")
     root = find_checkpoint_root(source)
-    got = read_meta(root, "best") or read_meta(root, "latest")
-    if got is None:
-        raise UserError(f"no checkpoint in {root}")
-    meta, _ = got
-    check_config(meta.get("config", {}), cfg, what=f"the model in {source}", resume=False)
+    check_config(to_dict(loaded.config), cfg, what=f"the model in {source}", resume=False)
     ts = load_split(workdir, cfg, "train")
     base = subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean)
     data = {"val": load_sequences(workdir, cfg, "val"),

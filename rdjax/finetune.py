@@ -133,12 +133,6 @@ def make_reference(sim: SimConfig):
     return jax.jit(jax.vmap(one))
 
 
-def _chunked(fn, lams, u0s, chunk: int = 200):
-    parts = [fn(jnp.asarray(lams[s:s + chunk]), jnp.asarray(u0s[s:s + chunk]))
-             for s in range(0, lams.shape[0], chunk)]
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *parts)
-
-
 def finetune(
     loaded,
     train_cases: tuple[np.ndarray, np.ndarray],
@@ -175,8 +169,10 @@ def finetune(
     lv, uv = (np.asarray(a)[: fc.n_val] for a in val_cases)
     key = jax.random.PRNGKey(fc.seed)
     reference = make_reference(sim)
-    ref_t = jax.tree.map(np.asarray, _chunked(reference, lt, ut))
-    ref_v = _chunked(reference, lv, uv)
+    from rdjax.train import map_chunks
+
+    ref_t = map_chunks(reference, (lt, ut), 200)
+    ref_v = map_chunks(reference, (lv, uv), 200)
 
     def validate(net):
         v, aux = val_fn(net, norm, jnp.asarray(lv), jnp.asarray(uv), ref_v)

@@ -394,6 +394,20 @@ def sample_u0(rng: np.random.Generator, shape: tuple, cfg: Config) -> np.ndarray
     return u0
 
 
+def map_chunks(fn, arrays, chunk: int):
+    """``fn`` over the rows of ``arrays`` in chunks of ``chunk`` rows, the last one padded by
+    wrapping (one compilation); the outputs (a pytree of arrays with a leading row axis) are
+    concatenated as numpy arrays."""
+    n = arrays[0].shape[0]
+    chunk = max(1, min(chunk, n))
+    parts = []
+    for s in range(0, n, chunk):
+        idx = np.arange(s, s + chunk) % n
+        out = fn(*(jnp.asarray(a[idx]) for a in arrays))
+        parts.append(jax.tree.map(lambda a, k=min(n, s + chunk) - s: np.asarray(a)[:k], out))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
 def excitation_sequences(cfg: Config, lams, *, key: jax.Array, per_lam: int) -> Sequences:
     """``per_lam`` disturbed backstepping closed loops for each lam (rows of ``lams``), labelled
     with the exact operator T[lam, p]; at the data's sample period (not yet subsampled).
@@ -431,16 +445,9 @@ def excitation_sequences(cfg: Config, lams, *, key: jax.Array, per_lam: int) -> 
         return tr.p, jax.vmap(lambda p: apply_operator(op, p))(tr.p)
 
     fn = jax.jit(jax.vmap(one_lam))
-    P, U = [], []
-    chunk = max(1, min(L, 16))
-    for s in range(0, L, chunk):
-        e = min(L, s + chunk)
-        idx = np.arange(s, s + chunk) % L  # pad the last chunk by wrapping (one compilation)
-        p_, U_ = fn(jnp.asarray(lams[idx]), jnp.asarray(u0[idx]), jnp.asarray(dist[idx]))
-        P.append(np.asarray(p_)[: e - s])
-        U.append(np.asarray(U_)[: e - s])
-    P = np.concatenate(P).reshape(L * per_lam, -1)
-    U = np.concatenate(U).reshape(L * per_lam, -1)
+    P, U = map_chunks(fn, (lams, u0, dist), 16)
+    P = P.reshape(L * per_lam, -1)
+    U = U.reshape(L * per_lam, -1)
     lam_rep = np.repeat(lams[:, None], per_lam, 1).reshape(L * per_lam, -1)
     ok = np.all(np.isfinite(P), axis=1) & np.all(np.isfinite(U), axis=1)
     return Sequences(lam_rep[ok], P[ok], U[ok])

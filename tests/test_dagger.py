@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from rdjax.config import get_config, replace
-from rdjax.dagger import DaggerConfig, _batched, make_labeller, on_policy_sequences
+from rdjax.dagger import DaggerConfig, make_labeller, on_policy_sequences
 from rdjax.data import load_split, make_dataset
 from rdjax.simulate import BACKSTEPPING, OPEN_LOOP
-from rdjax.train import subsample
+from rdjax.train import map_chunks, subsample
 
 CFG = get_config("tiny")
 
@@ -23,7 +23,7 @@ def split(tmp_path_factory):
 
 
 def test_labels_of_backstepping_histories_are_backstepping_U(split):
-    U = _batched(make_labeller(CFG), (split.lam, split.k1, split.g1, split.p), 4)
+    U = map_chunks(make_labeller(CFG), (split.lam, split.k1, split.g1, split.p), 4)
     err = np.linalg.norm(U - split.U, axis=1) / np.linalg.norm(split.U, axis=1)
     assert err.max() < 5e-3, err  # first-order hold of p between the 1 ms samples
     assert np.median(err) < 1e-3, err
