@@ -1,0 +1,90 @@
+"""The committed paper-size models reproduce their committed Table 1 (pretrained/*.json).
+
+Guards the promise that `rdjax eval --checkpoint pretrained/...` gives the README's numbers
+on any machine: a change to the model, the normaliser, the checkpoint format or the simulator
+that alters a trained controller's closed loop fails here."""
+
+import json
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rdjax.config import get_config
+from rdjax.data import validate
+from rdjax.evaluate import evaluate_cases
+from rdjax.lam import chebyshev_lam
+from rdjax.neural import load_neural_controller
+
+PRE = Path(__file__).resolve().parents[1] / "pretrained"
+
+# (config, table, {role: (model directory, kind)}); the first of each group runs in the
+# default tier, the rest are marked slow
+GROUPS = [
+    ("paper", "table1.json", {
+        "mod": ("paper-mod", "neural"),
+        "dagger": ("paper-dagger", "neural"),
+        "finetuned": ("paper-finetuned", "neural"),
+        "mse": ("paper-mse", "neural"),
+        "deeponet": ("paper-deeponet", "deeponet"),
+    }),
+    ("paper-1ms", "table1-1ms.json", {
+        "dagger": ("paper-1ms-dagger", "neural"),
+        "finetuned": ("paper-1ms-finetuned", "neural"),
+        "mod": ("paper-1ms-mod", "neural"),
+    }),
+]
+CASES = [
+    pytest.param(cfg, table, role, d, kind,
+                 marks=() if i == 0 else pytest.mark.slow, id=f"{cfg}-{role}")
+    for cfg, table, roles in GROUPS
+    for i, (role, (d, kind)) in enumerate(roles.items())
+]
+
+
+@pytest.mark.parametrize("config,table,role,dirname,kind", CASES)
+def test_pretrained_reproduces_table1(config, table, role, dirname, kind):
+    if not (PRE / dirname).exists() or not (PRE / table).exists():
+        pytest.skip(f"pretrained/{dirname} or pretrained/{table} is not in this checkout")
+    rows = [r for r in json.loads((PRE / table).read_text()) if r["controller"] == role]
+    assert len(rows) == 3, f"{table} should hold the three Table 1 cases of {role}"
+    cfg = get_config(config)
+    sim = validate(cfg.data)
+    ld = load_neural_controller(PRE / dirname, kind=kind)
+    every = int(round(ld.dt_sample / sim.dt_sample))
+    nus = [r["nu"] for r in rows]
+    x = sim.x
+    lams = np.asarray(chebyshev_lam(jnp.asarray(nus), x))
+    u0s = np.repeat(np.sin(np.pi * x)[None], len(nus), 0)
+    u0s[:, [0, -1]] = 0.0
+    m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers={role: (ld.controller, every)},
+                          params={role: ld.params}, chunk=len(nus))
+    for i, r in enumerate(rows):
+        # float32 network: a few ulps of drift between CPUs may grow along a 2 s closed loop,
+        # so the relative errors are held to 1 %, the final state (down to 1e-9) to 10 %
+        np.testing.assert_allclose(m[role].E_U[i], r["E_U"], rtol=1e-2, err_msg=f"E_U nu={r['nu']}")
+        np.testing.assert_allclose(m[role].E_u[i], r["E_u"], rtol=1e-2, err_msg=f"E_u nu={r['nu']}")
+        np.testing.assert_allclose(m[role].l2T[i], r["l2T"], rtol=1e-1, err_msg=f"l2T nu={r['nu']}")
+
+
+@pytest.mark.slow
+def test_fine_grid_script_agrees_with_table1():
+    """experiments/fine_grid.py: on a 0.1 ms grid the hold shows between the samples, but a
+    1 ms controller's E_U stays within 2x of the 1 ms-grid Table 1 (README quotes both)."""
+    import re
+    import subprocess
+    import sys
+
+    d, table = PRE / "paper-1ms-dagger", PRE / "table1-1ms.json"
+    if not d.exists() or not table.exists():
+        pytest.skip("pretrained/paper-1ms-dagger is not in this checkout")
+    r = subprocess.run([sys.executable, str(PRE.parent / "experiments" / "fine_grid.py"), str(d)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = {float(nu): float(e) for nu, e in re.findall(r"nu=([\d.]+):.*E_U ([\d.e+-]+)", r.stdout)}
+    ref = {row["nu"]: row["E_U"] for row in json.loads(table.read_text())
+           if row["controller"] == "dagger"}
+    assert set(got) == set(ref) == {4.3, 6.5, 8.8}
+    for nu in ref:
+        assert 0.5 * ref[nu] <= got[nu] <= 2.0 * ref[nu], (nu, got[nu], ref[nu])
