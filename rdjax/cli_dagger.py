@@ -10,11 +10,13 @@ from rdjax.config import add_run_args
 
 
 def cmd_dagger(args) -> None:
-    from rdjax.config import get_config
+    from rdjax.config import get_config, replace
     from rdjax.dagger import DaggerConfig, dagger
     from rdjax.errors import UserError
 
     cfg = get_config(args.config)
+    if args.scale_max is not None:  # amplitude augmentation of the rounds' training
+        cfg = replace(cfg, train=replace(cfg.train, scale_max=args.scale_max))
     workdir = Path(args.workdir or f"runs/{cfg.name}")
     src = Path(args.source or workdir / "models" / "deeponet-lstm-mod")
     out = Path(args.out or workdir / "models" / "deeponet-lstm-dagger")
@@ -58,5 +60,8 @@ def register(subparsers) -> None:
     p.add_argument("--lr", type=float, default=d.lr, help=f"peak learning rate (default {d.lr})")
     p.add_argument("--cl-cases", type=int, default=d.cl_cases,
                    help=f"validation closed loops for the selection (default {d.cl_cases})")
+    p.add_argument("--scale-max", type=float, default=None,
+                   help="scale each training sequence by c, log c ~ U[-log S, log S] (exact: "
+                        "p -> U is linear); default: the config's train.scale_max (1, off)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_dagger)

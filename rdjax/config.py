@@ -67,6 +67,8 @@ class TrainConfig:
     hold_mean: bool = True  # targets: mean of U over each hold interval (False: U(t_j))
     mix_prob: float = 0.0  # probability a training sequence is replaced by a random
     #                        combination of the sequences sharing its lam (exact: p -> U is linear)
+    scale_max: float = 1.0  # > 1: each training sequence (p, U) times c, log c ~ U[-log s, log s]
+    #                         (exact for the linear operator; teaches amplitude equivariance)
     excite_per_lam: int = 0  # extra disturbed closed loops per training lam (rdjax.train)
     excite_sigma: tuple[float, float] = (0.1, 3.0)  # disturbance amplitude range (units of U)
     excite_decay_max: float = 8.0  # disturbance envelope e^{-r t}, r ~ U[0, this]

@@ -253,6 +253,16 @@ def mix_batch(rng: np.random.Generator, idx, data: NormSeq, groups, prob: float)
     return lam, p.astype(np.float32), U.astype(np.float32)
 
 
+def scale_batch(rng: np.random.Generator, p, U, scale_max: float):
+    """Each sequence (p_b, U_b) times its own c, log c ~ U[-log scale_max, log scale_max]: for a
+    fixed lam, p -> U is linear, so (c p, c U) is an exact pair at another amplitude (the
+    normaliser is linear too, so scaling normalised sequences is the same)."""
+    if scale_max <= 1.0:
+        return p, U
+    c = np.exp(rng.uniform(-np.log(scale_max), np.log(scale_max), (p.shape[0], 1)))
+    return (p * c).astype(np.float32), (U * c).astype(np.float32)
+
+
 def load_sequences(workdir, cfg: Config, split_name: str) -> Sequences:
     """One split of the data stage's output, subsampled by train.stride."""
     from rdjax.data import load_split  # the data stage
@@ -894,6 +904,8 @@ def train_model(
     n_epochs = t_cfg.epochs if epochs is None else int(epochs)
     if n_epochs < 1:
         raise UserError(f"epochs must be >= 1, got {n_epochs}")
+    if not (np.isfinite(t_cfg.scale_max) and t_cfg.scale_max >= 1.0):
+        raise UserError(f"train.scale_max must be a number >= 1, got {t_cfg.scale_max!r}")
     cb = callback or (lambda ev, info: None)
     cases = None
     if data is None:
@@ -1049,6 +1061,7 @@ def train_model(
             for b in range(spe):
                 idx = perm[b * B : (b + 1) * B]
                 lam_b, p_b, U_b = mix_batch(rng, idx, ntr, groups, t_cfg.mix_prob)
+                p_b, U_b = scale_batch(rng, p_b, U_b, t_cfg.scale_max)
                 w = (seq_weights(U_b, t_cfg.rel_weight) * seq_scale).astype(np.float32)
                 full = step % t_cfg.full_every == 0
                 if not full:  # a prefix from t = 0 is a valid causal example, and cheaper

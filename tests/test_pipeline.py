@@ -111,7 +111,7 @@ def test_dagger_writes_the_best_of_source_and_rounds(run_dir, tmp_path):
     wd, _ = run_dir
     out = tmp_path / "dg"
     r = rdjax("dagger", "--config", "tiny", "--workdir", wd, "--rounds", "2", "--epochs", "1",
-              "--cl-cases", "2", "--out", out)
+              "--cl-cases", "2", "--scale-max", "2", "--out", out)
     assert [p.name for p in tmp_path.iterdir()] == ["dg"]  # no temporary folder left
     rec = json.loads((out / "dagger.json").read_text())
     rounds = rec["rounds"]

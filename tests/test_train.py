@@ -189,6 +189,31 @@ def test_mixing_is_exact_superposition():
     np.testing.assert_array_equal(p0, data.p[[2, 5]])
 
 
+def test_scale_batch_scales_each_pair_by_one_factor_in_range():
+    """Amplitude augmentation: (c p_b, c U_b) with one c per sequence, log-uniform in
+    [1/s, s]; s = 1 leaves the batch (and the random stream) untouched."""
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(400, 7)).astype(np.float32) + 3.0
+    U = rng.normal(size=(400, 7)).astype(np.float32) - 2.0
+    ps, Us = T.scale_batch(np.random.default_rng(1), p, U, 4.0)
+    c_p, c_U = ps / p, Us / U
+    np.testing.assert_allclose(c_p, c_p[:, :1] * np.ones((1, 7)), rtol=1e-5)
+    np.testing.assert_allclose(c_U, c_p, rtol=1e-5)
+    c = c_p[:, 0]
+    assert c.min() >= 0.25 - 1e-6 and c.max() <= 4.0 + 1e-6
+    # log-uniform: a quarter of the mass on each of [1/4,1/2], [1/2,1], [1,2], [2,4]
+    counts = np.histogram(np.log2(c), bins=[-2, -1, 0, 1, 2])[0]
+    assert np.all(np.abs(counts - 100) < 40), counts
+    r = np.random.default_rng(3)
+    p1, U1 = T.scale_batch(r, p, U, 1.0)
+    assert p1 is p and U1 is U and r.random() == np.random.default_rng(3).random()
+
+
+def test_scale_max_below_one_is_refused(tmp_path):
+    with pytest.raises(UserError, match="scale_max"):
+        T.train_model(tiny_cfg(scale_max=0.5), workdir=tmp_path, kind="deeponet-lstm", loss="mod")
+
+
 # ----------------------------------------------------------------------------- excitation data
 
 
