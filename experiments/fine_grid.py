@@ -14,12 +14,10 @@ import argparse
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.evaluate import compare
+from rdjax.evaluate import compare, table1_cases
 from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam
 from rdjax.neural import load_neural_controller
 from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
@@ -30,16 +28,15 @@ args = ap.parse_args()
 
 fine = SimConfig(dt_sample=args.dt)
 sim = jax.jit(simulate_with_gains, static_argnames=("cfg", "controller", "save_fields"))
-x = np.asarray(fine.x)
-u0 = jnp.asarray(np.sin(np.pi * x))
+nus = (4.3, 6.5, 8.8)
+lams, u0s = table1_cases(fine.x, nus)
 for model in args.models:
     ld = load_neural_controller(model, kind="neural")
     every = ld.dt_sample / fine.dt_sample
     if abs(every - round(every)) > 1e-6:
         raise SystemExit(f"error: {model}: period {ld.dt_sample} s is not a multiple of {args.dt}")
     ncfg = SimConfig(dt_sample=args.dt, control_every=int(round(every)))
-    for nu in (4.3, 6.5, 8.8):
-        lam = chebyshev_lam(nu, jnp.asarray(x))
+    for nu, lam, u0 in zip(nus, jnp.asarray(lams), jnp.asarray(u0s)):
         k1, g1 = gains(lam)
         bs = sim(lam, k1, g1, u0, cfg=fine, controller=BACKSTEPPING, save_fields=True)
         nn = sim(lam, k1, g1, u0, cfg=ncfg, controller=ld.controller, params=ld.params,

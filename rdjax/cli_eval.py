@@ -172,13 +172,11 @@ def build_controllers(cfg, sim, workdir: Path, specs: list[str] | None, log):
 
 
 def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log) -> dict:
-    import jax.numpy as jnp
 
     from rdjax import plots
     from rdjax.data import validate
-    from rdjax.evaluate import evaluate_cases, summary_stats
+    from rdjax.evaluate import evaluate_cases, summary_stats, table1_cases
     from rdjax.io import atomic_write_json, atomic_write_text
-    from rdjax.lam import chebyshev_lam
 
     d = cfg.data
     sim = validate(d)  # the simulator the data config implies
@@ -189,9 +187,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     # --- Table 1: nu in cfg.eval.nus, u0 = sin(pi x)
     x = sim.x
     nus = tuple(float(v) for v in cfg.eval.nus)
-    lams = np.asarray(chebyshev_lam(jnp.asarray(nus), x))
-    u0s = np.repeat(np.sin(np.pi * x)[None], len(nus), 0)
-    u0s[:, [0, -1]] = 0.0
+    lams, u0s = table1_cases(x, nus)
     t0 = time.perf_counter()
     m, tr = evaluate_cases(lams, u0s, cfg=sim, controllers=controllers, params=params,
                            chunk=len(nus), keep_fields=True)

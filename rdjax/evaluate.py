@@ -28,6 +28,17 @@ ORDER = (
 )
 
 
+def table1_cases(x, nus) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's Table 1 cases on the grid x: lam = 50 cos(nu arccos x) for each nu and
+    u0 = sin(pi x), set to 0 at both ends (float64 arrays (len(nus), len(x)))."""
+    from rdjax.lam import chebyshev_lam
+
+    lams = np.asarray(chebyshev_lam(jnp.asarray(nus, jnp.float64), jnp.asarray(x)))
+    u0s = np.repeat(np.sin(np.pi * np.asarray(x, np.float64))[None], len(nus), 0)
+    u0s[:, [0, -1]] = 0.0
+    return lams, u0s
+
+
 class Metrics(NamedTuple):
     l2T: jax.Array
     E_u: jax.Array

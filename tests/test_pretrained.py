@@ -7,14 +7,12 @@ that alters a trained controller's closed loop fails here."""
 import json
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from rdjax.config import get_config
 from rdjax.data import validate
-from rdjax.evaluate import evaluate_cases
-from rdjax.lam import chebyshev_lam
+from rdjax.evaluate import evaluate_cases, table1_cases
 from rdjax.neural import load_neural_controller
 
 PRE = Path(__file__).resolve().parents[1] / "pretrained"
@@ -54,10 +52,7 @@ def test_pretrained_reproduces_table1(config, table, role, dirname, kind):
     ld = load_neural_controller(PRE / dirname, kind=kind)
     every = int(round(ld.dt_sample / sim.dt_sample))
     nus = [r["nu"] for r in rows]
-    x = sim.x
-    lams = np.asarray(chebyshev_lam(jnp.asarray(nus), x))
-    u0s = np.repeat(np.sin(np.pi * x)[None], len(nus), 0)
-    u0s[:, [0, -1]] = 0.0
+    lams, u0s = table1_cases(sim.x, nus)
     m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers={role: (ld.controller, every)},
                           params={role: ld.params}, chunk=len(nus))
     for i, r in enumerate(rows):
