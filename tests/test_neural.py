@@ -197,6 +197,7 @@ def test_closed_loop_finetuning_lowers_its_objective():
     assert min(vals[1:]) < 0.5 * vals[0], vals
 
 
+@pytest.mark.slow  # 14 s; the default objective is tested above
 def test_on_policy_tracking_finetune_lowers_its_objective():
     """The on-policy expert term alone (U against the backstepping law on the network's own
     observer state) is minimised by the same loop."""

@@ -107,6 +107,7 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     assert r.returncode == 2 and "--overwrite" in r.stderr
 
 
+@pytest.mark.slow  # 50 s; rdjax.dagger's pieces are tested in tests/test_dagger.py
 def test_dagger_writes_the_best_of_source_and_rounds(run_dir, tmp_path):
     wd, _ = run_dir
     out = tmp_path / "dg"

@@ -17,8 +17,8 @@ from rdjax.neural import load_neural_controller
 
 PRE = Path(__file__).resolve().parents[1] / "pretrained"
 
-# (config, table, {role: (model directory, kind)}); the first of each group runs in the
-# default tier, the rest are marked slow
+# (config, table, {role: (model directory, kind)}); the first (paper-mod) runs in the default
+# tier, the rest are marked slow
 GROUPS = [
     ("paper", "table1.json", {
         "mod": ("paper-mod", "neural"),
@@ -35,8 +35,8 @@ GROUPS = [
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
-                 marks=() if i == 0 else pytest.mark.slow, id=f"{cfg}-{role}")
-    for cfg, table, roles in GROUPS
+                 marks=() if (g, i) == (0, 0) else pytest.mark.slow, id=f"{cfg}-{role}")
+    for g, (cfg, table, roles) in enumerate(GROUPS)
     for i, (role, (d, kind)) in enumerate(roles.items())
 ]
 
