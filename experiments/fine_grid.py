@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.errors import UserError
 from rdjax.evaluate import compare, table1_cases
 from rdjax.kernels import gains
 from rdjax.neural import load_neural_controller
@@ -31,11 +32,11 @@ sim = jax.jit(simulate_with_gains, static_argnames=("cfg", "controller", "save_f
 nus = (4.3, 6.5, 8.8)
 lams, u0s = table1_cases(fine.x, nus)
 for model in args.models:
-    ld = load_neural_controller(model, kind="neural")
-    every = ld.dt_sample / fine.dt_sample
-    if abs(every - round(every)) > 1e-6:
-        raise SystemExit(f"error: {model}: period {ld.dt_sample} s is not a multiple of {args.dt}")
-    ncfg = SimConfig(dt_sample=args.dt, control_every=int(round(every)))
+    try:
+        ld = load_neural_controller(model, kind="neural")
+        ncfg = SimConfig(dt_sample=args.dt, control_every=ld.control_every(args.dt))
+    except UserError as e:
+        raise SystemExit(f"error: {e}") from None
     for nu, lam, u0 in zip(nus, jnp.asarray(lams), jnp.asarray(u0s)):
         k1, g1 = gains(lam)
         bs = sim(lam, k1, g1, u0, cfg=fine, controller=BACKSTEPPING, save_fields=True)

@@ -48,7 +48,7 @@ print(f"backstepping: ||u(T)|| = {float(bs.l2[-1]):.3e}, max|U| = {float(jnp.abs
 
 # %% The neural controller in the same loop (zero-order hold at its own sample period)
 loaded = load_neural_controller(args.model, kind="neural")
-every = int(round(loaded.dt_sample / cfg.dt_sample))
+every = loaded.control_every(cfg.dt_sample)  # simulator samples per control period
 ncfg = SimConfig(T=cfg.T, dt_sample=cfg.dt_sample, control_every=every)
 nn = sim(lam, k1, g1, u0, cfg=ncfg, controller=loaded.controller, params=loaded.params,
          save_fields=True)

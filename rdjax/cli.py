@@ -150,13 +150,7 @@ def cmd_simulate(args) -> None:
         loaded = load_neural_controller(args.checkpoint, kind=args.controller)
         controller, params = loaded.controller, loaded.params
         dt = 1e-3 if dt is None else dt
-        every = loaded.dt_sample / dt
-        if abs(every - round(every)) > 1e-6 or round(every) < 1:
-            raise UserError(
-                f"the checkpoint's controller samples every {loaded.dt_sample} s; --dt-sample "
-                f"{dt} must divide that period"
-            )
-        every = int(round(every))
+        every = loaded.control_every(dt)
         nx, n_cheb = loaded.nx, args.n_cheb
     try:
         cfg = SimConfig(nx=nx, n_cheb=n_cheb, T=args.T, dt_sample=dt, control_every=every)

@@ -139,13 +139,10 @@ def build_controllers(cfg, sim, workdir: Path, specs: list[str] | None, log):
         log("note: no trained models found; evaluating backstepping and open loop only")
     controllers, params, sources = {}, {}, {}
     for role, (path, ld) in loaded.items():
-        every = ld.dt_sample / sim.dt_sample
-        if abs(every - round(every)) > 1e-6 or ld.nx != sim.nx:
-            raise UserError(
-                f"model {path} (nx={ld.nx}, period {ld.dt_sample}) does not fit the "
-                f"{cfg.name} simulator (nx={sim.nx}, dt={sim.dt_sample})"
-            )
-        controllers[role] = (ld.controller, int(round(every)))
+        if ld.nx != sim.nx:
+            raise UserError(f"model {path} (nx={ld.nx}) does not fit the {cfg.name} simulator "
+                            f"(nx={sim.nx})")
+        controllers[role] = (ld.controller, ld.control_every(sim.dt_sample))
         params[role] = ld.params
         sources[role] = path
     if kop_path is not None:
@@ -172,6 +169,7 @@ def build_controllers(cfg, sim, workdir: Path, specs: list[str] | None, log):
 
 
 def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log) -> dict:
+    import jax
 
     from rdjax import plots
     from rdjax.data import validate
@@ -184,15 +182,30 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     out = workdir / "eval"
     out.mkdir(parents=True, exist_ok=True)
 
-    # --- Table 1: nu in cfg.eval.nus, u0 = sin(pi x)
+    # --- Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split, in one
+    # batch: each controller is compiled once for both
     x = sim.x
     nus = tuple(float(v) for v in cfg.eval.nus)
     lams, u0s = table1_cases(x, nus)
+    n_t1, n_test = len(nus), 0
+    if test_split:
+        from rdjax.data import initial_condition, load_split
+
+        data_dir = workdir / "data"
+        if not (data_dir / "meta.json").exists():
+            log(f"note: no data set in {data_dir}; skipping the test-split statistics "
+                f"(run `rdjax data --config {cfg.name}` first)")
+        else:
+            ts = load_split(workdir, cfg, "test")
+            n_test = min(len(ts.lam), cfg.eval.max_test)
+            lams = np.concatenate([lams, np.asarray(ts.lam[:n_test])])
+            u0s = np.concatenate([u0s, np.asarray(initial_condition(ts.u0_coeffs[:n_test], x))])
     t0 = time.perf_counter()
-    m, tr = evaluate_cases(lams, u0s, cfg=sim, controllers=controllers, params=params,
-                           chunk=len(nus), keep_fields=True)
-    log(f"table 1: {len(nus)} cases x {len(controllers) + 1} controllers in "
-        f"{time.perf_counter() - t0:.1f} s")
+    m_all, tr = evaluate_cases(lams, u0s, cfg=sim, controllers=controllers, params=params,
+                               chunk=min(50, n_t1 + n_test), fields_for=n_t1)
+    log(f"table 1 ({n_t1} cases) and test split ({n_test} trajectories) x "
+        f"{len(controllers) + 1} controllers in {time.perf_counter() - t0:.1f} s")
+    m = jax.tree.map(lambda a: a[:n_t1], m_all)
     rows = []
     for i, nu in enumerate(nus):
         for name in ORDER:
@@ -237,24 +250,10 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
 
     # --- held-out test split
     stats = None
-    if test_split:
-        from rdjax.data import initial_condition, load_split
-
-        data_dir = workdir / "data"
-        if not (data_dir / "meta.json").exists():
-            log(f"note: no data set in {data_dir}; skipping the test-split statistics "
-                f"(run `rdjax data --config {cfg.name}` first)")
-        else:
-            ts = load_split(workdir, cfg, "test")
-            n = min(len(ts.lam), cfg.eval.max_test)
-            u0_t = np.asarray(initial_condition(ts.u0_coeffs[:n], x))
-            t0 = time.perf_counter()
-            m_t, _ = evaluate_cases(np.asarray(ts.lam[:n]), u0_t, cfg=sim,
-                                    controllers=controllers, params=params, chunk=50)
-            log(f"test split: {n} trajectories in {time.perf_counter() - t0:.1f} s")
-            stats = summary_stats(m_t)
-            atomic_write_json(out / "test_stats.json", stats)
-            atomic_write_text(out / "test_stats.md", stats_markdown(stats))
+    if n_test:
+        stats = summary_stats(jax.tree.map(lambda a: a[n_t1:], m_all))
+        atomic_write_json(out / "test_stats.json", stats)
+        atomic_write_text(out / "test_stats.md", stats_markdown(stats))
 
     report = [f"# rdjax evaluation: config `{cfg.name}`\n"]
     report.append("Models: " + (", ".join(f"{r} = `{p}`" for r, p in sources.items()) or "none")

@@ -117,7 +117,8 @@ PRESETS: dict[str, Config] = {
         data=DataConfig(n_lam=10, n_ic=2, chunk_lam=5, T=0.5, dt_sample=1e-3),
         model=ModelConfig(n_sensors=21, width=16, m=8, d_lam=4, lstm_hidden=16, q_width=16,
                           q_depth=1),
-        train=TrainConfig(epochs=3, batch_size=4, stride=10, cl_val_every=0),
+        # full_every=1: one compiled step shape (the prefix steps are tested on their own)
+        train=TrainConfig(epochs=3, batch_size=4, stride=10, cl_val_every=0, full_every=1),
         eval=EvalConfig(max_test=2),
     ),
 }

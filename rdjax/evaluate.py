@@ -118,12 +118,21 @@ def evaluate_cases(
     params: dict[str, Any],
     chunk: int = 50,
     keep_fields: bool = False,
+    fields_for: int | None = None,
     progress=None,
 ):
     """Metrics for many (lam, u0) cases (arrays (N, nx)), chunked to bound memory.
 
     Returns ({name: Metrics of arrays (N,)}, trajectories) where trajectories (fields included
-    only with keep_fields) are numpy arrays with leading axis N; "backstepping" is included."""
+    only with keep_fields) are numpy arrays with leading axis N; "backstepping" is included.
+
+    fields_for=K keeps the fields of the first K cases only, and returns the trajectories of
+    those K: one compiled program serves a batch that mixes a few cases to plot with many to
+    score (rdjax eval runs Table 1 and the test split so, compiling each controller once)."""
+    if fields_for is not None:
+        if not 0 <= fields_for <= lams.shape[0]:
+            raise ValueError(f"fields_for={fields_for} is outside 0..{lams.shape[0]}")
+        keep_fields = True
     reference, runs = make_evaluator(cfg, controllers, keep_fields=keep_fields)
     self_compare = jax.jit(jax.vmap(lambda r: compare(r, r, cfg)))
 
@@ -137,19 +146,25 @@ def evaluate_cases(
             lb = jnp.concatenate([lb, jnp.repeat(lb[-1:], pad, 0)])
             ub = jnp.concatenate([ub, jnp.repeat(ub[-1:], pad, 0)])
         cut = lambda a, k=e - s: np.asarray(a)[:k]
+        # the cases of this chunk whose trajectories are returned
+        k_tr = e - s if fields_for is None else max(0, min(e, fields_for) - s)
+        cut_tr = lambda a, k=k_tr: np.asarray(a)[:k]
         k1, g1, ref = reference(lb, ub)
         ms, ts = {}, {}
         for name, run in runs.items():
             m, tr = run(lb, k1, g1, ub, params.get(name), ref)
-            ms[name], ts[name] = jax.tree.map(cut, m), jax.tree.map(cut, tr)
+            ms[name] = jax.tree.map(cut, m)
+            if k_tr:
+                ts[name] = jax.tree.map(cut_tr, tr)
         ms["backstepping"] = jax.tree.map(cut, self_compare(ref))
-        ts["backstepping"] = jax.tree.map(cut, ref if keep_fields else _no_fields(ref))
         out_m.append(ms)
-        out_t.append(ts)
+        if k_tr:
+            ts["backstepping"] = jax.tree.map(cut_tr, ref if keep_fields else _no_fields(ref))
+            out_t.append(ts)
         if progress is not None:
             progress(e - s)
     cat = lambda *xs: np.concatenate(xs, axis=0)
-    return jax.tree.map(cat, *out_m), jax.tree.map(cat, *out_t)
+    return jax.tree.map(cat, *out_m), (jax.tree.map(cat, *out_t) if out_t else {})
 
 
 def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = 1e-2) -> dict:

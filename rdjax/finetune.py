@@ -147,7 +147,7 @@ def finetune(
     Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
     validation (record: step, train objective, val objective, val median E_U, val max l2T)."""
     controller, params = loaded.controller, loaded.params
-    every = int(round(loaded.dt_sample / sim.dt_sample))
+    every = loaded.control_every(sim.dt_sample)
     loss = make_loss(controller, sim, every, fc)
     # a linear warm-up: a fresh Adam moves every weight by ~lr from the first step, which
     # destabilised an already fine-tuned paper model within 25 steps (val norm u(T) 7e-5 -> 6e13)

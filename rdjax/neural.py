@@ -78,6 +78,15 @@ class LoadedController:
     epoch: int
     path: Path
 
+    def control_every(self, dt: float) -> int:
+        """Simulator samples per control period on an output grid of step ``dt``; UserError
+        unless ``dt`` divides the period the controller was trained at."""
+        every = self.dt_sample / dt if dt > 0 else 0.0
+        if round(every) < 1 or abs(every - round(every)) > 1e-6:
+            raise UserError(f"{self.path}: the controller samples every {self.dt_sample:g} s; "
+                            f"an output step of {dt:g} s does not divide that period")
+        return int(round(every))
+
 
 _KINDS = {
     "neural": ModelKind.DEEPONET_LSTM,

@@ -134,6 +134,10 @@ def test_load_neural_controller(trained, case):
     ld = load_neural_controller(trained["deeponet-lstm"], kind="neural")
     assert ld.dt_sample == pytest.approx(DT) and ld.nx == CFG.data.nx and ld.stride == 10
     assert ld.kind is ModelKind.DEEPONET_LSTM and ld.config.model == CFG.model
+    assert ld.control_every(DT) == 1 and ld.control_every(DT / 10) == 10
+    for dt in (DT / 2.5, 2 * DT, 0.0):  # not a divisor of the period
+        with pytest.raises(UserError, match="does not divide"):
+            ld.control_every(dt)
     tr = _sim(ld.controller, ld.params, case)
     assert np.all(np.isfinite(np.asarray(tr.U)))
     again = load_neural_controller(trained["deeponet-lstm"] / "checkpoints", kind=None)
@@ -155,10 +159,15 @@ def test_cli_simulate_with_a_neural_checkpoint(trained, tmp_path, capsys):
     assert z["U"].shape == (301,) and np.all(np.isfinite(z["U"]))  # 1e-3 output grid
     held = z["U"][:300].reshape(30, 10)  # the controller's value held for 10 output samples
     np.testing.assert_array_equal(held, np.repeat(held[:, :1], 10, axis=1))
+    capsys.readouterr()
+    # wrong kind of model for the controller: one line, exit 2, no file
     bad = args.copy()
     bad[bad.index("neural")] = "deeponet"
+    bad[bad.index(str(out))] = str(tmp_path / "bad.npz")
     assert main(bad) == 2
-    assert "holds a deeponet-lstm model" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds a deeponet-lstm model" in err[0]
+    assert not (tmp_path / "bad.npz").exists()
 
 
 def test_params_are_a_pure_pytree():

@@ -1,22 +1,35 @@
-"""The whole job on the tiny preset: data -> train (mse, mod, ablation) -> eval -> simulate
-with the neural controller -> the notebook example.  One module-scoped run (~1 min)."""
+"""The whole job on the tiny preset: data -> train (mse, mod, ablation) -> eval -> fine-tune
+-> the notebook example.  One module-scoped run; the stages run in this process through
+``rdjax.cli.main`` (the console script's entry point), so that they share one JAX start-up."""
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+
+from rdjax.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def rdjax(*args, check=True):
-    r = subprocess.run([sys.executable, "-m", "rdjax", *map(str, args)], capture_output=True,
-                       text=True, cwd=ROOT)
+    """Run ``rdjax ARGS`` as the console script does; returncode, stdout and stderr."""
+    argv = list(map(str, args))
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(argv)
+        except SystemExit as e:  # argparse errors
+            code = e.code
+    r = SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
     if check and r.returncode != 0:
-        raise AssertionError(f"rdjax {' '.join(map(str, args))} failed:\n{r.stderr[-3000:]}")
+        raise AssertionError(f"rdjax {' '.join(argv)} failed:\n{r.stderr[-3000:]}")
     return r
 
 
@@ -57,23 +70,6 @@ def test_eval_writes_table_stats_figures_report(run_dir):
         assert (wd / "eval" / f).stat().st_size > 10_000, f
     report = (wd / "report.md").read_text()
     assert "eval/control.png" in report and "| 6.5 | mod |" in report
-
-
-def test_simulate_with_neural_checkpoint(run_dir, tmp_path):
-    wd, _ = run_dir
-    out = tmp_path / "nn.npz"
-    rdjax("simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "neural", "--checkpoint",
-          wd / "models" / "deeponet-lstm-mod", "--T", "0.5", "--out", out)
-    z = np.load(out, allow_pickle=False)
-    assert {"t", "U", "p", "l2", "l2hat", "l2err", "x", "uT"} <= set(z.files)
-    assert np.all(np.isfinite(z["U"]))
-    # wrong kind of model for the controller: one line, exit 2, no file
-    bad = tmp_path / "bad.npz"
-    r = rdjax("simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "deeponet",
-              "--checkpoint", wd / "models" / "deeponet-lstm-mod", "--T", "0.5", "--out", bad,
-              check=False)
-    assert r.returncode == 2 and not bad.exists()
-    assert len(r.stderr.strip().splitlines()) == 1
 
 
 def test_notebook_example_runs(run_dir, tmp_path):

@@ -50,7 +50,7 @@ def test_pretrained_reproduces_table1(config, table, role, dirname, kind):
     cfg = get_config(config)
     sim = validate(cfg.data)
     ld = load_neural_controller(PRE / dirname, kind=kind)
-    every = int(round(ld.dt_sample / sim.dt_sample))
+    every = ld.control_every(sim.dt_sample)
     nus = [r["nu"] for r in rows]
     lams, u0s = table1_cases(sim.x, nus)
     m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers={role: (ld.controller, every)},

@@ -33,12 +33,17 @@ class Proportional:
         return state, -self.gain * p
 
 
+_CFG = SimConfig(T=0.2, control_every=2)
+# static controller: equal wrappers share one compilation
+_sim = jax.jit(simulate_with_gains, static_argnames=("cfg", "controller"))
+_gains = jax.jit(gains, static_argnums=1)
+
+
 def _run(ctrl):
-    cfg = SimConfig(T=0.2, control_every=2)
-    lam = chebyshev_lam(8.8, cfg.x)
-    k1, g1 = gains(lam, cfg.kernel)
-    u0 = jnp.sin(jnp.pi * jnp.asarray(cfg.x)).at[-1].set(0.0)
-    return jax.jit(lambda l: simulate_with_gains(l, k1, g1, u0, cfg=cfg, controller=ctrl))(lam)
+    lam = chebyshev_lam(8.8, _CFG.x)
+    k1, g1 = _gains(lam, _CFG.kernel)
+    u0 = jnp.sin(jnp.pi * jnp.asarray(_CFG.x)).at[-1].set(0.0)
+    return _sim(lam, k1, g1, u0, cfg=_CFG, controller=ctrl)
 
 
 def test_noise_free_wrapper_is_the_base_controller_and_noise_is_reproducible():
