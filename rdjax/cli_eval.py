@@ -22,6 +22,8 @@ ROLES = {
     "dagger": ("deeponet-lstm-dagger", "neural"),
 }
 
+EVAL_CHUNK = 50  # closed loops per compiled batch
+
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
     (4.3, "backstepping"): (7.828e-07, None, None),
     (4.3, "mse"): (4.447e-02, 2.533e-02, 2.535e-02),
@@ -182,8 +184,11 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     out = workdir / "eval"
     out.mkdir(parents=True, exist_ok=True)
 
-    # --- Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split, in one
-    # batch: each controller is compiled once for both
+    # --- Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split.  When all
+    # cases fit one batch they run as one (each controller compiled once: the tiny and quick
+    # presets); otherwise Table 1 runs as its own batch of len(nus), as the committed
+    # pretrained/table1*.json were made: a float32 network's closed loop moves by a few ulps
+    # with the batch size, which shows in norm u(T) near 1e-8.
     x = sim.x
     nus = tuple(float(v) for v in cfg.eval.nus)
     lams, u0s = table1_cases(x, nus)
@@ -201,11 +206,17 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
             lams = np.concatenate([lams, np.asarray(ts.lam[:n_test])])
             u0s = np.concatenate([u0s, np.asarray(initial_condition(ts.u0_coeffs[:n_test], x))])
     t0 = time.perf_counter()
-    m_all, tr = evaluate_cases(lams, u0s, cfg=sim, controllers=controllers, params=params,
-                               chunk=min(50, n_t1 + n_test), fields_for=n_t1)
+    run = lambda a, b, **kw: evaluate_cases(a, b, cfg=sim, controllers=controllers,
+                                            params=params, **kw)
+    if n_t1 + n_test <= EVAL_CHUNK:
+        m_all, tr = run(lams, u0s, chunk=n_t1 + n_test, fields_for=n_t1)
+        m_test = jax.tree.map(lambda a: a[n_t1:], m_all)
+        m = jax.tree.map(lambda a: a[:n_t1], m_all)
+    else:
+        m, tr = run(lams[:n_t1], u0s[:n_t1], chunk=n_t1, keep_fields=True)
+        m_test, _ = run(lams[n_t1:], u0s[n_t1:], chunk=EVAL_CHUNK)
     log(f"table 1 ({n_t1} cases) and test split ({n_test} trajectories) x "
         f"{len(controllers) + 1} controllers in {time.perf_counter() - t0:.1f} s")
-    m = jax.tree.map(lambda a: a[:n_t1], m_all)
     rows = []
     for i, nu in enumerate(nus):
         for name in ORDER:
@@ -251,7 +262,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     # --- held-out test split
     stats = None
     if n_test:
-        stats = summary_stats(jax.tree.map(lambda a: a[n_t1:], m_all))
+        stats = summary_stats(m_test)
         atomic_write_json(out / "test_stats.json", stats)
         atomic_write_text(out / "test_stats.md", stats_markdown(stats))
 

@@ -282,13 +282,23 @@ class ClosedLoopCases(NamedTuple):
 
 
 def load_closed_loop_cases(workdir, cfg: Config, n: int) -> ClosedLoopCases:
-    """Up to n validation trajectories spread over the val split's lam, with their u0."""
+    """Up to n validation trajectories spread over the val split's lam, with their u0.
+
+    With amplitude augmentation (train.scale_max = S > 1) the same cases follow once more with
+    u0 and the reference U times S (exact: the closed loop is linear), so that selection by
+    the closed-loop score also asks for stability at the largest amplitude trained on: the
+    failures left at 1 ms were at the top of the data's amplitude range."""
     from rdjax.data import initial_condition, load_split
 
     ts = load_split(workdir, cfg, "val")
     idx = np.unique(np.linspace(0, ts.lam.shape[0] - 1, min(n, ts.lam.shape[0])).astype(int))
-    u0 = initial_condition(ts.u0_coeffs[idx], ts.x)
-    return ClosedLoopCases(ts.lam[idx], ts.k1[idx], ts.g1[idx], u0, ts.U[idx])
+    u0 = np.asarray(initial_condition(ts.u0_coeffs[idx], ts.x))
+    cases = ClosedLoopCases(ts.lam[idx], ts.k1[idx], ts.g1[idx], u0, ts.U[idx])
+    S = float(cfg.train.scale_max)
+    if S > 1.0:
+        cases = ClosedLoopCases(*(np.concatenate([a, a * c]) for a, c in zip(
+            cases, (1.0, 1.0, 1.0, S, S), strict=True)))
+    return cases
 
 
 def make_closed_loop_eval(graphdef, cfg: Config, nrm: Normaliser, kind: ModelKind):

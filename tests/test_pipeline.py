@@ -135,3 +135,21 @@ def jax_leaves(tree):
     import jax
 
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def test_closed_loop_selection_cases_include_the_amplitude_range(run_dir):
+    """train.scale_max = S repeats the selection cases with u0 and U_ref times S."""
+    from dataclasses import replace
+
+    from rdjax.config import get_config
+    from rdjax.train import load_closed_loop_cases
+
+    wd, _ = run_dir
+    cfg = get_config("tiny")
+    base = load_closed_loop_cases(wd, cfg, 3)
+    both = load_closed_loop_cases(wd, replace(cfg, train=replace(cfg.train, scale_max=2.5)), 3)
+    n = base.lam.shape[0]  # the tiny val split holds 2
+    assert n >= 2 and all(a.shape[0] == 2 * n for a in both)
+    for a, b, c in zip(base, both, (1, 1, 1, 2.5, 2.5), strict=True):
+        np.testing.assert_array_equal(b[:n], a)
+        np.testing.assert_allclose(b[n:], c * np.asarray(a), rtol=1e-15)

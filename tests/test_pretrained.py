@@ -32,10 +32,14 @@ GROUPS = [
         "finetuned": ("paper-1ms-finetuned", "neural"),
         "mod": ("paper-1ms-mod", "neural"),
     }),
+    ("paper-1ms", "table1-1ms-scaled.json", {
+        "dagger": ("paper-1ms-scaled", "neural"),
+        "finetuned": ("paper-1ms-scaled-finetuned", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
-                 marks=() if (g, i) == (0, 0) else pytest.mark.slow, id=f"{cfg}-{role}")
+                 marks=() if (g, i) == (0, 0) else pytest.mark.slow, id=d)
     for g, (cfg, table, roles) in enumerate(GROUPS)
     for i, (role, (d, kind)) in enumerate(roles.items())
 ]
