@@ -11,7 +11,7 @@ import numpy as np
 
 from rdjax.config import add_run_args
 from rdjax.errors import UserError
-from rdjax.evaluate import ORDER
+from rdjax.evaluate import CHUNK, ORDER
 
 # role -> default model directory under <workdir>/models and the controller kind
 ROLES = {
@@ -21,8 +21,6 @@ ROLES = {
     "finetuned": ("deeponet-lstm-finetuned", "neural"),
     "dagger": ("deeponet-lstm-dagger", "neural"),
 }
-
-EVAL_CHUNK = 50  # closed loops per compiled batch
 
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
     (4.3, "backstepping"): (7.828e-07, None, None),
@@ -208,13 +206,13 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     t0 = time.perf_counter()
     run = lambda a, b, **kw: evaluate_cases(a, b, cfg=sim, controllers=controllers,
                                             params=params, **kw)
-    if n_t1 + n_test <= EVAL_CHUNK:
+    if n_t1 + n_test <= CHUNK:
         m_all, tr = run(lams, u0s, chunk=n_t1 + n_test, fields_for=n_t1)
         m_test = jax.tree.map(lambda a: a[n_t1:], m_all)
         m = jax.tree.map(lambda a: a[:n_t1], m_all)
     else:
         m, tr = run(lams[:n_t1], u0s[:n_t1], chunk=n_t1, keep_fields=True)
-        m_test, _ = run(lams[n_t1:], u0s[n_t1:], chunk=EVAL_CHUNK)
+        m_test, _ = run(lams[n_t1:], u0s[n_t1:], chunk=CHUNK)
     log(f"table 1 ({n_t1} cases) and test split ({n_test} trajectories) x "
         f"{len(controllers) + 1} controllers in {time.perf_counter() - t0:.1f} s")
     rows = []

@@ -69,6 +69,9 @@ def compare(tr, ref, cfg: SimConfig) -> Metrics:
     return Metrics(l2T=tr.l2[-1], E_u=E_u, E_U=E_U, max_abs_U=jnp.max(jnp.abs(tr.U)))
 
 
+CHUNK = 50  # closed loops per compiled batch (evaluate_cases)
+
+
 def _no_fields(tr):
     return tr._replace(u_xt=None, uhat_xt=None)
 
@@ -116,7 +119,7 @@ def evaluate_cases(
     cfg: SimConfig,
     controllers: dict[str, tuple[Controller, int]],
     params: dict[str, Any],
-    chunk: int = 50,
+    chunk: int = CHUNK,
     keep_fields: bool = False,
     fields_for: int | None = None,
     progress=None,
