@@ -36,6 +36,9 @@ GROUPS = [
         "dagger": ("paper-1ms-scaled", "neural"),
         "finetuned": ("paper-1ms-scaled-finetuned", "neural"),
     }),
+    ("paper-1ms", "table1-1ms-scaled-eu.json", {
+        "finetuned": ("paper-1ms-scaled-finetuned-eu", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
