@@ -39,6 +39,9 @@ GROUPS = [
     ("paper-1ms", "table1-1ms-scaled-eu.json", {
         "finetuned": ("paper-1ms-scaled-finetuned-eu", "neural"),
     }),
+    ("paper-1ms", "table1-1ms-scaled-eu2.json", {
+        "finetuned": ("paper-1ms-scaled-finetuned-eu2", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
