@@ -53,7 +53,7 @@ def cmd_finetune(args) -> None:
         if not (np.isfinite(v) and v >= 0):
             raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     fc = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                        n_val=args.n_val, w_imit=args.w_imit, w_track=args.w_track,
+                        n_val=args.n_val, w_imit=args.w_imit, imit=args.imit, w_track=args.w_track,
                         w_tail=args.w_tail, w_effort=args.w_effort,
                         detach_plant=args.detach_plant)
     fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
@@ -77,14 +77,14 @@ def cmd_finetune(args) -> None:
 
 
 def register(subparsers) -> None:
-    from rdjax.finetune import FinetuneConfig
+    from rdjax.finetune import IMIT, FinetuneConfig
 
     p = subparsers.add_parser(
         "finetune",
         help="fine-tune a trained DeepONet-LSTM in closed loop (gradients through the scan)",
         description=(
             "Optimise the network weights through the differentiable closed loop (plant + "
-            "observer + neural controller) on training-split (lam, u0) pairs: closed-loop E_U^2 "
+            "observer + neural controller) on training-split (lam, u0) pairs: closed-loop E_U "
             "plus a log penalty on the late state energy. Writes an rdjax model directory."
         ),
     )
@@ -103,8 +103,11 @@ def register(subparsers) -> None:
                    "bounds cost and memory)")
     p.add_argument("--n-val", type=int, default=32, help="validation closed loops (default 32)")
     p.add_argument("--w-imit", type=float, default=FinetuneConfig.w_imit,
-                   help=f"weight of closed-loop E_U^2 against the backstepping run (default "
-                   f"{FinetuneConfig.w_imit})")
+                   help=f"weight of the closed-loop imitation term I(E_U) against the backstepping "
+                   f"run (default {FinetuneConfig.w_imit})")
+    p.add_argument("--imit", choices=IMIT, default=FinetuneConfig.imit,
+                   help="imitation term per closed loop: sq = E_U^2 (default; led by the worst "
+                   "cases), abs = E_U, log = log10 E_U^2 (led by the typical case)")
     p.add_argument("--w-track", type=float, default=FinetuneConfig.w_track,
                    help=f"weight of the on-policy expert term, U against the backstepping law "
                    f"on the network's own observer state (default {FinetuneConfig.w_track})")

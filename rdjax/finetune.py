@@ -4,12 +4,17 @@ Starting from a supervised model, the network weights are optimised by backpropa
 through the whole closed loop (plant + observer + neural controller, ``lax.scan`` with the
 LSTM stepped inside) over (lam, u0) pairs sampled from the training split:
 
-    L = mean over cases of   w_imit E_U^2                           (imitation, in closed loop)
+    L = mean over cases of   w_imit I(E_U)                          (imitation, in closed loop)
                            + w_track int (U - sg(U_obs))^2 dt / int U_bs^2 dt
                                                                     (on-policy expert)
                            + w_tail * log10( int_{T/2}^T ||u||^2 dt / int_0^T ||u_bs||^2 dt
                                              + eps )                (drive the late state to 0)
                            + w_effort * int U^2 dt / int U_bs^2 dt  (control effort)
+
+I(E) is E^2 (``imit="sq"``, the default: the mean is led by the worst cases), E
+(``"abs"``) or log10 E^2 (``"log"``: the mean of logs is led by the typical case, as a median
+is; its gradient is that of E^2 divided by E^2 ln 10, so a w_tail that balances it is about
+1 / (E_U^2 ln 10) times the one used with "sq").
 
 U_obs = int k1 uhat is what backstepping would apply on the network's own closed loop (its
 observer runs driven by the applied U); sg is stop-gradient.  The tracking term is DAgger's
@@ -52,6 +57,7 @@ class FinetuneConfig:
     lr: float = 3e-5  # 2e-4 destabilised the quick model within 20 steps (val x170)
     clip_norm: float = 1.0
     w_imit: float = 1.0
+    imit: str = "sq"  # I(E_U): "sq" E_U^2, "abs" E_U, "log" log10 E_U^2
     w_track: float = 0.0
     w_tail: float = 2e-3
     w_effort: float = 0.0
@@ -61,6 +67,13 @@ class FinetuneConfig:
     val_every: int = 25
     n_val: int = 48
     seed: int = 0
+
+    def __post_init__(self):
+        if self.imit not in IMIT:
+            raise UserError(f"imit must be one of {', '.join(IMIT)}, got {self.imit!r}")
+
+
+IMIT = ("sq", "abs", "log")
 
 
 def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
@@ -72,7 +85,9 @@ def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs**2)
     effort = trap(U**2) / ref
     tail_term = jnp.log10(tail + fc.tail_eps)
-    total = (fc.w_imit * E_U2 + fc.w_track * track + fc.w_tail * tail_term
+    imit = {"sq": lambda e2: e2, "abs": lambda e2: jnp.sqrt(e2 + fc.tail_eps),
+            "log": lambda e2: jnp.log10(e2 + fc.tail_eps)}[fc.imit](E_U2)
+    total = (fc.w_imit * imit + fc.w_track * track + fc.w_tail * tail_term
              + fc.w_effort * effort)
     return total, {"E_U": jnp.sqrt(E_U2), "track": jnp.sqrt(track), "tail": tail,
                    "l2T": l2[..., -1]}

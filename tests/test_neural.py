@@ -214,3 +214,29 @@ def test_on_policy_tracking_finetune_lowers_its_objective():
     vals = [h["val"] for h in hist]
     assert min(vals[1:]) < 0.5 * vals[0], vals
     assert min(h["val_track_median"] for h in hist[1:]) < 0.7 * hist[0]["val_track_median"]
+
+
+def test_finetune_imitation_terms_are_the_stated_functions_of_E_U():
+    """I(E_U) is E_U^2, E_U or log10 E_U^2 of the same trapezoid E_U, and the tail term is
+    added unchanged; an unknown choice is refused."""
+    from rdjax.errors import UserError
+    from rdjax.finetune import FinetuneConfig, _objective
+
+    t = np.linspace(0.0, 1.0, 101)
+    U_bs = jnp.asarray(np.exp(-5 * t) * 3.0)
+    U = U_bs * 1.1 + 0.01  # E_U = ||0.1 U_bs + 0.01|| / ||U_bs||
+    l2 = jnp.asarray(np.exp(-2 * t))
+    dt = t[1] - t[0]
+    trap = lambda f: dt * (np.sum(f) - 0.5 * (f[0] + f[-1]))
+    E = np.sqrt(trap(np.asarray(U - U_bs) ** 2) / trap(np.asarray(U_bs) ** 2))
+    want = {"sq": E**2, "abs": E, "log": np.log10(E**2)}
+    for imit, w in want.items():
+        fc = FinetuneConfig(imit=imit, w_tail=0.0)
+        tot, aux = _objective(U, l2, U, U_bs, l2, dt, fc)
+        assert float(tot) == pytest.approx(w, rel=1e-9), imit
+        assert float(aux["E_U"]) == pytest.approx(E, rel=1e-9)
+        tot_tail, _ = _objective(U, l2, U, U_bs, l2, dt, FinetuneConfig(imit=imit, w_tail=0.5))
+        tail = trap(np.asarray(l2[50:]) ** 2) / trap(np.asarray(l2) ** 2)  # l2 over t >= T/2
+        assert float(tot_tail) - float(tot) == pytest.approx(0.5 * np.log10(tail), rel=1e-6)
+    with pytest.raises(UserError, match="imit must be one of"):
+        FinetuneConfig(imit="cube")
