@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -26,6 +27,11 @@ def register(subparsers) -> None:
     p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm",
                    help="deeponet-lstm (default) or deeponet (memoryless ablation)")
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
+    p.add_argument("--lr", type=float, default=None, help="override train.lr (peak)")
+    p.add_argument("--init-from", default=None, metavar="DIR",
+                   help="start from the weights and normaliser scales of a trained model with "
+                   "the same network config (e.g. a 1 ms model for the 0.5 ms config) instead "
+                   "of a fresh initialisation")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -47,22 +53,54 @@ def cmd_model_info(args) -> None:
     print(json.dumps(param_counts(cfg.model, model_kind(args.model))))
 
 
+def init_from(path, cfg, *, kind: str):
+    """(params, normaliser) of the trained model at ``path`` for a new run of ``cfg``: the
+    network config must be the same; the normaliser keeps the source's lam, p and U scales and
+    takes the new config's controller period.  UserError if the two do not fit."""
+    import jax.numpy as jnp
+
+    from rdjax.config import to_dict
+    from rdjax.model import model_kind
+    from rdjax.train import load_trained
+
+    src_cfg, src_kind, _, _, params, nrm, _ = load_trained(path)
+    if src_kind is not model_kind(kind):
+        raise UserError(f"--init-from {path} holds a {src_kind.value} model, not {kind}")
+    if to_dict(src_cfg.model) != to_dict(cfg.model):
+        diff = sorted(k for k, v in to_dict(cfg.model).items()
+                      if to_dict(src_cfg.model).get(k) != v)
+        raise UserError(f"--init-from {path}: its network differs from the {cfg.name} "
+                        f"config's in {', '.join(diff)}")
+    if cfg.train.norm_floor < 1 or bool(jnp.any(nrm.log_w != 0)):
+        raise UserError("--init-from needs the plain scalar normalisation (train.norm_floor "
+                        "= 1) in both the source and the new config")
+    dt = cfg.train.stride * cfg.data.dt_sample
+    return params, nrm._replace(dt=jnp.asarray(dt, jnp.float64))
+
+
 def cmd_train(args) -> None:
-    from rdjax.config import get_config
+    from rdjax.config import get_config, replace
     from rdjax.train import train_model
 
     cfg = get_config(args.config)
     if args.epochs is not None and args.epochs < 1:
         raise UserError(f"--epochs must be >= 1, got {args.epochs}")
+    if args.lr is not None:
+        if not (math.isfinite(args.lr) and args.lr > 0):
+            raise UserError(f"--lr must be a positive number, got {args.lr}")
+        cfg = replace(cfg, train=replace(cfg.train, lr=args.lr))
     workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "
                         f"{args.config} --workdir {workdir}` first")
+    init = None
+    if args.init_from is not None:
+        init = init_from(args.init_from, cfg, kind=args.model)
     bar = _ProgressBar(enabled=not args.no_progress)
     try:
         res = train_model(
             cfg, workdir=workdir, kind=args.model, loss=args.loss, epochs=args.epochs,
-            callback=bar,
+            callback=bar, init=init,
         )
     finally:
         bar.close()

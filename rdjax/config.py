@@ -104,6 +104,11 @@ PRESETS: dict[str, Config] = {
     # the paper's data and network with the controller at the data rate (1 ms, 2000 samples):
     # half the zero-order-hold floor of the 2 ms "paper" controller, at twice the training cost
     "paper-1ms": Config(name="paper-1ms", train=TrainConfig(stride=1)),
+    # data and controller at 0.5 ms (4000 samples): the exact law sampled and held at 0.5 ms
+    # is E_U 6.8e-3 / E_u 9.1e-3 from the continuous law at nu = 6.5, under the 1e-2 targets
+    # that the 1 ms hold alone (1.39e-2 / 1.91e-2) already misses; twice the 1 ms cost
+    "paper-05ms": Config(name="paper-05ms", data=DataConfig(dt_sample=5e-4),
+                         train=TrainConfig(stride=1)),
     "quick": Config(
         name="quick",
         data=DataConfig(n_lam=100, n_ic=4, chunk_lam=50),

@@ -103,6 +103,33 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     assert r.returncode == 2 and "--overwrite" in r.stderr
 
 
+def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
+    """--init-from takes the source's weights (at a vanishing lr they stay put) and refuses a
+    model of the other kind or of another network config."""
+    import jax
+
+    from rdjax.cli_train import init_from
+    from rdjax.config import get_config
+    from rdjax.errors import UserError
+    from rdjax.train import load_trained
+
+    wd, _ = run_dir
+    (tmp_path / "data").symlink_to(wd / "data")
+    src = wd / "models" / "deeponet-lstm-mod"
+    rdjax("train", "--config", "tiny", "--loss", "mse", "--workdir", tmp_path, "--epochs", "1",
+          "--lr", "1e-12", "--init-from", src, "--no-progress")
+    a = load_trained(src)[4]
+    b = load_trained(tmp_path / "models" / "deeponet-lstm-mse", which="latest")[4]
+    diffs = jax.tree.leaves(jax.tree.map(lambda x, y: float(np.max(np.abs(x - y))), a, b))
+    assert max(diffs) < 1e-8, max(diffs)
+    r = rdjax("train", "--config", "tiny", "--loss", "mod", "--workdir", tmp_path,
+              "--init-from", wd / "models" / "deeponet-mod", check=False)
+    assert r.returncode == 2 and "holds a deeponet model" in r.stderr
+    assert not (tmp_path / "models" / "deeponet-lstm-mod").exists()
+    with pytest.raises(UserError, match="its network differs .* in d_lam"):
+        init_from(src, get_config("quick"), kind="deeponet-lstm")
+
+
 @pytest.mark.slow  # 50 s; rdjax.dagger's pieces are tested in tests/test_dagger.py
 def test_dagger_writes_the_best_of_source_and_rounds(run_dir, tmp_path):
     wd, _ = run_dir
