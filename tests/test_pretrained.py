@@ -93,3 +93,29 @@ def test_fine_grid_script_agrees_with_table1():
     assert set(got) == set(ref) == {4.3, 6.5, 8.8}
     for nu in ref:
         assert 0.5 * ref[nu] <= got[nu] <= 2.0 * ref[nu], (nu, got[nu], ref[nu])
+
+
+@pytest.mark.slow
+def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
+    """experiments/hold_floors.py: at 1 ms it gives the sampled and digital backstepping rows
+    of the committed 1 ms Table 1; at 0.5 ms both floors are about half (first order)."""
+    import re
+    import subprocess
+    import sys
+
+    table = PRE / "table1-1ms.json"
+    if not table.exists():
+        pytest.skip("pretrained/table1-1ms.json is not in this checkout")
+    r = subprocess.run([sys.executable, str(PRE.parent / "experiments" / "hold_floors.py"),
+                        "--periods", "1e-3", "5e-4", "--nus", "6.5"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = {(float(h), name): (float(a), float(b)) for h, name, a, b in re.findall(
+        r"([\d.]+) ms\s+(\S+)\s+nu 6.5: E_U ([\d.e+-]+) E_u ([\d.e+-]+)", r.stdout)}
+    rows = {row["controller"]: row for row in json.loads(table.read_text()) if row["nu"] == 6.5}
+    for name in ("sampled-backstepping", "digital-backstepping"):
+        E_U, E_u = got[(1.0, name)]
+        assert E_U == pytest.approx(rows[name]["E_U"], rel=1e-2), name
+        assert E_u == pytest.approx(rows[name]["E_u"], rel=1e-2), name
+        for k in range(2):
+            assert 0.4 <= got[(0.5, name)][k] / got[(1.0, name)][k] <= 0.6, (name, got)
