@@ -48,6 +48,16 @@ def cmd_finetune(args) -> None:
         raise UserError(f"--T {args.T} is not a whole number of control periods")
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
     x = sim.x
+    lam_t, u0_t = tr.lam, tr.u0_coeffs
+    if args.nu_range is not None:
+        lo, hi = args.nu_range
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise UserError(f"--nu-range needs LO < HI, got {lo} {hi}")
+        keep = (tr.nu >= lo) & (tr.nu <= hi)
+        if keep.sum() < args.batch:
+            raise UserError(f"--nu-range {lo:g} {hi:g} leaves {int(keep.sum())} training "
+                            f"cases, fewer than --batch {args.batch}")
+        lam_t, u0_t = lam_t[keep], u0_t[keep]
     for name in ("w_imit", "w_track", "w_tail", "w_effort"):
         v = getattr(args, name)
         if not (np.isfinite(v) and v >= 0):
@@ -63,7 +73,7 @@ def cmd_finetune(args) -> None:
 
     net, hist, sec = finetune(
         loaded,
-        (tr.lam, np.asarray(initial_condition(tr.u0_coeffs, x))),
+        (lam_t, np.asarray(initial_condition(u0_t, x))),
         (va.lam, np.asarray(initial_condition(va.u0_coeffs, x))),
         sim=sim, fc=fc, on_eval=log,
     )
@@ -119,6 +129,9 @@ def register(subparsers) -> None:
                    "0: closed-loop imitation only)")
     p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
                    help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
+    p.add_argument("--nu-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="train on the training-split cases with nu in [LO, HI] only "
+                   "(validation keeps the whole split)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_finetune)

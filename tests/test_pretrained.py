@@ -42,6 +42,9 @@ GROUPS = [
     ("paper-1ms", "table1-1ms-scaled-eu2.json", {
         "finetuned": ("paper-1ms-scaled-finetuned-eu2", "neural"),
     }),
+    ("paper-1ms", "table1-1ms-scaled-log.json", {
+        "finetuned": ("paper-1ms-scaled-finetuned-log", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
