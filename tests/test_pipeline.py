@@ -101,6 +101,12 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch", "1",
               "--T", "0.5", "--n-val", "1", "--out", out, check=False)
     assert r.returncode == 2 and "--overwrite" in r.stderr
+    # --nu-range: an empty or reversed range is refused before anything runs
+    for rng, msg in ((("9.5", "10"), "leaves 0 training cases"), (("7", "6"), "LO < HI")):
+        r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch",
+                  "1", "--T", "0.5", "--nu-range", *rng, "--out", tmp_path / "nr", check=False)
+        assert r.returncode == 2 and msg in r.stderr, r.stderr
+        assert not (tmp_path / "nr").exists()
 
 
 def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
