@@ -45,6 +45,10 @@ GROUPS = [
     ("paper-1ms", "table1-1ms-scaled-log.json", {
         "finetuned": ("paper-1ms-scaled-finetuned-log", "neural"),
     }),
+    ("paper-05ms", "table1-05ms.json", {
+        "mod": ("paper-05ms-mod", "neural"),
+        "finetuned": ("paper-05ms-finetuned", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
