@@ -49,6 +49,8 @@ from rdjax.errors import UserError
 from rdjax.kernels import gains
 from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
+IMIT = ("sq", "abs", "log")  # the imitation terms I(E_U) (module docstring)
+
 
 @dataclass(frozen=True)
 class FinetuneConfig:
@@ -73,9 +75,6 @@ class FinetuneConfig:
             raise UserError(f"imit must be one of {', '.join(IMIT)}, got {self.imit!r}")
 
 
-IMIT = ("sq", "abs", "log")
-
-
 def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     n = l2.shape[-1]
     trap = lambda f: dt * (jnp.sum(f, -1) - 0.5 * (f[..., 0] + f[..., -1]))
@@ -85,6 +84,7 @@ def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs**2)
     effort = trap(U**2) / ref
     tail_term = jnp.log10(tail + fc.tail_eps)
+    # tail_eps also keeps sqrt and log finite (and differentiable) at E_U = 0
     imit = {"sq": lambda e2: e2, "abs": lambda e2: jnp.sqrt(e2 + fc.tail_eps),
             "log": lambda e2: jnp.log10(e2 + fc.tail_eps)}[fc.imit](E_U2)
     total = (fc.w_imit * imit + fc.w_track * track + fc.w_tail * tail_term
