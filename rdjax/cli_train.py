@@ -66,9 +66,9 @@ def init_from(path, cfg, *, kind: str):
     src_cfg, src_kind, _, _, params, nrm, _ = load_trained(path)
     if src_kind is not model_kind(kind):
         raise UserError(f"--init-from {path} holds a {src_kind.value} model, not {kind}")
-    if to_dict(src_cfg.model) != to_dict(cfg.model):
-        diff = sorted(k for k, v in to_dict(cfg.model).items()
-                      if to_dict(src_cfg.model).get(k) != v)
+    have, want = to_dict(src_cfg.model), to_dict(cfg.model)
+    if have != want:
+        diff = sorted(k for k, v in want.items() if have.get(k) != v)
         raise UserError(f"--init-from {path}: its network differs from the {cfg.name} "
                         f"config's in {', '.join(diff)}")
     if cfg.train.norm_floor < 1 or bool(jnp.any(nrm.log_w != 0)):
