@@ -126,3 +126,43 @@ def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
         assert E_u == pytest.approx(rows[name]["E_u"], rel=1e-2), name
         for k in range(2):
             assert 0.4 <= got[(0.5, name)][k] / got[(1.0, name)][k] <= 0.6, (name, got)
+
+
+def _error_budget(*args):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, str(PRE.parent / "experiments" / "error_budget.py"),
+                        *map(str, args)], capture_output=True, text=True)
+    return r, [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+
+
+def test_error_budget_gain_is_linear_and_largest_at_nu_6_5():
+    """experiments/error_budget.py: the closed loop's gain on an added controller error does
+    not depend on its size (the loop is linear), exceeds 2 at nu = 6.5 over 0.1-0.5 s and is
+    below 0.5 at nu = 8.8 (README: why nu = 6.5 is the hard cell)."""
+    gains = {}
+    for v in (1e-3, 3e-2):
+        r, rows = _error_budget("--nus", 6.5, 8.8, "--windows", 0.1, 0.5, "--v", v)
+        assert r.returncode == 0, r.stderr[-2000:]
+        gains[v] = {row["nu"]: row["gain"] for row in rows}
+    assert gains[1e-3] == pytest.approx(gains[3e-2], rel=1e-6)
+    assert gains[1e-3][6.5] > 2.0 and gains[1e-3][8.8] < 0.5, gains
+    r, _ = _error_budget("--windows", 0.5, 0.1)
+    assert r.returncode != 0 and r.stderr.strip().startswith("error: --windows takes pairs")
+
+
+@pytest.mark.slow
+def test_error_budget_closed_loop_matches_table1_05ms():
+    """With a checkpoint the script's closed-loop E_U is the committed Table 1 cell, and at
+    nu = 6.5 the network's own (teacher-forced) error is under half of it."""
+    d, table = PRE / "paper-05ms-finetuned", PRE / "table1-05ms.json"
+    if not d.exists() or not table.exists():
+        pytest.skip("pretrained/paper-05ms-finetuned is not in this checkout")
+    r, rows = _error_budget("--nus", 6.5, "--windows", 0.1, 0.5, "--checkpoint", d)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (row,) = [x for x in rows if "checkpoint" in x]
+    ref = [x for x in json.loads(table.read_text())
+           if x["nu"] == 6.5 and x["controller"] == "finetuned"][0]
+    assert row["E_U_closed_loop"] == pytest.approx(ref["E_U"], rel=1e-3)
+    assert row["E_U_teacher_forced"] < 0.5 * row["E_U_closed_loop"]

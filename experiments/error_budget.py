@@ -1,0 +1,113 @@
+# %% [markdown]
+# # Where a network's closed-loop E_U comes from: its own error, and the loop's gain on it
+#
+# A neural controller's E_U (DESIGN.md §3) is measured in its own closed loop, so it mixes
+# two things:
+#
+# - the network's error as a function approximator: `E_U teacher-forced`, the network fed
+#   the p(t_j) of the backstepping run, its outputs compared with U_bs but never applied;
+# - the closed loop's response to that error: an error v(t) added to the controller's output
+#   moves the plant, the measurement and so every later U.  `gain` is ||dU|| / ||v|| for a
+#   small constant v added to the exact law over a window (the linear closed loop's gain on
+#   an additive controller error; it does not depend on the size of v).
+#
+# Usage (one JSON line per nu and window, then per nu for the checkpoint):
+#
+#     python experiments/error_budget.py --period 5e-4 \
+#         --checkpoint pretrained/paper-05ms-finetuned
+#
+# Without --checkpoint only the gains are printed.  The period is the controller's (its
+# checkpoint's when given), and the output grid equals it, as in `rdjax eval`.
+
+# %%
+import argparse
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.errors import UserError
+from rdjax.evaluate import table1_cases
+from rdjax.kernels import gains
+from rdjax.simulate import BACKSTEPPING, Feedback, SimConfig, simulate_with_gains
+
+ap = argparse.ArgumentParser()
+ap.add_argument("--nus", type=float, nargs="+", default=[4.3, 6.5, 8.8])
+ap.add_argument("--period", type=float, default=1e-3, help="sample period in s (default 1 ms)")
+ap.add_argument("--windows", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.5],
+                metavar="T0 T1", help="pairs t0 t1 of the error windows (default 0 0.05 0.1 0.5)")
+ap.add_argument("--v", type=float, default=1e-3, help="size of the added error (default 1e-3)")
+ap.add_argument("--checkpoint", help="a neural model directory: also its teacher-forced and "
+                "closed-loop E_U")
+args = ap.parse_args()
+
+try:
+    loaded = None
+    if args.checkpoint:
+        from rdjax.neural import load_neural_controller
+
+        loaded = load_neural_controller(args.checkpoint)
+        args.period = loaded.dt_sample
+    cfg = SimConfig(dt_sample=args.period)
+    if len(args.windows) % 2 or any(not 0 <= a < b <= cfg.T for a, b in
+                                    zip(args.windows[::2], args.windows[1::2])):
+        raise UserError(f"--windows takes pairs 0 <= t0 < t1 <= {cfg.T}, got {args.windows}")
+except (UserError, ValueError) as e:
+    raise SystemExit(f"error: {e}") from None
+windows = list(zip(args.windows[::2], args.windows[1::2]))
+
+
+@dataclasses.dataclass(frozen=True)
+class AddedError:
+    """The exact law (continuous observer) plus v over [t0, t1), held at the sample period."""
+
+    t0: float
+    t1: float
+    v: float
+    dt: float
+    feedback: Feedback = Feedback.OBSERVER
+
+    def init(self, params, lam):
+        return jnp.zeros((), jnp.int32)
+
+    def step(self, params, j, p):
+        t = j * self.dt
+        return j + 1, jnp.where((t >= self.t0) & (t < self.t1), self.v, 0.0).astype(p.dtype)
+
+
+def rel_error(U, U_bs):
+    """||U - U_bs|| / ||U_bs|| by the trapezoid rule, as the E_U of rdjax.evaluate."""
+    w = np.ones_like(U_bs)
+    w[[0, -1]] = 0.5
+    return float(np.sqrt(np.sum(w * (np.asarray(U) - U_bs) ** 2) / np.sum(w * U_bs**2)))
+
+
+def teacher_forced(lam, p):
+    """The network's outputs for lam when fed the measurements p (never applied to the plant)."""
+    ctrl, params = loaded.controller, loaded.params
+    step = lambda s, pj: ctrl.step(params, s, pj)  # noqa: E731
+    return jax.lax.scan(step, ctrl.init(params, lam), p)[1]
+
+
+sim = jax.jit(simulate_with_gains, static_argnames=("cfg", "controller"))
+lams, u0s = table1_cases(cfg.x, np.asarray(args.nus))
+for nu, lam, u0 in zip(args.nus, lams, u0s):
+    lam, u0 = jnp.asarray(lam), jnp.asarray(u0)
+    k1, g1 = gains(lam, cfg.kernel)
+    bs = sim(lam, k1, g1, u0, cfg=cfg, controller=BACKSTEPPING)
+    U_bs = np.asarray(bs.U)
+    for t0, t1 in windows:
+        tr = sim(lam, k1, g1, u0, cfg=cfg, controller=AddedError(t0, t1, args.v, cfg.dt_sample))
+        dU = np.asarray(tr.U) - U_bs
+        n_on = int(np.sum((cfg.t >= t0) & (cfg.t < t1)))
+        print(json.dumps({"nu": nu, "period": cfg.dt_sample, "window": [t0, t1],
+                          "gain": float(np.linalg.norm(dU) / (abs(args.v) * np.sqrt(n_on)))}))
+    if loaded is None:
+        continue
+    U_cl = sim(lam, k1, g1, u0, cfg=cfg, controller=loaded.controller, params=loaded.params).U
+    print(json.dumps({"nu": nu, "period": cfg.dt_sample, "checkpoint": args.checkpoint,
+                      "E_U_teacher_forced": rel_error(teacher_forced(lam, bs.p), U_bs),
+                      "E_U_closed_loop": rel_error(U_cl, U_bs)}))
