@@ -49,6 +49,9 @@ GROUPS = [
         "mod": ("paper-05ms-mod", "neural"),
         "finetuned": ("paper-05ms-finetuned", "neural"),
     }),
+    ("paper-05ms", "table1-05ms-long.json", {
+        "mod": ("paper-05ms-mod-long", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
