@@ -30,7 +30,7 @@ import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
 from rdjax.errors import UserError
-from rdjax.evaluate import table1_cases
+from rdjax.evaluate import _norm_IT, table1_cases
 from rdjax.kernels import gains
 from rdjax.simulate import BACKSTEPPING, Feedback, SimConfig, simulate_with_gains
 
@@ -79,10 +79,8 @@ class AddedError:
 
 
 def rel_error(U, U_bs):
-    """||U - U_bs|| / ||U_bs|| by the trapezoid rule, as the E_U of rdjax.evaluate."""
-    w = np.ones_like(U_bs)
-    w[[0, -1]] = 0.5
-    return float(np.sqrt(np.sum(w * (np.asarray(U) - U_bs) ** 2) / np.sum(w * U_bs**2)))
+    """||U - U_bs|| / ||U_bs|| on I_T, the norm of rdjax.evaluate's E_U."""
+    return float(_norm_IT(jnp.asarray(U) - U_bs, cfg.dt_sample) / _norm_IT(U_bs, cfg.dt_sample))
 
 
 def teacher_forced(lam, p):
