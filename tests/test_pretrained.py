@@ -61,6 +61,15 @@ CASES = [
 ]
 
 
+def _script(name, *args):
+    """Run experiments/<name> with this interpreter; the CompletedProcess (text output)."""
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, str(PRE.parent / "experiments" / name),
+                           *map(str, args)], capture_output=True, text=True)
+
+
 @pytest.mark.parametrize("config,table,role,dirname,kind", CASES)
 def test_pretrained_reproduces_table1(config, table, role, dirname, kind):
     if not (PRE / dirname).exists() or not (PRE / table).exists():
@@ -88,14 +97,11 @@ def test_fine_grid_script_agrees_with_table1():
     """experiments/fine_grid.py: on a 0.1 ms grid the hold shows between the samples, but a
     1 ms controller's E_U stays within 2x of the 1 ms-grid Table 1 (README quotes both)."""
     import re
-    import subprocess
-    import sys
 
     d, table = PRE / "paper-1ms-dagger", PRE / "table1-1ms.json"
     if not d.exists() or not table.exists():
         pytest.skip("pretrained/paper-1ms-dagger is not in this checkout")
-    r = subprocess.run([sys.executable, str(PRE.parent / "experiments" / "fine_grid.py"), str(d)],
-                       capture_output=True, text=True)
+    r = _script("fine_grid.py", d)
     assert r.returncode == 0, r.stderr[-2000:]
     got = {float(nu): float(e) for nu, e in re.findall(r"nu=([\d.]+):.*E_U ([\d.e+-]+)", r.stdout)}
     ref = {row["nu"]: row["E_U"] for row in json.loads(table.read_text())
@@ -110,15 +116,11 @@ def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
     """experiments/hold_floors.py: at 1 ms it gives the sampled and digital backstepping rows
     of the committed 1 ms Table 1; at 0.5 ms both floors are about half (first order)."""
     import re
-    import subprocess
-    import sys
 
     table = PRE / "table1-1ms.json"
     if not table.exists():
         pytest.skip("pretrained/table1-1ms.json is not in this checkout")
-    r = subprocess.run([sys.executable, str(PRE.parent / "experiments" / "hold_floors.py"),
-                        "--periods", "1e-3", "5e-4", "--nus", "6.5"],
-                       capture_output=True, text=True)
+    r = _script("hold_floors.py", "--periods", "1e-3", "5e-4", "--nus", "6.5")
     assert r.returncode == 0, r.stderr[-2000:]
     got = {(float(h), name): (float(a), float(b)) for h, name, a, b in re.findall(
         r"([\d.]+) ms\s+(\S+)\s+nu 6.5: E_U ([\d.e+-]+) E_u ([\d.e+-]+)", r.stdout)}
@@ -132,11 +134,7 @@ def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
 
 
 def _error_budget(*args):
-    import subprocess
-    import sys
-
-    r = subprocess.run([sys.executable, str(PRE.parent / "experiments" / "error_budget.py"),
-                        *map(str, args)], capture_output=True, text=True)
+    r = _script("error_budget.py", *args)
     return r, [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
 
 
