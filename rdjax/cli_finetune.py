@@ -49,6 +49,7 @@ def cmd_finetune(args) -> None:
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
     x = sim.x
     lam_t, u0_t = tr.lam, tr.u0_coeffs
+    keep = np.ones(lam_t.shape[0], bool)
     if args.nu_range is not None:
         lo, hi = args.nu_range
         if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
@@ -58,14 +59,21 @@ def cmd_finetune(args) -> None:
             raise UserError(f"--nu-range {lo:g} {hi:g} leaves {int(keep.sum())} training "
                             f"cases, fewer than --batch {args.batch}")
         lam_t, u0_t = lam_t[keep], u0_t[keep]
-    for name in ("w_imit", "w_track", "w_tail", "w_effort"):
+    for name in ("w_imit", "w_track", "w_tail", "w_effort", "w_sup"):
         v = getattr(args, name)
         if not (np.isfinite(v) and v >= 0):
             raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     fc = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
                         n_val=args.n_val, w_imit=args.w_imit, imit=args.imit, w_track=args.w_track,
-                        w_tail=args.w_tail, w_effort=args.w_effort,
+                        w_tail=args.w_tail, w_effort=args.w_effort, w_sup=args.w_sup,
                         detach_plant=args.detach_plant)
+    sup_data = None
+    if fc.w_sup > 0:  # the recorded sequences at the controller's period, as in training
+        from rdjax.train import subsample
+
+        every, hold = loaded.control_every(d.dt_sample), loaded.config.train.hold_mean
+        sup_data = tuple(subsample(s.lam[m], s.p[m], s.U[m], stride=every, hold_mean=hold)
+                         for s, m in ((tr, keep), (va, slice(None))))
     fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
 
     def log(rec, _net):
@@ -75,7 +83,7 @@ def cmd_finetune(args) -> None:
         loaded,
         (lam_t, np.asarray(initial_condition(u0_t, x))),
         (va.lam, np.asarray(initial_condition(va.u0_coeffs, x))),
-        sim=sim, fc=fc, on_eval=log,
+        sim=sim, fc=fc, on_eval=log, sup_data=sup_data,
     )
     with atomic_dir(out) as tmp:
         save_finetuned(src, tmp, net, hist, fc)
@@ -95,7 +103,8 @@ def register(subparsers) -> None:
         description=(
             "Optimise the network weights through the differentiable closed loop (plant + "
             "observer + neural controller) on training-split (lam, u0) pairs: closed-loop E_U "
-            "plus a log penalty on the late state energy. Writes an rdjax model directory."
+            "plus a log penalty on the late state energy, and optionally the supervised "
+            "(teacher-forced) error on the recorded sequences. Writes an rdjax model directory."
         ),
     )
     add_run_args(p)
@@ -129,6 +138,10 @@ def register(subparsers) -> None:
                    "0: closed-loop imitation only)")
     p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
                    help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
+    p.add_argument("--w-sup", type=float, default=FinetuneConfig.w_sup,
+                   help="weight of the supervised term I(E_tf): the network fed the recorded "
+                   "p of --batch training sequences (teacher-forced) against their U; keeps "
+                   f"the supervised fit (default {FinetuneConfig.w_sup})")
     p.add_argument("--nu-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="train on the training-split cases with nu in [LO, HI] only "
                    "(validation keeps the whole split)")

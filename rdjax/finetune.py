@@ -10,11 +10,18 @@ LSTM stepped inside) over (lam, u0) pairs sampled from the training split:
                            + w_tail * log10( int_{T/2}^T ||u||^2 dt / int_0^T ||u_bs||^2 dt
                                              + eps )                (drive the late state to 0)
                            + w_effort * int U^2 dt / int U_bs^2 dt  (control effort)
+        + mean over training sequences of  w_sup I(E_tf)           (supervised, teacher-forced)
 
 I(E) is E^2 (``imit="sq"``, the default: the mean is led by the worst cases), E
 (``"abs"``) or log10 E^2 (``"log"``: the mean of logs is led by the typical case, as a median
 is; its gradient is that of E^2 divided by E^2 ln 10, so a w_tail that balances it is about
 1 / (E_U^2 ln 10) times the one used with "sq").
+
+E_tf = ||U_nn[p] - U|| / ||U|| is the supervised term: the network fed a recorded backstepping
+run's p (the data stage's sequences, as in training), against that run's U.  The closed-loop
+terms alone can trade the network's own fit for the loop's behaviour on the cases they
+sample; the supervised term keeps that fit (its gradient is a separate program, added to the
+closed-loop one before the update).
 
 U_obs = int k1 uhat is what backstepping would apply on the network's own closed loop (its
 observer runs driven by the applied U); sg is stop-gradient.  The tracking term is DAgger's
@@ -63,6 +70,7 @@ class FinetuneConfig:
     w_track: float = 0.0
     w_tail: float = 2e-3
     w_effort: float = 0.0
+    w_sup: float = 0.0  # supervised (teacher-forced) term on the data stage's sequences
     detach_plant: bool = False  # the network sees stop_gradient(p): no gradient through the
     #                             plant (DAgger: teacher-forced on its own closed loop's p)
     tail_eps: float = 1e-14
@@ -75,6 +83,12 @@ class FinetuneConfig:
             raise UserError(f"imit must be one of {', '.join(IMIT)}, got {self.imit!r}")
 
 
+def _imit(e2, fc: FinetuneConfig):
+    """I(E) of a squared relative error E^2 (module docstring)."""
+    return {"sq": lambda e2: e2, "abs": lambda e2: jnp.sqrt(e2 + fc.tail_eps),
+            "log": lambda e2: jnp.log10(e2 + fc.tail_eps)}[fc.imit](e2)
+
+
 def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     n = l2.shape[-1]
     trap = lambda f: dt * (jnp.sum(f, -1) - 0.5 * (f[..., 0] + f[..., -1]))
@@ -85,8 +99,7 @@ def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     effort = trap(U**2) / ref
     tail_term = jnp.log10(tail + fc.tail_eps)
     # tail_eps also keeps sqrt and log finite (and differentiable) at E_U = 0
-    imit = {"sq": lambda e2: e2, "abs": lambda e2: jnp.sqrt(e2 + fc.tail_eps),
-            "log": lambda e2: jnp.log10(e2 + fc.tail_eps)}[fc.imit](E_U2)
+    imit = _imit(E_U2, fc)
     total = (fc.w_imit * imit + fc.w_track * track + fc.w_tail * tail_term
              + fc.w_effort * effort)
     return total, {"E_U": jnp.sqrt(E_U2), "track": jnp.sqrt(track), "tail": tail,
@@ -128,6 +141,20 @@ def make_loss(controller, sim: SimConfig, every: int, fc: FinetuneConfig):
     return loss
 
 
+def make_supervised_loss(graphdef, fc: FinetuneConfig):
+    """(net, norm, lam (B, nx), p (B, n), U (B, n)) -> (mean_b w_sup I(E_tf,b), E_tf (B,)):
+    the network's sequence path on recorded p against the recorded U, physical units."""
+    from flax import nnx
+
+    def loss(net, norm, lam, p, U):
+        j = jnp.arange(p.shape[-1])
+        pred = norm.U_inv(nnx.merge(graphdef, net)(norm.lam(lam), norm.p(p, j)), j)
+        e2 = jnp.sum((pred - U) ** 2, -1) / jnp.maximum(jnp.sum(U**2, -1), 1e-300)
+        return fc.w_sup * jnp.mean(_imit(e2, fc)), jnp.sqrt(e2)
+
+    return loss
+
+
 class Reference(NamedTuple):
     k1: jax.Array
     g1: jax.Array
@@ -156,11 +183,18 @@ def finetune(
     sim: SimConfig,
     fc: FinetuneConfig,
     on_eval=None,
+    sup_data=None,
 ):
     """Fine-tune ``loaded`` (rdjax.neural.LoadedController) on cases (lams (N,nx), u0s (N,nx)).
 
+    ``sup_data = (train, val)``, each (lam (N, nx), p (N, n), U (N, n)) recorded backstepping
+    sequences at the controller's period, feeds the supervised term (needed when fc.w_sup > 0;
+    ``fc.batch`` training sequences per step, the first ``fc.n_val`` val sequences in the
+    validation objective).
+
     Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
-    validation (record: step, train objective, val objective, val median E_U, val max l2T)."""
+    validation (record: step, train objective, val objective, val median E_U, val max l2T,
+    and with the supervised term its val median E_tf)."""
     controller, params = loaded.controller, loaded.params
     every = loaded.control_every(sim.dt_sample)
     loss = make_loss(controller, sim, every, fc)
@@ -173,13 +207,29 @@ def finetune(
     net, norm = params["net"], params["norm"]
     opt = tx.init(net)
 
+    if fc.w_sup > 0 and sup_data is None:
+        raise UserError("w_sup > 0 needs the recorded sequences (sup_data)")
+    use_sup = fc.w_sup > 0
+    # the two gradients are separate programs (see make_reference), summed before the update
+    grad_cl = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    sup = make_supervised_loss(controller.graphdef, fc) if use_sup else None
+    grad_sup = jax.jit(jax.value_and_grad(sup, has_aux=True)) if use_sup else None
+
     @jax.jit
-    def step(net, opt, lams, u0s, refs):
-        (val, aux), g = jax.value_and_grad(loss, has_aux=True)(net, norm, lams, u0s, refs)
+    def update(net, opt, g):
         upd, opt = tx.update(g, opt, net)
-        return optax.apply_updates(net, upd), opt, val, aux
+        return optax.apply_updates(net, upd), opt
+
+    def step(net, opt, lams, u0s, refs, seqs):
+        (val, aux), g = grad_cl(net, norm, lams, u0s, refs)
+        if use_sup:
+            (v_s, _), g_s = grad_sup(net, norm, *seqs)
+            val, g = val + v_s, jax.tree.map(jnp.add, g, g_s)
+        net, opt = update(net, opt, g)
+        return net, opt, val, aux
 
     val_fn = jax.jit(loss)
+    val_sup = jax.jit(sup) if use_sup else None
     lt, ut = (np.asarray(a) for a in train_cases)
     lv, uv = (np.asarray(a)[: fc.n_val] for a in val_cases)
     key = jax.random.PRNGKey(fc.seed)
@@ -189,32 +239,48 @@ def finetune(
     ref_t = map_chunks(reference, (lt, ut), 200)
     ref_v = map_chunks(reference, (lv, uv), 200)
 
+    if use_sup:
+        st, sv = ([np.asarray(a) for a in part] for part in sup_data)
+        sv = [jnp.asarray(a[: fc.n_val]) for a in sv]
+
     def validate(net):
         v, aux = val_fn(net, norm, jnp.asarray(lv), jnp.asarray(uv), ref_v)
-        return float(v), aux
+        v = float(v)
+        if use_sup:
+            v_s, e_tf = val_sup(net, norm, *sv)
+            v, aux = v + float(v_s), {**aux, "E_tf": e_tf}
+        return v, aux
+
+    def summary(v, aux):
+        rec = {"val": v, "val_E_U_median": float(np.median(aux["E_U"])),
+               "val_track_median": float(np.median(aux["track"])),
+               "val_l2T_max": float(np.max(aux["l2T"]))}
+        if use_sup:
+            rec["val_E_tf_median"] = float(np.median(aux["E_tf"]))
+        return rec
 
     v0, aux0 = validate(net)
     best = (v0, net)
-    history = [{"step": 0, "val": v0, "val_E_U_median": float(np.median(aux0["E_U"])),
-                "val_track_median": float(np.median(aux0["track"])),
-                "val_l2T_max": float(np.max(aux0["l2T"]))}]
+    history = [{"step": 0, **summary(v0, aux0)}]
     if on_eval:
         on_eval(history[-1], net)
     t0 = time.perf_counter()
     for s in range(1, fc.steps + 1):
         key, sub = jax.random.split(key)
         idx = np.asarray(jax.random.choice(sub, lt.shape[0], (fc.batch,), replace=False))
+        seqs = None
+        if use_sup:
+            key, sub = jax.random.split(key)
+            i_s = np.asarray(jax.random.choice(sub, st[0].shape[0], (fc.batch,), replace=False))
+            seqs = tuple(jnp.asarray(a[i_s]) for a in st)
         net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]),
-                                jax.tree.map(lambda a, i=idx: jnp.asarray(a[i]), ref_t))
+                                jax.tree.map(lambda a, i=idx: jnp.asarray(a[i]), ref_t), seqs)
         if not np.isfinite(float(val)):
             raise UserError(f"fine-tuning objective is {float(val)} at step {s}; stopped "
                             f"(the best checkpoint so far is kept)")
         if s % fc.val_every == 0 or s == fc.steps:
             v, aux = validate(net)
-            rec = {"step": s, "train": float(val), "val": v,
-                   "val_E_U_median": float(np.median(aux["E_U"])),
-                   "val_track_median": float(np.median(aux["track"])),
-                   "val_l2T_max": float(np.max(aux["l2T"])),
+            rec = {"step": s, "train": float(val), **summary(v, aux),
                    "seconds": time.perf_counter() - t0}
             history.append(rec)
             if v < best[0]:

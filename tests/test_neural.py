@@ -178,23 +178,44 @@ def test_params_are_a_pure_pytree():
     assert isinstance(rebuilt["net"], nnx.State)
 
 
-def _finetune_untrained(**objective):
-    """30 fine-tuning steps of an untrained tiny network on nu near 8.8 (open-loop stable);
-    returns the validation history."""
+def _backstepping_sequences(lams, u0s, T=0.2):
+    """(lam, p, U) of backstepping runs sampled at the controller's period DT."""
+    from rdjax.simulate import BACKSTEPPING
+
+    sim = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=T, dt_sample=DT)
+    out = [simulate_with_gains(lam, *gains(lam), u0, cfg=sim, controller=BACKSTEPPING)
+           for lam, u0 in zip(jnp.asarray(lams), jnp.asarray(u0s), strict=True)]
+    return (np.asarray(lams), np.stack([np.asarray(o.p) for o in out]),
+            np.stack([np.asarray(o.U) for o in out]))
+
+
+def _loaded(ctrl, params):
     from pathlib import Path
 
-    from rdjax.finetune import FinetuneConfig, finetune
     from rdjax.neural import LoadedController
 
-    ctrl, params = _controller()
-    ld = LoadedController(ctrl, params, DT, CFG.data.nx, CFG, ModelKind.DEEPONET_LSTM, None,
-                          CFG.train.stride, 0, Path("."))
+    return LoadedController(ctrl, params, DT, CFG.data.nx, CFG, ModelKind.DEEPONET_LSTM, None,
+                            CFG.train.stride, 0, Path("."))
+
+
+def _finetune_untrained(sup=False, **objective):
+    """30 fine-tuning steps of an untrained tiny network on nu near 8.8 (open-loop stable);
+    returns the validation history.  ``sup``: the recorded backstepping sequences of the same
+    cases feed the supervised term."""
+    from rdjax.finetune import FinetuneConfig, finetune
+
+    ld = _loaded(*_controller())
     sim = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.2, dt_sample=CFG.data.dt_sample)
     lams = np.asarray(chebyshev_lam(jnp.asarray([8.3, 8.8, 9.0, 8.6]), X))
     u0s = np.repeat(np.sin(np.pi * X)[None], 4, 0)
     u0s[:, -1] = 0.0
     fc = FinetuneConfig(steps=30, batch=2, lr=3e-3, val_every=10, n_val=2, **objective)
-    _, hist, _ = finetune(ld, (lams[:2], u0s[:2]), (lams[2:], u0s[2:]), sim=sim, fc=fc)
+    seqs = None
+    if sup:
+        seqs = _backstepping_sequences(lams, u0s)
+        seqs = (tuple(a[:2] for a in seqs), tuple(a[2:] for a in seqs))
+    _, hist, _ = finetune(ld, (lams[:2], u0s[:2]), (lams[2:], u0s[2:]), sim=sim, fc=fc,
+                          sup_data=seqs)
     return hist
 
 
@@ -214,6 +235,37 @@ def test_on_policy_tracking_finetune_lowers_its_objective():
     vals = [h["val"] for h in hist]
     assert min(vals[1:]) < 0.5 * vals[0], vals
     assert min(h["val_track_median"] for h in hist[1:]) < 0.7 * hist[0]["val_track_median"]
+
+
+def test_supervised_term_is_the_teacher_forced_relative_error():
+    """w_sup I(E_tf) with E_tf = ||predict(lam, p) - U|| / ||U|| per recorded sequence, the
+    network's sequence path in physical units; refused without sequences."""
+    from rdjax.finetune import FinetuneConfig, finetune, make_supervised_loss
+
+    ctrl, params = _controller()
+    lams = np.asarray(chebyshev_lam(jnp.asarray([4.5, 6.5, 8.8]), X))
+    u0s = np.repeat(np.sin(np.pi * X)[None], 3, 0)
+    lam, p, U = _backstepping_sequences(lams, u0s)
+    pred = np.asarray(T.predict(ctrl.graphdef, params["net"], params["norm"], lam, p))
+    E = np.sqrt(np.sum((pred - U) ** 2, -1) / np.sum(U**2, -1))
+    for imit, f in (("sq", E**2), ("log", np.log10(E**2))):
+        fc = FinetuneConfig(w_sup=2.5, imit=imit)
+        v, e = make_supervised_loss(ctrl.graphdef, fc)(params["net"], params["norm"],
+                                                       jnp.asarray(lam), jnp.asarray(p),
+                                                       jnp.asarray(U))
+        np.testing.assert_allclose(np.asarray(e), E, rtol=1e-5)
+        assert float(v) == pytest.approx(2.5 * np.mean(f), rel=1e-5), imit
+    with pytest.raises(UserError, match="sup_data"):
+        finetune(_loaded(ctrl, params), (lams, u0s), (lams, u0s),
+                 sim=SIM, fc=FinetuneConfig(steps=1, batch=1, w_sup=1.0))
+
+
+def test_supervised_finetune_lowers_the_teacher_forced_error():
+    """With the supervised term alone, the fine-tuning loop fits the recorded sequences:
+    the validation E_tf of an untrained network falls."""
+    hist = _finetune_untrained(sup=True, w_imit=0.0, w_tail=0.0, w_sup=1.0)
+    e = [h["val_E_tf_median"] for h in hist]
+    assert min(e[1:]) < 0.5 * e[0], e
 
 
 def test_finetune_imitation_terms_are_the_stated_functions_of_E_U():
