@@ -59,6 +59,12 @@ def cmd_finetune(args) -> None:
             raise UserError(f"--nu-range {lo:g} {hi:g} leaves {int(keep.sum())} training "
                             f"cases, fewer than --batch {args.batch}")
         lam_t, u0_t = lam_t[keep], u0_t[keep]
+    if args.single_mode:
+        from rdjax.finetune import single_mode_cases
+
+        lam_1, u0_1 = single_mode_cases(lam_t, u0_t, args.single_mode,
+                                        decay=d.ic_decay, seed=args.seed)
+        lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
     for name in ("w_imit", "w_track", "w_tail", "w_effort", "w_sup"):
         v = getattr(args, name)
         if not (np.isfinite(v) and v >= 0):
@@ -142,6 +148,10 @@ def register(subparsers) -> None:
                    help="weight of the supervised term I(E_tf): the network fed the recorded "
                    "p of --batch training sequences (teacher-forced) against their U; keeps "
                    f"the supervised fit (default {FinetuneConfig.w_sup})")
+    p.add_argument("--single-mode", type=float, default=0.0, metavar="F",
+                   help="add F x N training cases whose u0 is a single sine mode of the same "
+                   "norm (a random training lam; mode k with probability ~ k^-ic_decay): the "
+                   "mixtures of the data alone let mode errors cancel (default 0)")
     p.add_argument("--nu-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="train on the training-split cases with nu in [LO, HI] only "
                    "(validation keeps the whole split)")

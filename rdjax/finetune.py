@@ -155,6 +155,28 @@ def make_supervised_loss(graphdef, fc: FinetuneConfig):
     return loss
 
 
+def single_mode_cases(lams, coeffs, frac: float, *, decay: float, seed: int = 0):
+    """round(frac * N) extra cases (lam, sine coefficients): a random training lam with the
+    whole norm of its case's u0 on one mode k, P(k) proportional to k**-decay.
+
+    The loop is linear in u0, so a mixture's error is the sum of its modes' errors, and a mean
+    over mixtures can lower it by letting them cancel; single-mode cases (the paper's test
+    initial condition sin(pi x) is one) make the objective see each mode on its own."""
+    lams, coeffs = np.asarray(lams), np.asarray(coeffs)
+    if not (np.isfinite(frac) and frac >= 0):
+        raise UserError(f"the single-mode fraction must be a number >= 0, got {frac}")
+    n = int(round(frac * lams.shape[0]))
+    rng = np.random.default_rng(seed)
+    K = coeffs.shape[-1]
+    pk = np.arange(1, K + 1, dtype=float) ** -decay
+    i = rng.integers(0, lams.shape[0], n)
+    k = rng.choice(K, n, p=pk / pk.sum())
+    c = np.zeros((n, K))
+    sign = rng.choice([-1.0, 1.0], n)
+    c[np.arange(n), k] = sign * np.sqrt(np.sum(coeffs[i] ** 2, -1))  # same L2 norm
+    return lams[i], c
+
+
 class Reference(NamedTuple):
     k1: jax.Array
     g1: jax.Array

@@ -260,6 +260,32 @@ def test_supervised_term_is_the_teacher_forced_relative_error():
                  sim=SIM, fc=FinetuneConfig(steps=1, batch=1, w_sup=1.0))
 
 
+def test_single_mode_cases_keep_the_norm_on_one_mode():
+    """--single-mode F adds round(F N) cases: a training lam, u0 one sine mode carrying its
+    case's L2 norm, mode 1 the most frequent (P(k) ~ k^-decay); F < 0 is refused."""
+    from rdjax.data import initial_condition
+    from rdjax.errors import UserError
+    from rdjax.finetune import single_mode_cases
+
+    rng = np.random.default_rng(1)
+    lams = rng.normal(size=(40, 11))
+    coeffs = rng.normal(size=(40, 6)) / np.arange(1, 7) ** 1.5
+    lam1, c1 = single_mode_cases(lams, coeffs, 2.5, decay=1.5, seed=0)
+    assert lam1.shape == (100, 11) and c1.shape == (100, 6)
+    assert np.all(np.count_nonzero(c1, axis=1) == 1)
+    rows = [np.flatnonzero((lams == r).all(1)) for r in lam1]
+    assert all(len(r) == 1 for r in rows)  # every lam is a training lam
+    src = np.concatenate(rows)
+    np.testing.assert_allclose(np.linalg.norm(c1, axis=1), np.linalg.norm(coeffs[src], axis=1))
+    x = np.linspace(0, 1, 2001)
+    l2 = lambda c: np.sqrt(np.trapezoid(initial_condition(c, x) ** 2, x, axis=-1))
+    np.testing.assert_allclose(l2(c1), l2(coeffs[src]), rtol=1e-6)
+    counts = np.bincount(np.argmax(np.abs(c1), 1), minlength=6)
+    assert counts[0] == counts.max() and counts[0] > 30, counts  # P(k=1) = 0.46
+    with pytest.raises(UserError, match="single-mode"):
+        single_mode_cases(lams, coeffs, -0.1, decay=1.5)
+
+
 def test_supervised_finetune_lowers_the_teacher_forced_error():
     """With the supervised term alone, the fine-tuning loop fits the recorded sequences:
     the validation E_tf of an untrained network falls."""

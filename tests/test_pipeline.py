@@ -88,11 +88,11 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     wd, _ = run_dir
     out = tmp_path / "ft"
     r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "2", "--batch", "2",
-              "--T", "0.5", "--n-val", "2", "--out", out)
+              "--T", "0.5", "--n-val", "2", "--out", out, "--w-sup", "1", "--single-mode", "0.5")
     assert "fine-tuned 2 steps" in r.stdout
     hist = [json.loads(line) for line in (out / "finetune_history.jsonl").read_text().splitlines()]
     assert hist[0]["step"] == 0 and hist[-1]["step"] == 2
-    assert all(np.isfinite(h["val"]) for h in hist)
+    assert all(np.isfinite(h["val"]) and 0 < h["val_E_tf_median"] for h in hist)
     from rdjax.neural import load_neural_controller
 
     ld = load_neural_controller(out, kind="neural")
@@ -101,10 +101,13 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch", "1",
               "--T", "0.5", "--n-val", "1", "--out", out, check=False)
     assert r.returncode == 2 and "--overwrite" in r.stderr
-    # --nu-range: an empty or reversed range is refused before anything runs
-    for rng, msg in ((("9.5", "10"), "leaves 0 training cases"), (("7", "6"), "LO < HI")):
+    # bad ranges and weights are refused before anything runs
+    for bad, msg in ((("--nu-range", "9.5", "10"), "leaves 0 training cases"),
+                     (("--nu-range", "7", "6"), "LO < HI"),
+                     (("--single-mode", "-1"), "single-mode fraction"),
+                     (("--w-sup", "nan"), "--w-sup must be")):
         r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch",
-                  "1", "--T", "0.5", "--nu-range", *rng, "--out", tmp_path / "nr", check=False)
+                  "1", "--T", "0.5", *bad, "--out", tmp_path / "nr", check=False)
         assert r.returncode == 2 and msg in r.stderr, r.stderr
         assert not (tmp_path / "nr").exists()
 
