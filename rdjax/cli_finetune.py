@@ -72,6 +72,7 @@ def cmd_finetune(args) -> None:
     fc = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
                         n_val=args.n_val, w_imit=args.w_imit, imit=args.imit, w_track=args.w_track,
                         w_tail=args.w_tail, w_effort=args.w_effort, w_sup=args.w_sup,
+                        tail_ref=args.tail_ref,
                         detach_plant=args.detach_plant)
     sup_data = None
     if fc.w_sup > 0:  # the recorded sequences at the controller's period, as in training
@@ -101,7 +102,7 @@ def cmd_finetune(args) -> None:
 
 
 def register(subparsers) -> None:
-    from rdjax.finetune import IMIT, FinetuneConfig
+    from rdjax.finetune import IMIT, TAIL_REF, FinetuneConfig
 
     p = subparsers.add_parser(
         "finetune",
@@ -142,6 +143,10 @@ def register(subparsers) -> None:
     p.add_argument("--w-tail", type=float, default=FinetuneConfig.w_tail,
                    help=f"weight of the log late-state penalty (default {FinetuneConfig.w_tail}; "
                    "0: closed-loop imitation only)")
+    p.add_argument("--tail-ref", choices=TAIL_REF, default=FinetuneConfig.tail_ref,
+                   help="late state energy against: total = all of backstepping's energy "
+                   "(log, pushes without end), bs = backstepping's own late energy, "
+                   "log10(ratio + 1) (no push below backstepping's final state)")
     p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
                    help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
     p.add_argument("--w-sup", type=float, default=FinetuneConfig.w_sup,

@@ -9,6 +9,9 @@ LSTM stepped inside) over (lam, u0) pairs sampled from the training split:
                                                                     (on-policy expert)
                            + w_tail * log10( int_{T/2}^T ||u||^2 dt / int_0^T ||u_bs||^2 dt
                                              + eps )                (drive the late state to 0)
+          (or, with tail_ref="bs", w_tail * log10( int_{T/2}^T ||u||^2 / int_{T/2}^T ||u_bs||^2
+                                                    + 1 ): no push below backstepping's own
+                                                    late state, where E_U would pay for it)
                            + w_effort * int U^2 dt / int U_bs^2 dt  (control effort)
         + mean over training sequences of  w_sup I(E_tf)           (supervised, teacher-forced)
 
@@ -57,6 +60,7 @@ from rdjax.kernels import gains
 from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
 IMIT = ("sq", "abs", "log")  # the imitation terms I(E_U) (module docstring)
+TAIL_REF = ("total", "bs")  # what the late state energy is measured against
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,8 @@ class FinetuneConfig:
     w_sup: float = 0.0  # supervised (teacher-forced) term on the data stage's sequences
     detach_plant: bool = False  # the network sees stop_gradient(p): no gradient through the
     #                             plant (DAgger: teacher-forced on its own closed loop's p)
+    tail_ref: str = "total"  # "total": late energy / all of backstepping's (log, unbounded
+    #                          below); "bs": / backstepping's own late energy, log10(r + 1)
     tail_eps: float = 1e-14
     val_every: int = 25
     n_val: int = 48
@@ -81,6 +87,9 @@ class FinetuneConfig:
     def __post_init__(self):
         if self.imit not in IMIT:
             raise UserError(f"imit must be one of {', '.join(IMIT)}, got {self.imit!r}")
+        if self.tail_ref not in TAIL_REF:
+            raise UserError(f"tail_ref must be one of {', '.join(TAIL_REF)}, got "
+                            f"{self.tail_ref!r}")
 
 
 def _imit(e2, fc: FinetuneConfig):
@@ -95,9 +104,13 @@ def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     ref = trap(U_bs**2)
     E_U2 = trap((U - U_bs) ** 2) / ref
     track = trap((U - jax.lax.stop_gradient(U_obs)) ** 2) / ref
-    tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs**2)
+    if fc.tail_ref == "bs":  # the late energy against backstepping's own: saturates below it
+        tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs[..., n // 2 :] ** 2)
+        tail_term = jnp.log10(tail + 1.0)
+    else:
+        tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs**2)
+        tail_term = jnp.log10(tail + fc.tail_eps)
     effort = trap(U**2) / ref
-    tail_term = jnp.log10(tail + fc.tail_eps)
     # tail_eps also keeps sqrt and log finite (and differentiable) at E_U = 0
     imit = _imit(E_U2, fc)
     total = (fc.w_imit * imit + fc.w_track * track + fc.w_tail * tail_term

@@ -316,5 +316,14 @@ def test_finetune_imitation_terms_are_the_stated_functions_of_E_U():
         tot_tail, _ = _objective(U, l2, U, U_bs, l2, dt, FinetuneConfig(imit=imit, w_tail=0.5))
         tail = trap(np.asarray(l2[50:]) ** 2) / trap(np.asarray(l2) ** 2)  # l2 over t >= T/2
         assert float(tot_tail) - float(tot) == pytest.approx(0.5 * np.log10(tail), rel=1e-6)
+    # tail_ref="bs": the late energy against backstepping's own late energy, log10(r + 1)
+    l2_bs = 0.3 * l2**2
+    fc = FinetuneConfig(w_tail=0.5, tail_ref="bs")
+    tot_bs, aux = _objective(U, l2, U, U_bs, l2_bs, dt, fc)
+    r = trap(np.asarray(l2[50:]) ** 2) / trap(np.asarray(l2_bs[50:]) ** 2)
+    assert float(aux["tail"]) == pytest.approx(r, rel=1e-9)
+    assert float(tot_bs) - E**2 == pytest.approx(0.5 * np.log10(r + 1), rel=1e-6)
+    with pytest.raises(UserError, match="tail_ref"):
+        FinetuneConfig(tail_ref="late")
     with pytest.raises(UserError, match="imit must be one of"):
         FinetuneConfig(imit="cube")
