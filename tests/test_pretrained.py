@@ -52,6 +52,9 @@ GROUPS = [
     ("paper-05ms", "table1-05ms-long.json", {
         "mod": ("paper-05ms-mod-long", "neural"),
     }),
+    ("paper-05ms", "table1-05ms-sm.json", {
+        "finetuned": ("paper-05ms-finetuned-sm", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
