@@ -264,7 +264,6 @@ def test_single_mode_cases_keep_the_norm_on_one_mode():
     """--single-mode F adds round(F N) cases: a training lam, u0 one sine mode carrying its
     case's L2 norm, mode 1 the most frequent (P(k) ~ k^-decay); F < 0 is refused."""
     from rdjax.data import initial_condition
-    from rdjax.errors import UserError
     from rdjax.finetune import single_mode_cases
 
     rng = np.random.default_rng(1)
