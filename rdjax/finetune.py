@@ -104,11 +104,12 @@ def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     ref = trap(U_bs**2)
     E_U2 = trap((U - U_bs) ** 2) / ref
     track = trap((U - jax.lax.stop_gradient(U_obs)) ** 2) / ref
+    late = trap(l2[..., n // 2 :] ** 2)
     if fc.tail_ref == "bs":  # the late energy against backstepping's own: saturates below it
-        tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs[..., n // 2 :] ** 2)
+        tail = late / trap(l2_bs[..., n // 2 :] ** 2)
         tail_term = jnp.log10(tail + 1.0)
     else:
-        tail = trap(l2[..., n // 2 :] ** 2) / trap(l2_bs**2)
+        tail = late / trap(l2_bs**2)
         tail_term = jnp.log10(tail + fc.tail_eps)
     effort = trap(U**2) / ref
     # tail_eps also keeps sqrt and log finite (and differentiable) at E_U = 0
@@ -156,12 +157,12 @@ def make_loss(controller, sim: SimConfig, every: int, fc: FinetuneConfig):
 
 def make_supervised_loss(graphdef, fc: FinetuneConfig):
     """(net, norm, lam (B, nx), p (B, n), U (B, n)) -> (mean_b w_sup I(E_tf,b), E_tf (B,)):
-    the network's sequence path on recorded p against the recorded U, physical units."""
-    from flax import nnx
+    the network's sequence path (``rdjax.train.predict``) on recorded p against the recorded
+    U, physical units."""
+    from rdjax.train import predict
 
     def loss(net, norm, lam, p, U):
-        j = jnp.arange(p.shape[-1])
-        pred = norm.U_inv(nnx.merge(graphdef, net)(norm.lam(lam), norm.p(p, j)), j)
+        pred = predict(graphdef, net, norm, lam, p)
         e2 = jnp.sum((pred - U) ** 2, -1) / jnp.maximum(jnp.sum(U**2, -1), 1e-300)
         return fc.w_sup * jnp.mean(_imit(e2, fc)), jnp.sqrt(e2)
 
