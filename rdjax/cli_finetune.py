@@ -11,6 +11,8 @@ from rdjax.config import add_run_args
 from rdjax.errors import UserError
 from rdjax.io import atomic_dir
 
+VAL_SEED = 1_000_003  # the single-mode validation cases' seed, independent of --seed
+
 
 def cmd_finetune(args) -> None:
     from dataclasses import replace
@@ -69,10 +71,19 @@ def cmd_finetune(args) -> None:
         v = getattr(args, name)
         if not (np.isfinite(v) and v >= 0):
             raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    if args.n_val < 1:
+        raise UserError(f"--n-val must be >= 1, got {args.n_val}")
+    lam_v, u0_v = va.lam[: args.n_val], va.u0_coeffs[: args.n_val]
+    if args.val_single_mode:  # a fixed seed: every run selects on the same validation cases
+        from rdjax.finetune import single_mode_cases
+
+        lam_1, u0_1 = single_mode_cases(lam_v, u0_v, args.val_single_mode,
+                                        decay=d.ic_decay, seed=VAL_SEED)
+        lam_v, u0_v = np.concatenate([lam_v, lam_1]), np.concatenate([u0_v, u0_1])
     fc = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                        n_val=args.n_val, w_imit=args.w_imit, imit=args.imit, w_track=args.w_track,
-                        w_tail=args.w_tail, w_effort=args.w_effort, w_sup=args.w_sup,
-                        tail_ref=args.tail_ref,
+                        n_val=lam_v.shape[0], w_imit=args.w_imit, imit=args.imit,
+                        w_track=args.w_track, w_tail=args.w_tail, w_effort=args.w_effort,
+                        w_sup=args.w_sup, tail_ref=args.tail_ref,
                         detach_plant=args.detach_plant)
     sup_data = None
     if fc.w_sup > 0:  # the recorded sequences at the controller's period, as in training
@@ -80,7 +91,7 @@ def cmd_finetune(args) -> None:
 
         every, hold = loaded.control_every(d.dt_sample), loaded.config.train.hold_mean
         sup_data = tuple(subsample(s.lam[m], s.p[m], s.U[m], stride=every, hold_mean=hold)
-                         for s, m in ((tr, keep), (va, slice(None))))
+                         for s, m in ((tr, keep), (va, slice(0, args.n_val))))
     fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
 
     def log(rec, _net):
@@ -89,7 +100,7 @@ def cmd_finetune(args) -> None:
     net, hist, sec = finetune(
         loaded,
         (lam_t, np.asarray(initial_condition(u0_t, x))),
-        (va.lam, np.asarray(initial_condition(va.u0_coeffs, x))),
+        (lam_v, np.asarray(initial_condition(u0_v, x))),
         sim=sim, fc=fc, on_eval=log, sup_data=sup_data,
     )
     with atomic_dir(out) as tmp:
@@ -157,6 +168,10 @@ def register(subparsers) -> None:
                    help="add F x N training cases whose u0 is a single sine mode of the same "
                    "norm (a random training lam; mode k with probability ~ k^-ic_decay): the "
                    "mixtures of the data alone let mode errors cancel (default 0)")
+    p.add_argument("--val-single-mode", type=float, default=0.0, metavar="F",
+                   help="add F x --n-val single-mode cases (as --single-mode, from the val "
+                   "split's lams, a fixed seed) to the validation set that picks the best "
+                   "checkpoint (default 0)")
     p.add_argument("--nu-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="train on the training-split cases with nu in [LO, HI] only "
                    "(validation keeps the whole split)")

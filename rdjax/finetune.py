@@ -225,8 +225,8 @@ def finetune(
 
     ``sup_data = (train, val)``, each (lam (N, nx), p (N, n), U (N, n)) recorded backstepping
     sequences at the controller's period, feeds the supervised term (needed when fc.w_sup > 0;
-    ``fc.batch`` training sequences per step, the first ``fc.n_val`` val sequences in the
-    validation objective).
+    ``fc.batch`` training sequences per step, the first ``fc.n_val`` (or all) val sequences in
+    the validation objective).
 
     Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
     validation (record: step, train objective, val objective, val median E_U, val max l2T,

@@ -88,12 +88,18 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     wd, _ = run_dir
     out = tmp_path / "ft"
     r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "2", "--batch", "2",
-              "--T", "0.5", "--n-val", "2", "--out", out, "--w-sup", "1", "--single-mode", "0.5")
+              "--T", "0.5", "--n-val", "2", "--out", out, "--w-sup", "1", "--single-mode", "0.5",
+              "--val-single-mode", "1")
     assert "fine-tuned 2 steps" in r.stdout
     hist = [json.loads(line) for line in (out / "finetune_history.jsonl").read_text().splitlines()]
     assert hist[0]["step"] == 0 and hist[-1]["step"] == 2
     assert all(np.isfinite(h["val"]) and 0 < h["val_E_tf_median"] for h in hist)
     from rdjax.neural import load_neural_controller
+    from rdjax.train import find_checkpoint_root, read_meta
+
+    # the validation set: the first --n-val val cases plus as many single-mode ones
+    meta, _ = read_meta(find_checkpoint_root(out), "best")
+    assert meta["finetune"]["config"]["n_val"] == 4
 
     ld = load_neural_controller(out, kind="neural")
     assert ld.stride >= 1
@@ -105,7 +111,8 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     for bad, msg in ((("--nu-range", "9.5", "10"), "leaves 0 training cases"),
                      (("--nu-range", "7", "6"), "LO < HI"),
                      (("--single-mode", "-1"), "single-mode fraction"),
-                     (("--w-sup", "nan"), "--w-sup must be")):
+                     (("--w-sup", "nan"), "--w-sup must be"),
+                     (("--n-val", "0"), "--n-val must be")):
         r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch",
                   "1", "--T", "0.5", *bad, "--out", tmp_path / "nr", check=False)
         assert r.returncode == 2 and msg in r.stderr, r.stderr

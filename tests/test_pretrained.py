@@ -141,6 +141,7 @@ def _error_budget(*args):
     return r, [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
 
 
+@pytest.mark.slow  # three script runs, 17 s: the default tier is kept under its budget
 def test_error_budget_gain_is_linear_and_largest_at_nu_6_5():
     """experiments/error_budget.py: the closed loop's gain on an added controller error does
     not depend on its size (the loop is linear), exceeds 2 at nu = 6.5 over 0.1-0.5 s and is
