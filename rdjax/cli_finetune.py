@@ -7,6 +7,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from rdjax.cli import _float_list
 from rdjax.config import add_run_args
 from rdjax.errors import UserError
 from rdjax.io import atomic_dir
@@ -21,7 +22,7 @@ def cmd_finetune(args) -> None:
 
     from rdjax.config import get_config
     from rdjax.data import initial_condition, load_split
-    from rdjax.finetune import FinetuneConfig, finetune, save_finetuned
+    from rdjax.finetune import finetune, save_finetuned
     from rdjax.neural import load_neural_controller
     from rdjax.simulate import SimConfig
 
@@ -67,31 +68,12 @@ def cmd_finetune(args) -> None:
         lam_1, u0_1 = single_mode_cases(lam_t, u0_t, args.single_mode,
                                         decay=d.ic_decay, seed=args.seed)
         lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
-    for name in ("w_imit", "w_track", "w_tail", "w_effort", "w_sup"):
-        v = getattr(args, name)
-        if not (np.isfinite(v) and v >= 0):
-            raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
-    if args.n_val < 1:
-        raise UserError(f"--n-val must be >= 1, got {args.n_val}")
-    lam_v, u0_v = va.lam[: args.n_val], va.u0_coeffs[: args.n_val]
-    if args.val_single_mode:  # a fixed seed: every run selects on the same validation cases
-        from rdjax.finetune import single_mode_cases
-
-        lam_1, u0_1 = single_mode_cases(lam_v, u0_v, args.val_single_mode,
-                                        decay=d.ic_decay, seed=VAL_SEED)
-        lam_v, u0_v = np.concatenate([lam_v, lam_1]), np.concatenate([u0_v, u0_1])
-    fc = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                        n_val=lam_v.shape[0], w_imit=args.w_imit, imit=args.imit,
-                        w_track=args.w_track, w_tail=args.w_tail, w_effort=args.w_effort,
-                        w_sup=args.w_sup, tail_ref=args.tail_ref,
-                        detach_plant=args.detach_plant)
+    lam_v, u0_v = _validation_cases(args, d, va)
+    fc = _objective_config(args, n_val=lam_v.shape[0], steps=args.steps, batch=args.batch,
+                           lr=args.lr, seed=args.seed, detach_plant=args.detach_plant)
     sup_data = None
-    if fc.w_sup > 0:  # the recorded sequences at the controller's period, as in training
-        from rdjax.train import subsample
-
-        every, hold = loaded.control_every(d.dt_sample), loaded.config.train.hold_mean
-        sup_data = tuple(subsample(s.lam[m], s.p[m], s.U[m], stride=every, hold_mean=hold)
-                         for s, m in ((tr, keep), (va, slice(0, args.n_val))))
+    if fc.w_sup > 0:
+        sup_data = (_sequences(loaded, d, tr, keep), _sequences(loaded, d, va, args.n_val))
     fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
 
     def log(rec, _net):
@@ -112,9 +94,138 @@ def cmd_finetune(args) -> None:
           f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
 
 
-def register(subparsers) -> None:
+def _objective_config(args, **kw):
+    """The FinetuneConfig of the objective options (weights checked), plus ``kw``."""
+    import numpy as np
+
+    from rdjax.finetune import FinetuneConfig
+
+    for name in ("w_imit", "w_track", "w_tail", "w_effort", "w_sup"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    return FinetuneConfig(w_imit=args.w_imit, imit=args.imit, w_track=args.w_track,
+                          w_tail=args.w_tail, w_effort=args.w_effort, w_sup=args.w_sup,
+                          tail_ref=args.tail_ref, **kw)
+
+
+def _validation_cases(args, d, va):
+    """(lams, sine coefficients): the first --n-val val cases, plus --val-single-mode x as many
+    single-mode ones (a fixed seed: every run selects on the same cases)."""
+    import numpy as np
+
+    if args.n_val < 1:
+        raise UserError(f"--n-val must be >= 1, got {args.n_val}")
+    lam_v, u0_v = va.lam[: args.n_val], va.u0_coeffs[: args.n_val]
+    if args.val_single_mode:
+        from rdjax.finetune import single_mode_cases
+
+        lam_1, u0_1 = single_mode_cases(lam_v, u0_v, args.val_single_mode,
+                                        decay=d.ic_decay, seed=VAL_SEED)
+        lam_v, u0_v = np.concatenate([lam_v, lam_1]), np.concatenate([u0_v, u0_1])
+    return lam_v, u0_v
+
+
+def _sequences(loaded, d, split, rows):
+    """(lam, p, U) of a split's recorded sequences (``rows``: a mask or a count) at the
+    controller's period, as in training: the supervised term's data."""
+    from rdjax.train import subsample
+
+    m = slice(0, rows) if isinstance(rows, int) else rows
+    return subsample(split.lam[m], split.p[m], split.U[m], stride=loaded.control_every(
+        d.dt_sample), hold_mean=loaded.config.train.hold_mean)
+
+
+def cmd_blend(args) -> None:
+    import numpy as np
+
+    from rdjax.config import get_config
+    from rdjax.data import initial_condition, load_split
+    from rdjax.finetune import blend, make_validator, save_finetuned, validation_summary
+    from rdjax.neural import load_neural_controller
+    from rdjax.simulate import SimConfig
+
+    cfg = get_config(args.config)
+    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise UserError(f"{out} exists; pass --overwrite to replace it")
+    if not all(0.0 <= a <= 1.0 for a in args.alphas):
+        raise UserError(f"--alphas must lie in [0, 1], got {args.alphas}")
+    a = load_neural_controller(args.a, kind="neural")
+    b = load_neural_controller(args.b, kind="neural")
+    if (a.config.model, a.stride) != (b.config.model, b.stride):
+        raise UserError(f"{args.a} and {args.b} differ in network or control period")
+    import jax
+
+    same_norm = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+                    zip(jax.tree.leaves(a.params["norm"]), jax.tree.leaves(b.params["norm"]),
+                        strict=True))
+    if not same_norm:
+        raise UserError(f"{args.a} and {args.b} have different input normalisers")
+    d = cfg.data
+    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    va = load_split(workdir, cfg, "val")
+    lam_v, u0_v = _validation_cases(args, d, va)
+    fc = _objective_config(args, n_val=lam_v.shape[0])
+    validate = make_validator(a, (lam_v, np.asarray(initial_condition(u0_v, sim.x))), sim=sim,
+                              fc=fc, sup_val=_sequences(a, d, va, args.n_val)
+                              if fc.w_sup > 0 else None)
+    hist, best = [], None
+    for alpha in args.alphas:
+        net = blend(a.params["net"], b.params["net"], alpha)
+        v, aux = validate(net)
+        rec = {"alpha": alpha, **validation_summary(v, aux)}
+        hist.append(rec)
+        print(json.dumps(rec), file=sys.stderr, flush=True)
+        if np.isfinite(v) and (best is None or v < best[0]):
+            best = (v, alpha, net)
+    if best is None:
+        raise UserError("no blend has a finite validation objective")
+    with atomic_dir(out) as tmp:
+        save_finetuned(args.a, tmp, best[2], hist, fc,
+                       blend_info={"a": str(args.a), "b": str(args.b), "alpha": best[1]})
+        if (Path(args.a) / "config.json").is_file():
+            shutil.copy2(Path(args.a) / "config.json", tmp / "config.json")
+    scores = ", ".join(f"{r['alpha']:g}: {r['val']:.4g}" for r in hist)
+    print(f"blend alpha = {best[1]:g} (validation objective {best[0]:.4g}; by alpha "
+          f"{scores}); wrote {out}")
+
+
+def _add_objective_args(p) -> None:
+    """The objective's options, shared by finetune and blend."""
     from rdjax.finetune import IMIT, TAIL_REF, FinetuneConfig
 
+    p.add_argument("--n-val", type=int, default=32, help="validation closed loops (default 32)")
+    p.add_argument("--val-single-mode", type=float, default=0.0, metavar="F",
+                   help="add F x --n-val single-mode cases (as --single-mode, from the val "
+                   "split's lams, a fixed seed) to the validation set that picks the best "
+                   "checkpoint (default 0)")
+    p.add_argument("--w-imit", type=float, default=FinetuneConfig.w_imit,
+                   help=f"weight of the closed-loop imitation term I(E_U) against the backstepping "
+                   f"run (default {FinetuneConfig.w_imit})")
+    p.add_argument("--imit", choices=IMIT, default=FinetuneConfig.imit,
+                   help="imitation term per closed loop: sq = E_U^2 (default; led by the worst "
+                   "cases), abs = E_U, log = log10 E_U^2 (led by the typical case)")
+    p.add_argument("--w-track", type=float, default=FinetuneConfig.w_track,
+                   help=f"weight of the on-policy expert term, U against the backstepping law "
+                   f"on the network's own observer state (default {FinetuneConfig.w_track})")
+    p.add_argument("--w-tail", type=float, default=FinetuneConfig.w_tail,
+                   help=f"weight of the log late-state penalty (default {FinetuneConfig.w_tail}; "
+                   "0: closed-loop imitation only)")
+    p.add_argument("--tail-ref", choices=TAIL_REF, default=FinetuneConfig.tail_ref,
+                   help="late state energy against: total = all of backstepping's energy "
+                   "(log, pushes without end), bs = backstepping's own late energy, "
+                   "log10(ratio + 1) (no push below backstepping's final state)")
+    p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
+                   help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
+    p.add_argument("--w-sup", type=float, default=FinetuneConfig.w_sup,
+                   help="weight of the supervised term I(E_tf): the network fed the recorded "
+                   "p of --batch training sequences (teacher-forced) against their U; keeps "
+                   f"the supervised fit (default {FinetuneConfig.w_sup})")
+
+
+def register(subparsers) -> None:
     p = subparsers.add_parser(
         "finetune",
         help="fine-tune a trained DeepONet-LSTM in closed loop (gradients through the scan)",
@@ -138,43 +249,38 @@ def register(subparsers) -> None:
     p.add_argument("--T", type=float, default=1.0,
                    help="horizon of the training closed loops in s (default 1; truncation "
                    "bounds cost and memory)")
-    p.add_argument("--n-val", type=int, default=32, help="validation closed loops (default 32)")
-    p.add_argument("--w-imit", type=float, default=FinetuneConfig.w_imit,
-                   help=f"weight of the closed-loop imitation term I(E_U) against the backstepping "
-                   f"run (default {FinetuneConfig.w_imit})")
-    p.add_argument("--imit", choices=IMIT, default=FinetuneConfig.imit,
-                   help="imitation term per closed loop: sq = E_U^2 (default; led by the worst "
-                   "cases), abs = E_U, log = log10 E_U^2 (led by the typical case)")
-    p.add_argument("--w-track", type=float, default=FinetuneConfig.w_track,
-                   help=f"weight of the on-policy expert term, U against the backstepping law "
-                   f"on the network's own observer state (default {FinetuneConfig.w_track})")
+    _add_objective_args(p)
     p.add_argument("--detach-plant", action="store_true",
                    help="no gradient through the plant: the network sees stop_gradient(p) "
                    "(with --w-imit 0 --w-track 1: DAgger on the network's own closed loop)")
-    p.add_argument("--w-tail", type=float, default=FinetuneConfig.w_tail,
-                   help=f"weight of the log late-state penalty (default {FinetuneConfig.w_tail}; "
-                   "0: closed-loop imitation only)")
-    p.add_argument("--tail-ref", choices=TAIL_REF, default=FinetuneConfig.tail_ref,
-                   help="late state energy against: total = all of backstepping's energy "
-                   "(log, pushes without end), bs = backstepping's own late energy, "
-                   "log10(ratio + 1) (no push below backstepping's final state)")
-    p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
-                   help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
-    p.add_argument("--w-sup", type=float, default=FinetuneConfig.w_sup,
-                   help="weight of the supervised term I(E_tf): the network fed the recorded "
-                   "p of --batch training sequences (teacher-forced) against their U; keeps "
-                   f"the supervised fit (default {FinetuneConfig.w_sup})")
     p.add_argument("--single-mode", type=float, default=0.0, metavar="F",
                    help="add F x N training cases whose u0 is a single sine mode of the same "
                    "norm (a random training lam; mode k with probability ~ k^-ic_decay): the "
                    "mixtures of the data alone let mode errors cancel (default 0)")
-    p.add_argument("--val-single-mode", type=float, default=0.0, metavar="F",
-                   help="add F x --n-val single-mode cases (as --single-mode, from the val "
-                   "split's lams, a fixed seed) to the validation set that picks the best "
-                   "checkpoint (default 0)")
     p.add_argument("--nu-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="train on the training-split cases with nu in [LO, HI] only "
                    "(validation keeps the whole split)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_finetune)
+
+    p = subparsers.add_parser(
+        "blend",
+        help="the weight blend (1 - alpha) A + alpha B of two models, alpha picked on validation",
+        description=(
+            "Two networks of one lineage (same architecture, normaliser and control period, "
+            "e.g. a supervised model and a fine-tuned one): evaluate the fine-tuning objective "
+            "(the same options as rdjax finetune) on the validation cases for each alpha over "
+            "the data horizon, and write the blend with the lowest as an rdjax model "
+            "directory (blend_history.jsonl: every alpha's validation record)."
+        ),
+    )
+    add_run_args(p)
+    p.add_argument("--a", required=True, help="model A (alpha = 0)")
+    p.add_argument("--b", required=True, help="model B (alpha = 1)")
+    p.add_argument("--alphas", type=_float_list, default=[i / 10 for i in range(11)],
+                   help="comma-separated weights of B in [0, 1] (default 0, 0.1, ..., 1)")
+    p.add_argument("--out", required=True, help="output model directory")
+    _add_objective_args(p)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=cmd_blend)

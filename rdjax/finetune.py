@@ -211,6 +211,53 @@ def make_reference(sim: SimConfig):
     return jax.jit(jax.vmap(one))
 
 
+def make_validator(loaded, val_cases, *, sim: SimConfig, fc: FinetuneConfig, sup_val=None):
+    """net -> (objective, aux): the fine-tuning objective on the first ``fc.n_val`` validation
+    cases (lams, u0s), with the supervised term on ``sup_val`` = (lam, p, U) recorded sequences
+    when fc.w_sup > 0 -- what picks the best fine-tuning checkpoint (and ``rdjax blend``'s
+    weight).  aux: per-case E_U, track, tail, l2T (and E_tf)."""
+    controller, norm = loaded.controller, loaded.params["norm"]
+    val_fn = jax.jit(make_loss(controller, sim, loaded.control_every(sim.dt_sample), fc))
+    lv, uv = (np.asarray(a)[: fc.n_val] for a in val_cases)
+    from rdjax.train import map_chunks
+
+    ref_v = map_chunks(make_reference(sim), (lv, uv), 200)
+    use_sup = fc.w_sup > 0
+    if use_sup:
+        if sup_val is None:
+            raise UserError("w_sup > 0 needs the recorded validation sequences")
+        val_sup = jax.jit(make_supervised_loss(controller.graphdef, fc))
+        sv = [jnp.asarray(np.asarray(a)[: fc.n_val]) for a in sup_val]
+
+    def validate(net):
+        v, aux = val_fn(net, norm, jnp.asarray(lv), jnp.asarray(uv), ref_v)
+        v = float(v)
+        if use_sup:
+            v_s, e_tf = val_sup(net, norm, *sv)
+            v, aux = v + float(v_s), {**aux, "E_tf": e_tf}
+        return v, aux
+
+    return validate
+
+
+def validation_summary(v, aux) -> dict:
+    rec = {"val": v, "val_E_U_median": float(np.median(aux["E_U"])),
+           "val_track_median": float(np.median(aux["track"])),
+           "val_l2T_max": float(np.max(aux["l2T"]))}
+    if "E_tf" in aux:
+        rec["val_E_tf_median"] = float(np.median(aux["E_tf"]))
+    return rec
+
+
+def blend(net_a, net_b, alpha: float):
+    """(1 - alpha) * a + alpha * b, leaf by leaf (two networks of one structure)."""
+    la, lb = jax.tree.structure(net_a), jax.tree.structure(net_b)
+    if la != lb or any(x.shape != y.shape for x, y in
+                       zip(jax.tree.leaves(net_a), jax.tree.leaves(net_b), strict=True)):
+        raise UserError("the two networks differ in structure or shape; they cannot be blended")
+    return jax.tree.map(lambda x, y: ((1 - alpha) * x + alpha * y).astype(x.dtype), net_a, net_b)
+
+
 def finetune(
     loaded,
     train_cases: tuple[np.ndarray, np.ndarray],
@@ -264,40 +311,19 @@ def finetune(
         net, opt = update(net, opt, g)
         return net, opt, val, aux
 
-    val_fn = jax.jit(loss)
-    val_sup = jax.jit(sup) if use_sup else None
     lt, ut = (np.asarray(a) for a in train_cases)
-    lv, uv = (np.asarray(a)[: fc.n_val] for a in val_cases)
     key = jax.random.PRNGKey(fc.seed)
-    reference = make_reference(sim)
     from rdjax.train import map_chunks
 
-    ref_t = map_chunks(reference, (lt, ut), 200)
-    ref_v = map_chunks(reference, (lv, uv), 200)
-
+    ref_t = map_chunks(make_reference(sim), (lt, ut), 200)
     if use_sup:
-        st, sv = ([np.asarray(a) for a in part] for part in sup_data)
-        sv = [jnp.asarray(a[: fc.n_val]) for a in sv]
-
-    def validate(net):
-        v, aux = val_fn(net, norm, jnp.asarray(lv), jnp.asarray(uv), ref_v)
-        v = float(v)
-        if use_sup:
-            v_s, e_tf = val_sup(net, norm, *sv)
-            v, aux = v + float(v_s), {**aux, "E_tf": e_tf}
-        return v, aux
-
-    def summary(v, aux):
-        rec = {"val": v, "val_E_U_median": float(np.median(aux["E_U"])),
-               "val_track_median": float(np.median(aux["track"])),
-               "val_l2T_max": float(np.max(aux["l2T"]))}
-        if use_sup:
-            rec["val_E_tf_median"] = float(np.median(aux["E_tf"]))
-        return rec
+        st = [np.asarray(a) for a in sup_data[0]]
+    validate = make_validator(loaded, val_cases, sim=sim, fc=fc,
+                              sup_val=sup_data[1] if use_sup else None)
 
     v0, aux0 = validate(net)
     best = (v0, net)
-    history = [{"step": 0, **summary(v0, aux0)}]
+    history = [{"step": 0, **validation_summary(v0, aux0)}]
     if on_eval:
         on_eval(history[-1], net)
     t0 = time.perf_counter()
@@ -316,7 +342,7 @@ def finetune(
                             f"(the best checkpoint so far is kept)")
         if s % fc.val_every == 0 or s == fc.steps:
             v, aux = validate(net)
-            rec = {"step": s, "train": float(val), **summary(v, aux),
+            rec = {"step": s, "train": float(val), **validation_summary(v, aux),
                    "seconds": time.perf_counter() - t0}
             history.append(rec)
             if v < best[0]:
@@ -326,9 +352,11 @@ def finetune(
     return best[1], history, time.perf_counter() - t0
 
 
-def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig) -> Path:
+def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig, *,
+                   blend_info: dict | None = None) -> Path:
     """Write ``net`` as an rdjax checkpoint (best and latest) under out_dir/checkpoints,
-    carrying the source model's metadata (config, normaliser) plus the fine-tuning record."""
+    carrying the source model's metadata (config, normaliser) plus the fine-tuning record
+    (``finetune_history.jsonl``), or with ``blend_info`` the blend's (``blend_history.jsonl``)."""
     from rdjax.io import atomic_write_text
     from rdjax.train import _manager, find_checkpoint_root, read_meta, save_checkpoint
 
@@ -338,8 +366,12 @@ def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig) -> Path:
         raise UserError(f"no checkpoint in {src_root}")
     meta, step = got
     meta = dict(meta)
-    meta["finetune"] = {"from": str(src_dir), "config": dataclasses.asdict(fc),
-                        "final": history[-1] if history else None}
+    rec = {"from": str(src_dir), "config": dataclasses.asdict(fc),
+           "final": history[-1] if history else None}
+    if blend_info is None:
+        meta["finetune"] = rec
+    else:
+        meta["blend"] = {**rec, **blend_info}
     out = Path(out_dir)
     root = out / "checkpoints"
     for which in ("best", "latest"):
@@ -347,6 +379,7 @@ def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig) -> Path:
         save_checkpoint(mngr, step, net, np.zeros(1), meta)
     import json
 
-    atomic_write_text(out / "finetune_history.jsonl",
+    name = "finetune_history.jsonl" if blend_info is None else "blend_history.jsonl"
+    atomic_write_text(out / name,
                       "".join(json.dumps(r) + "\n" for r in history))
     return out

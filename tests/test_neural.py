@@ -285,6 +285,24 @@ def test_single_mode_cases_keep_the_norm_on_one_mode():
         single_mode_cases(lams, coeffs, -0.1, decay=1.5)
 
 
+def test_blend_interpolates_every_weight_and_refuses_other_networks():
+    """blend(a, b, alpha) = (1 - alpha) a + alpha b leaf by leaf, in the leaves' dtype; a
+    network of another structure is refused."""
+    from rdjax.finetune import blend
+
+    (_, pa), (_, pb) = _controller(seed=0), _controller(seed=1)
+    a, b = pa["net"], pb["net"]
+    for alpha in (0.0, 0.25, 1.0):
+        m = blend(a, b, alpha)
+        for x, y, z in zip(*(jax.tree.leaves(t) for t in (a, b, m)), strict=True):
+            assert z.dtype == x.dtype
+            np.testing.assert_allclose(np.asarray(z), (1 - alpha) * np.asarray(x)
+                                       + alpha * np.asarray(y), rtol=1e-6, atol=1e-7)
+    _, pd = _controller(kind=ModelKind.DEEPONET)
+    with pytest.raises(UserError, match="cannot be blended"):
+        blend(a, pd["net"], 0.5)
+
+
 def test_supervised_finetune_lowers_the_teacher_forced_error():
     """With the supervised term alone, the fine-tuning loop fits the recorded sequences:
     the validation E_tf of an untrained network falls."""

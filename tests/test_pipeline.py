@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import jax
 import numpy as np
 import pytest
 
@@ -103,6 +104,26 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
 
     ld = load_neural_controller(out, kind="neural")
     assert ld.stride >= 1
+    # rdjax blend of the source and the fine-tuned model: the alpha with the lowest
+    # validation objective, written as a loadable model with those weights
+    src = load_neural_controller(wd / "models" / "deeponet-lstm-mod", kind="neural")
+    bl = tmp_path / "bl"
+    r = rdjax("blend", "--config", "tiny", "--workdir", wd, "--a", wd / "models" /
+              "deeponet-lstm-mod", "--b", out, "--alphas", "0,0.5,1", "--n-val", "2",
+              "--out", bl)
+    recs = [json.loads(line) for line in (bl / "blend_history.jsonl").read_text().splitlines()]
+    assert [h["alpha"] for h in recs] == [0, 0.5, 1]
+    best = min(recs, key=lambda h: h["val"])["alpha"]
+    assert f"blend alpha = {best:g}" in r.stdout
+    got = load_neural_controller(bl, kind="neural").params["net"]
+    for x, y, z in zip(*(jax.tree.leaves(t) for t in (src.params["net"], ld.params["net"],
+                                                       got)), strict=True):
+        np.testing.assert_allclose(np.asarray(z), (1 - best) * np.asarray(x)
+                                   + best * np.asarray(y), rtol=1e-6, atol=1e-7)
+    r = rdjax("blend", "--config", "tiny", "--workdir", wd, "--a", out, "--b", out,
+              "--alphas", "1.5", "--out", tmp_path / "bad", check=False)
+    assert r.returncode == 2 and "--alphas must lie in [0, 1]" in r.stderr
+    assert not (tmp_path / "bad").exists()
     # refuses to overwrite without --overwrite
     r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch", "1",
               "--T", "0.5", "--n-val", "1", "--out", out, check=False)

@@ -171,3 +171,28 @@ def test_error_budget_closed_loop_matches_table1_05ms():
            if x["nu"] == 6.5 and x["controller"] == "finetuned"][0]
     assert row["E_U_closed_loop"] == pytest.approx(ref["E_U"], rel=1e-3)
     assert row["E_U_teacher_forced"] < 0.5 * row["E_U_closed_loop"]
+
+
+def test_nu_sweep_centres_are_table1_and_the_window_brackets_them():
+    """experiments/nu_sweep.py: the centre of each window is the committed Table 1 cell, and
+    min <= centre, median <= max over the window."""
+    d, table = PRE / "paper-05ms-mod-long", PRE / "table1-05ms-long.json"
+    if not d.exists() or not table.exists():
+        pytest.skip("pretrained/paper-05ms-mod-long is not in this checkout")
+    r = _script("nu_sweep.py", "--config", "paper-05ms", d, "--n", 3, "--half-width", 0.1)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    windows = [w for w in rows if "window" in w]
+    assert len(rows) == 9 + 3 and len(windows) == 3
+    ref = {row["nu"]: row for row in json.loads(table.read_text()) if row["controller"] == "mod"}
+    for w in windows:
+        nu = round(sum(w["window"]) / 2, 6)
+        for k in ("l2T", "E_u", "E_U"):
+            v = w[k]
+            # as in test_pretrained_reproduces_table1: the float32 network drifts a little
+            # with the batch it runs in
+            assert v["centre"] == pytest.approx(ref[nu][k], rel=1e-1 if k == "l2T" else 1e-2)
+            assert v["min"] <= min(v["centre"], v["median"]) <= max(v["centre"], v["median"]) \
+                <= v["max"]
+    r = _script("nu_sweep.py", d, "--n", 4)
+    assert r.returncode != 0 and "--n must be odd" in r.stderr
