@@ -9,13 +9,14 @@
 # differ there may not differ nearby.
 #
 #     python experiments/nu_sweep.py --config paper-05ms pretrained/paper-05ms-mod-long \
-#         pretrained/paper-05ms-finetuned-sm [--half-width 0.3] [--n 13] [--plot sweep.png]
+#         pretrained/paper-05ms-finetuned-sm [--half-width 0.2] [--n 9] [--plot sweep.png]
 #
 # One JSON line per (model, nu) case, then one per (model, window) summary.
 
 # %%
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -30,8 +31,9 @@ ap = argparse.ArgumentParser()
 ap.add_argument("models", nargs="+", help="DeepONet-LSTM model directories")
 ap.add_argument("--config", default="paper-05ms", help="grid, horizon and sample period")
 ap.add_argument("--centres", type=float, nargs="+", default=[4.3, 6.5, 8.8])
-ap.add_argument("--half-width", type=float, default=0.3, help="window nu +- this (default 0.3)")
-ap.add_argument("--n", type=int, default=13, help="odd number of nu per window (default 13)")
+ap.add_argument("--half-width", type=float, default=0.2,
+                help="window nu +- this (default 0.2: inside the training range 4 to 9)")
+ap.add_argument("--n", type=int, default=9, help="odd number of nu per window (default 9)")
 ap.add_argument("--plot", default=None, help="write E_U against nu to this PNG")
 args = ap.parse_args()
 if args.n < 3 or args.n % 2 == 0 or not args.half_width > 0:
@@ -81,7 +83,8 @@ if args.plot:
     for j, (c, ax) in enumerate(zip(args.centres, np.atleast_1d(axes), strict=True)):
         w = slice(j * args.n, (j + 1) * args.n)
         for m in args.models:
-            ax.semilogy(nus[w], np.asarray(metrics[m].E_U)[w], "o-", ms=3, label=m)
+            ax.semilogy(nus[w], np.asarray(metrics[m].E_U)[w], "o-", ms=3,
+                        label=Path(m.rstrip("/")).name)
         ax.axvline(c, color="k", lw=0.5)
         ax.axhline(1e-2, color="r", lw=0.5, ls="--")
         ax.set_xlabel("nu")
