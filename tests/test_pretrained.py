@@ -55,6 +55,9 @@ GROUPS = [
     ("paper-05ms", "table1-05ms-sm.json", {
         "finetuned": ("paper-05ms-finetuned-sm", "neural"),
     }),
+    ("paper-05ms", "table1-05ms-sm2.json", {
+        "finetuned": ("paper-05ms-finetuned-sm2", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
