@@ -62,7 +62,7 @@ for m in args.models:
 for m in args.models:
     for j, c in enumerate(args.centres):
         w = slice(j * args.n, (j + 1) * args.n)
-        rec = {"model": m, "window": [c - args.half_width, c + args.half_width]}
+        rec = {"model": m, "window": [round(c - args.half_width, 6), round(c + args.half_width, 6)]}
         for k in names:
             v = np.asarray(getattr(metrics[m], k))[w]
             rec[k] = {"centre": float(v[args.n // 2]), "median": float(np.median(v)),
@@ -71,12 +71,7 @@ for m in args.models:
 
 # %%
 if args.plot:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from rdjax.io import atomic_write_bytes
+    from rdjax.plots import plt, save
 
     fig, axes = plt.subplots(1, len(args.centres), figsize=(4 * len(args.centres), 3.2),
                              sharey=True)
@@ -90,9 +85,4 @@ if args.plot:
         ax.set_xlabel("nu")
     np.atleast_1d(axes)[0].set_ylabel("E_U, u0 = sin(pi x)")
     np.atleast_1d(axes)[0].legend(fontsize=6)
-    fig.tight_layout()
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    atomic_write_bytes(args.plot, buf.getvalue())
+    save(fig, Path(args.plot))
