@@ -22,10 +22,10 @@ import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
 from rdjax.config import get_config
+from rdjax.data import sim_config
 from rdjax.errors import UserError
 from rdjax.evaluate import evaluate_cases, table1_cases
 from rdjax.neural import load_neural_controller
-from rdjax.simulate import SimConfig
 
 ap = argparse.ArgumentParser()
 ap.add_argument("models", nargs="+", help="DeepONet-LSTM model directories")
@@ -42,7 +42,7 @@ if args.n < 3 or args.n % 2 == 0 or not args.half_width > 0:
 # %%
 try:
     d = get_config(args.config).data
-    cfg = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    cfg = sim_config(d)
     loaded = {m: load_neural_controller(m, kind="neural") for m in args.models}
     ctrls = {m: (ld.controller, ld.control_every(d.dt_sample)) for m, ld in loaded.items()}
 except UserError as e:

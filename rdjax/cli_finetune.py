@@ -21,10 +21,9 @@ def cmd_finetune(args) -> None:
     import numpy as np
 
     from rdjax.config import get_config
-    from rdjax.data import initial_condition, load_split
+    from rdjax.data import initial_condition, load_split, sim_config
     from rdjax.finetune import finetune, save_finetuned
     from rdjax.neural import load_neural_controller
-    from rdjax.simulate import SimConfig
 
     cfg = get_config(args.config)
     workdir = Path(args.workdir or f"runs/{cfg.name}")
@@ -43,10 +42,7 @@ def cmd_finetune(args) -> None:
         raise UserError(f"{out} exists; pass --overwrite to replace it")
     loaded = load_neural_controller(src, kind="neural")
     d = cfg.data
-    try:
-        sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=args.T, dt_sample=d.dt_sample)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    sim = sim_config(d, T=args.T)
     if sim.n_samples % int(round(loaded.dt_sample / d.dt_sample)):
         raise UserError(f"--T {args.T} is not a whole number of control periods")
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
@@ -140,10 +136,9 @@ def cmd_blend(args) -> None:
     import numpy as np
 
     from rdjax.config import get_config
-    from rdjax.data import initial_condition, load_split
+    from rdjax.data import initial_condition, load_split, sim_config
     from rdjax.finetune import blend, make_validator, save_finetuned, validation_summary
     from rdjax.neural import load_neural_controller
-    from rdjax.simulate import SimConfig
 
     cfg = get_config(args.config)
     workdir = Path(args.workdir or f"runs/{cfg.name}")
@@ -164,7 +159,7 @@ def cmd_blend(args) -> None:
     if not same_norm:
         raise UserError(f"{args.a} and {args.b} have different input normalisers")
     d = cfg.data
-    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
+    sim = sim_config(d)
     va = load_split(workdir, cfg, "val")
     lam_v, u0_v = _validation_cases(args, d, va)
     fc = _objective_config(args, n_val=lam_v.shape[0])

@@ -158,8 +158,16 @@ def validate(dc: DataConfig) -> SimConfig:
         raise UserError(f"data.split must be 3 fractions >= 0 (train > 0), got {fr!r}")
     if abs(sum(fr) - 1.0) > 1e-9:
         raise UserError(f"data.split fractions must sum to 1, got {fr!r} (sum {sum(fr)})")
+    return sim_config(dc)
+
+
+def sim_config(dc: DataConfig, *, T: float | None = None, control_every: int = 1) -> SimConfig:
+    """The simulator config of a data config: its grid, resolution and sample period, over
+    its horizon or ``T``, with the sampled controller stepping every ``control_every``
+    samples (UserError if the combination is invalid)."""
     try:
-        return SimConfig(nx=dc.nx, n_cheb=dc.n_cheb, T=dc.T, dt_sample=dc.dt_sample)
+        return SimConfig(nx=dc.nx, n_cheb=dc.n_cheb, T=dc.T if T is None else T,
+                         dt_sample=dc.dt_sample, control_every=control_every)
     except ValueError as e:
         raise UserError(f"data config: {e}") from None
 

@@ -305,12 +305,12 @@ def make_closed_loop_eval(graphdef, cfg: Config, nrm: Normaliser, kind: ModelKin
     """Jitted params -> (E_U (n,), ||u(T)|| (n,)) of the network in closed loop on the cases,
     on the data's output grid with the controller held for ``stride`` samples (as the
     evaluation stage measures it)."""
+    from rdjax.data import sim_config
     from rdjax.neural import NeuralController
-    from rdjax.simulate import SimConfig, simulate_with_gains
+    from rdjax.simulate import simulate_with_gains
 
     d = cfg.data
-    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample,
-                    control_every=cfg.train.stride)
+    sim = sim_config(d, control_every=cfg.train.stride)
     ctrl = NeuralController(graphdef, kind)
 
     @jax.jit
@@ -434,8 +434,9 @@ def excitation_sequences(cfg: Config, lams, *, key: jax.Array, per_lam: int) -> 
 
     d(t) = s e^{-r t} sum_{m<=10} a_m sin(m pi t / T + phi_m), a_m ~ N(0,1)/m, held over each
     control period; s ~ logU(excite_sigma) (units of U), r ~ U[0, excite_decay_max]."""
+    from rdjax.data import sim_config
     from rdjax.kernels import gains
-    from rdjax.simulate import SimConfig, simulate_with_gains
+    from rdjax.simulate import simulate_with_gains
 
     d, t = cfg.data, cfg.train
     lams = np.unique(np.asarray(lams, np.float64), axis=0)
@@ -453,8 +454,7 @@ def excitation_sequences(cfg: Config, lams, *, key: jax.Array, per_lam: int) -> 
     arg = np.pi * np.arange(1, M + 1)[:, None] * tc[None, :] / d.T  # (M, n_c)
     dist = np.einsum("lim,limt->lit", a, np.sin(arg[None, None] + phase[..., None]))
     dist *= sig[..., None] * np.exp(-rate[..., None] * tc)
-    sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample,
-                    control_every=t.stride)
+    sim = sim_config(d, control_every=t.stride)
 
     def one_lam(lam, u0s, ds):
         k1, g1 = gains(lam)
