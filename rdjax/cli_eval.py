@@ -99,6 +99,25 @@ def stats_markdown(stats: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def bands_markdown(bands: list[dict]) -> str:
+    """One row per band of nu, one column per controller (backstepping, whose E_U is 0 by
+    definition, left out): E_U median / norm u(T) median."""
+    names = [n for n in ORDER if n != "backstepping" and any(b["controller"] == n for b in bands)]
+    names += sorted({b["controller"] for b in bands} - set(names) - {"backstepping"})
+    keys = sorted({(b["nu_lo"], b["nu_hi"]) for b in bands})
+    cell = {(b["controller"], b["nu_lo"], b["nu_hi"]): b for b in bands}
+    lines = ["| nu | n | " + " | ".join(names) + " |",
+             "|---|---|" + "---|" * len(names)]
+    for lo, hi in keys:
+        n = next(b["n"] for b in bands if (b["nu_lo"], b["nu_hi"]) == (lo, hi))
+        vals = []
+        for name in names:
+            b = cell.get((name, lo, hi))
+            vals.append("-" if b is None else f"{b['E_U_median']:.2e} / {b['l2T_median']:.1e}")
+        lines.append(f"| {lo:g}-{hi:g} | {n} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def load_controllers(workdir: Path, specs: list[str] | None):
     """{role: (path, LoadedController)} of the neural models, and (path, kernel operator) or
     None.  Without specs, the default model directories under workdir/models that exist."""
@@ -173,7 +192,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
 
     from rdjax import plots
     from rdjax.data import validate
-    from rdjax.evaluate import evaluate_cases, summary_stats, table1_cases
+    from rdjax.evaluate import band_edges, band_stats, evaluate_cases, summary_stats, table1_cases
     from rdjax.io import atomic_write_json, atomic_write_text
 
     d = cfg.data
@@ -190,7 +209,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     x = sim.x
     nus = tuple(float(v) for v in cfg.eval.nus)
     lams, u0s = table1_cases(x, nus)
-    n_t1, n_test = len(nus), 0
+    n_t1, n_test, nu_test = len(nus), 0, None
     if test_split:
         from rdjax.data import initial_condition, load_split
 
@@ -201,6 +220,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
         else:
             ts = load_split(workdir, cfg, "test")
             n_test = min(len(ts.lam), cfg.eval.max_test)
+            nu_test = np.asarray(ts.nu[:n_test])
             lams = np.concatenate([lams, np.asarray(ts.lam[:n_test])])
             u0s = np.concatenate([u0s, np.asarray(initial_condition(ts.u0_coeffs[:n_test], x))])
     t0 = time.perf_counter()
@@ -258,11 +278,14 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
         figs.append(("Training and validation loss", "loss.png"))
 
     # --- held-out test split
-    stats = None
+    stats = bands = None
     if n_test:
         stats = summary_stats(m_test)
         atomic_write_json(out / "test_stats.json", stats)
         atomic_write_text(out / "test_stats.md", stats_markdown(stats))
+        bands = band_stats(m_test, nu_test, band_edges(cfg.data.nu_min, cfg.data.nu_max))
+        atomic_write_json(out / "test_bands.json", bands)
+        atomic_write_text(out / "test_bands.md", bands_markdown(bands))
 
     report = [f"# rdjax evaluation: config `{cfg.name}`\n"]
     report.append("Models: " + (", ".join(f"{r} = `{p}`" for r, p in sources.items()) or "none")
@@ -272,6 +295,8 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     if stats is not None:
         report.append(f"\n## Held-out test split ({stats['backstepping']['n']} trajectories)\n")
         report.append(stats_markdown(stats))
+        report.append("\n### By band of nu: E_U median / norm u(T) median (n per band)\n")
+        report.append(bands_markdown(bands))
     report.append("\n## Figures\n")
     for cap, f in figs:
         report.append(f"### {cap}\n\n![{cap}](eval/{f})\n")
@@ -309,7 +334,7 @@ def register(subparsers) -> None:
         description=(
             "Run the trained controllers in closed loop against backstepping (same plant, grid "
             "and solver) and write <workdir>/eval/table1.{md,json}, test_stats.{md,json}, "
-            "figures and <workdir>/report.md."
+            "test_bands.{md,json} (the test split per band of nu), figures and <workdir>/report.md."
         ),
     )
     add_run_args(p)

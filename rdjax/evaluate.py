@@ -187,3 +187,41 @@ def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = 1e-2) -> d
         row["frac_l2T_le_1e-4"] = float(np.mean(np.isfinite(l2T) & (l2T <= 1e-4)))
         out[name] = row
     return out
+
+
+def band_edges(nu_min: float, nu_max: float, width: float = 0.5) -> np.ndarray:
+    """Edges of the nu bands the test split is summarised in: [nu_min, nu_max] cut into
+    round((nu_max - nu_min) / width) equal bands (at least one)."""
+    n = max(1, int(round((nu_max - nu_min) / width)))
+    return np.linspace(nu_min, nu_max, n + 1)
+
+
+def band_stats(metrics: dict[str, Metrics], nu, edges, *, stable_tol: float = 1e-2) -> list[dict]:
+    """Test-split statistics per band of nu: one row per (controller, non-empty band)
+    {"controller", "nu_lo", "nu_hi", "n", "E_U_median", "E_u_median", "l2T_median",
+    "l2T_max", "frac_stabilised"}.  Bands are [lo, hi) except the last, [lo, hi]; a case
+    outside [edges[0], edges[-1]] is in none.  Where one nu range is harder than the others,
+    this is where it shows (a median over the whole split hides it)."""
+    nu = np.asarray(nu, np.float64)
+    edges = np.asarray(edges, np.float64)
+    if edges.ndim != 1 or edges.size < 2 or np.any(np.diff(edges) <= 0):
+        raise ValueError("band edges must be an increasing sequence of at least two values")
+    rows = []
+    for name, m in metrics.items():
+        vals = {k: np.asarray(getattr(m, k), np.float64) for k in ("E_U", "E_u", "l2T")}
+        if any(v.shape != nu.shape for v in vals.values()):
+            raise ValueError(f"{name}: metrics of {vals['l2T'].shape} cases for {nu.shape} nu")
+        vals = {k: np.where(np.isfinite(v), v, np.inf) for k, v in vals.items()}
+        for j, (lo, hi) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
+            last = j == edges.size - 2
+            sel = (nu >= lo) & ((nu <= hi) if last else (nu < hi))
+            if not sel.any():
+                continue
+            l2T = vals["l2T"][sel]
+            rows.append({"controller": name, "nu_lo": float(lo), "nu_hi": float(hi),
+                         "n": int(sel.sum()),
+                         "E_U_median": float(np.median(vals["E_U"][sel])),
+                         "E_u_median": float(np.median(vals["E_u"][sel])),
+                         "l2T_median": float(np.median(l2T)), "l2T_max": float(np.max(l2T)),
+                         "frac_stabilised": float(np.mean(l2T <= stable_tol))})
+    return rows

@@ -67,10 +67,16 @@ def test_eval_writes_table_stats_figures_report(run_dir):
     ts = load_split(wd, get_config("tiny"), "test")
     n = stats["backstepping"]["n"]
     assert stats["backstepping"]["frac_stabilised"] == np.mean(ts.l2T[:n] <= 1e-2)
+    bands = json.loads((wd / "eval" / "test_bands.json").read_text())
+    for name in ("backstepping", "mod", "open-loop"):
+        mine = [b for b in bands if b["controller"] == name]
+        assert sum(b["n"] for b in mine) == n  # every test case in one band of [nu_min, nu_max]
+        assert all(4.0 <= b["nu_lo"] < b["nu_hi"] <= 9.0 for b in mine)
     for f in ("surfaces.png", "control.png", "l2.png", "open_loop.png", "loss.png"):
         assert (wd / "eval" / f).stat().st_size > 10_000, f
     report = (wd / "report.md").read_text()
     assert "eval/control.png" in report and "| 6.5 | mod |" in report
+    assert "By band of nu" in report
 
 
 def test_notebook_example_runs(run_dir, tmp_path):

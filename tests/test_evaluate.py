@@ -1,0 +1,55 @@
+"""Test-split summaries of rdjax.evaluate: the whole-split statistics and the bands of nu."""
+
+import numpy as np
+import pytest
+
+from rdjax.cli_eval import bands_markdown
+from rdjax.evaluate import Metrics, band_edges, band_stats, summary_stats
+
+
+def _metrics(E_U, l2T):
+    E_U, l2T = np.asarray(E_U, float), np.asarray(l2T, float)
+    return Metrics(l2T=l2T, E_u=2 * E_U, E_U=E_U, max_abs_U=np.ones_like(E_U))
+
+
+def test_band_edges_cut_the_training_range_into_half_units():
+    np.testing.assert_allclose(band_edges(4.0, 9.0), np.arange(4.0, 9.01, 0.5))
+    np.testing.assert_allclose(band_edges(4.0, 4.2), [4.0, 4.2])  # narrower than a band
+    assert len(band_edges(3.0, 10.0, width=1.0)) == 8
+
+
+def test_band_stats_medians_per_band_with_the_last_band_closed():
+    nu = np.array([4.0, 4.2, 4.4, 4.6, 5.0, 3.9, 9.5])
+    E_U = np.array([1.0, 3.0, 2.0, 10.0, 20.0, 99.0, 99.0])
+    l2T = np.array([1e-5, 1e-3, np.nan, 1e-6, 2e-2, 0.0, 0.0])
+    rows = band_stats({"mod": _metrics(E_U, l2T)}, nu, [4.0, 4.5, 5.0])
+    assert [(r["nu_lo"], r["nu_hi"], r["n"]) for r in rows] == [(4.0, 4.5, 3), (4.5, 5.0, 2)]
+    a, b = rows
+    assert a["E_U_median"] == 2.0 and a["E_u_median"] == 4.0
+    # a non-finite norm u(T) counts as unstable (inf), never as a small number
+    assert a["l2T_median"] == 1e-3 and a["l2T_max"] == np.inf
+    assert a["frac_stabilised"] == pytest.approx(2 / 3)
+    # nu = 5.0 is the last edge: inside the last band; 3.9 and 9.5 are in none
+    assert b["E_U_median"] == 15.0 and b["frac_stabilised"] == 0.5
+    # the whole-split statistics are the same numbers over all cases
+    s = summary_stats({"mod": _metrics(E_U, l2T)})["mod"]
+    assert s["n"] == 7 and s["E_U_median"] == 10.0 and s["frac_stabilised"] == pytest.approx(5 / 7)
+
+
+def test_band_stats_refuses_bad_edges_and_mismatched_cases():
+    m = {"mod": _metrics([1.0, 2.0], [0.0, 0.0])}
+    with pytest.raises(ValueError, match="increasing"):
+        band_stats(m, [4.0, 5.0], [5.0, 4.0])
+    with pytest.raises(ValueError, match="cases"):
+        band_stats(m, [4.0, 5.0, 6.0], [4.0, 9.0])
+
+
+def test_bands_markdown_has_a_row_per_band_and_a_column_per_controller():
+    nu = np.array([4.1, 4.7, 4.8])
+    ms = {"backstepping": _metrics([0, 0, 0], [1e-7] * 3),
+          "finetuned": _metrics([1e-2, 2e-2, 4e-2], [1e-6] * 3),
+          "mod": _metrics([3e-2, 5e-2, 7e-2], [1e-5] * 3)}
+    md = bands_markdown(band_stats(ms, nu, [4.0, 4.5, 5.0])).splitlines()
+    assert md[0] == "| nu | n | mod | finetuned |"  # rdjax.evaluate.ORDER, backstepping left out
+    assert md[2] == "| 4-4.5 | 1 | 3.00e-02 / 1.0e-05 | 1.00e-02 / 1.0e-06 |"
+    assert md[3] == "| 4.5-5 | 2 | 6.00e-02 / 1.0e-05 | 3.00e-02 / 1.0e-06 |"
