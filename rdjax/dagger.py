@@ -101,8 +101,8 @@ def on_policy_sequences(loaded, ts, cfg: Config, dc: DaggerConfig):
     U = np.full_like(p, np.nan)
     U[keep] = map_chunks(make_labeller(cfg),
                          (ts.lam[keep], ts.k1[keep], ts.g1[keep], p[keep]), dc.chunk)
-    # the compensator T[lam, .] is itself unstable for these plants: a history that left
-    # backstepping's manifold can get labels far beyond anything backstepping applies
+    # a history far from backstepping's (a network's loop that grew) gets labels far beyond
+    # anything backstepping applies; such trajectories are dropped like the divergent ones
     U_bound = dc.max_growth * np.max(np.abs(ts.U), axis=1)
     with np.errstate(invalid="ignore"):
         keep &= np.all(np.isfinite(U), axis=1) & (np.max(np.abs(U), axis=1) <= U_bound)

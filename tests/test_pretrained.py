@@ -199,3 +199,24 @@ def test_nu_sweep_centres_are_table1_and_the_window_brackets_them():
                 <= v["max"]
     r = _script("nu_sweep.py", d, "--n", 4)
     assert r.returncode != 0 and "--n must be odd" in r.stderr
+
+
+def test_compensator_poles_script_stable_compensator_and_the_known_plant_rates():
+    """experiments/compensator_poles.py: the observer-based compensator p -> U is stable at
+    every Table 1 nu (a damped pair is its slowest mode), the plant's open-loop growth rate
+    is the one the simulator reproduces (14.30 at nu = 6.5; negative at 8.8, which is open-loop
+    stable), and driven by a recorded backstepping run's p it returns that run's U."""
+    r = _script("compensator_poles.py", "--check", "--nus", 4.3, 6.5, 8.8)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = {row["nu"]: row for row in (json.loads(line) for line in r.stdout.splitlines()
+                                       if line.startswith("{"))}
+    assert set(rows) == {4.3, 6.5, 8.8}
+    for nu, row in rows.items():
+        re0, im0 = row["compensator_poles"][0]
+        assert re0 == pytest.approx(row["compensator_max_real"], abs=1e-3)
+        assert re0 < -10.0 and abs(im0) > 10.0, (nu, row)
+        assert row["U_rel_err_on_recorded_p"] < 1e-3, (nu, row)
+    assert rows[6.5]["plant_growth_rate"] == pytest.approx(14.30, abs=0.01)
+    assert rows[4.3]["plant_growth_rate"] > 0 > rows[8.8]["plant_growth_rate"]
+    r = _script("compensator_poles.py", "--dt", 0)
+    assert r.returncode != 0 and "--dt must be positive" in r.stderr
