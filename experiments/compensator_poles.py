@@ -38,8 +38,10 @@ ap.add_argument("--n-poles", type=int, default=3)
 ap.add_argument("--check", action="store_true",
                 help="also compare the compensator's output on a recorded p with that run's U")
 args = ap.parse_args()
-if not (args.dt > 0 and args.n_poles >= 1):
+if not (np.isfinite(args.dt) and args.dt > 0 and args.n_poles >= 1):
     raise SystemExit("error: --dt must be positive and --n-poles >= 1")
+if not np.all(np.isfinite(args.nus)):
+    raise SystemExit(f"error: --nus must be finite numbers, got {args.nus}")
 
 # %%
 cfg = SimConfig()

@@ -36,7 +36,8 @@ from rdjax.simulate import BACKSTEPPING, Feedback, SimConfig, simulate_with_gain
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--nus", type=float, nargs="+", default=[4.3, 6.5, 8.8])
-ap.add_argument("--period", type=float, default=1e-3, help="sample period in s (default 1 ms)")
+ap.add_argument("--period", type=float, default=None,
+                help="sample period in s (default 1 ms, or the checkpoint's)")
 ap.add_argument("--windows", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.5],
                 metavar="T0 T1", help="pairs t0 t1 of the error windows (default 0 0.05 0.1 0.5)")
 ap.add_argument("--v", type=float, default=1e-3, help="size of the added error (default 1e-3)")
@@ -45,16 +46,27 @@ ap.add_argument("--checkpoint", help="a neural model directory: also its teacher
 args = ap.parse_args()
 
 try:
+    if not all(np.isfinite(args.nus)):
+        raise UserError(f"--nus must be finite numbers, got {args.nus}")
+    if not (np.isfinite(args.v) and args.v != 0):
+        raise UserError(f"--v must be a finite non-zero number, got {args.v}")
     loaded = None
     if args.checkpoint:
         from rdjax.neural import load_neural_controller
 
         loaded = load_neural_controller(args.checkpoint)
+        if args.period is not None and abs(args.period - loaded.dt_sample) > 1e-12:
+            raise UserError(f"--period {args.period:g} conflicts with the checkpoint's "
+                            f"{loaded.dt_sample:g} s; leave it out")
         args.period = loaded.dt_sample
-    cfg = SimConfig(dt_sample=args.period)
-    if len(args.windows) % 2 or any(not 0 <= a < b <= cfg.T for a, b in
-                                    zip(args.windows[::2], args.windows[1::2])):
+    cfg = SimConfig(dt_sample=1e-3 if args.period is None else args.period)
+    pairs = list(zip(args.windows[::2], args.windows[1::2]))
+    if len(args.windows) % 2 or any(not 0 <= a < b <= cfg.T for a, b in pairs):
         raise UserError(f"--windows takes pairs 0 <= t0 < t1 <= {cfg.T}, got {args.windows}")
+    for a, b in pairs:
+        if not np.any((cfg.t >= a) & (cfg.t < b)):
+            raise UserError(f"window [{a:g}, {b:g}) holds no sample of the {cfg.dt_sample:g} s "
+                            f"grid")
 except (UserError, ValueError) as e:
     raise SystemExit(f"error: {e}") from None
 windows = list(zip(args.windows[::2], args.windows[1::2]))

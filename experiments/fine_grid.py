@@ -27,7 +27,10 @@ ap.add_argument("models", nargs="+", help="DeepONet-LSTM model directories")
 ap.add_argument("--dt", type=float, default=1e-4, help="output grid (s); default 1e-4")
 args = ap.parse_args()
 
-fine = SimConfig(dt_sample=args.dt)
+try:
+    fine = SimConfig(dt_sample=args.dt)
+except ValueError as e:
+    raise SystemExit(f"error: --dt: {e}") from None
 sim = jax.jit(simulate_with_gains, static_argnames=("cfg", "controller", "save_fields"))
 nus = (4.3, 6.5, 8.8)
 lams, u0s = table1_cases(fine.x, nus)

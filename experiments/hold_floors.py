@@ -32,11 +32,13 @@ ap.add_argument("--nus", type=float, nargs="+", default=[4.3, 6.5, 8.8])
 args = ap.parse_args()
 
 nus = np.asarray(args.nus)
-for h in args.periods:
-    try:
-        cfg = SimConfig(dt_sample=h)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+if not np.all(np.isfinite(nus)):
+    raise SystemExit(f"error: --nus must be finite numbers, got {args.nus}")
+try:  # every period checked before anything runs
+    cfgs = {h: SimConfig(dt_sample=h) for h in args.periods}
+except ValueError as e:
+    raise SystemExit(f"error: {e}") from None
+for h, cfg in cfgs.items():
     lams, u0s = table1_cases(cfg.x, nus)
     ctrls = {"sampled-backstepping": (SAMPLED_BACKSTEPPING, 1),
              "digital-backstepping": (DigitalBackstepping(dt=h), 1)}

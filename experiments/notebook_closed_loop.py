@@ -31,6 +31,14 @@ ap.add_argument("--nu", type=float, default=6.5)
 ap.add_argument("--out", default=None, help="save the figure here (PNG)")
 args = ap.parse_args(sys.argv[1:] if "ipykernel" not in sys.modules else [])
 
+# %% Load the trained model (a missing or mismatched one is a one-line error)
+from rdjax.errors import UserError  # noqa: E402
+
+try:
+    loaded = load_neural_controller(args.model, kind="neural")
+except UserError as e:
+    raise SystemExit(f"error: {e}") from None
+
 # %% Kernels for a batch of reaction coefficients: one jitted, vmapped call
 x = np.linspace(0.0, 1.0, 101)
 lams = chebyshev_lam(jnp.linspace(4.0, 9.0, 64), x)
@@ -41,13 +49,12 @@ print("kernels:", k1s.shape, "k(1,1) for nu=4..9:", np.asarray(k1s[::16, -1]).ro
 lam = chebyshev_lam(args.nu, x)
 u0 = jnp.sin(jnp.pi * jnp.asarray(x))
 k1, g1 = jax.jit(gains)(lam)
-cfg = SimConfig()
+cfg = SimConfig(dt_sample=min(1e-3, loaded.dt_sample))  # output grid: 1 ms or the model's period
 sim = jax.jit(simulate_with_gains, static_argnames=("cfg", "controller", "save_fields"))
 bs = sim(lam, k1, g1, u0, cfg=cfg, controller=BACKSTEPPING, save_fields=True)
 print(f"backstepping: ||u(T)|| = {float(bs.l2[-1]):.3e}, max|U| = {float(jnp.abs(bs.U).max()):.2f}")
 
 # %% The neural controller in the same loop (zero-order hold at its own sample period)
-loaded = load_neural_controller(args.model, kind="neural")
 every = loaded.control_every(cfg.dt_sample)  # simulator samples per control period
 ncfg = SimConfig(T=cfg.T, dt_sample=cfg.dt_sample, control_every=every)
 nn = sim(lam, k1, g1, u0, cfg=ncfg, controller=loaded.controller, params=loaded.params,

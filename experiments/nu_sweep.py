@@ -36,8 +36,10 @@ ap.add_argument("--half-width", type=float, default=0.2,
 ap.add_argument("--n", type=int, default=9, help="odd number of nu per window (default 9)")
 ap.add_argument("--plot", default=None, help="write E_U against nu to this PNG")
 args = ap.parse_args()
-if args.n < 3 or args.n % 2 == 0 or not args.half_width > 0:
+if args.n < 3 or args.n % 2 == 0 or not (np.isfinite(args.half_width) and args.half_width > 0):
     raise SystemExit("error: --n must be odd and >= 3 and --half-width > 0")
+if not np.all(np.isfinite(args.centres)):
+    raise SystemExit(f"error: --centres must be finite numbers, got {args.centres}")
 
 # %%
 try:

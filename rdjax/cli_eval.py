@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -51,10 +55,10 @@ def _role_of(spec: str) -> tuple[str, str]:
         return "finetuned", spec
     if "dagger" in name:
         return "dagger", spec
+    if "deeponet" in name and "deeponet-lstm" not in name:  # the memoryless ablation
+        return "deeponet", spec
     if "mse" in name:
         return "mse", spec
-    if "deeponet-mod" in name or name.endswith("deeponet"):
-        return "deeponet", spec
     if "mod" in name:
         return "mod", spec
     raise UserError(f"--checkpoint {spec}: cannot tell its role from the name; write ROLE={spec}")
@@ -118,6 +122,34 @@ def bands_markdown(bands: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+# what run_eval writes under <workdir>/eval (rdjax robustness adds its own files beside them)
+EVAL_FILES = ("table1.json", "table1.md", "test_stats.json", "test_stats.md", "test_bands.json",
+              "test_bands.md", "surfaces.png", "control.png", "l2.png", "open_loop.png",
+              "loss.png")
+
+
+@contextlib.contextmanager
+def _staged(final: Path, names: tuple[str, ...]):
+    """A staging folder beside ``final``; when the body succeeds, each of ``names`` it holds
+    replaces the one in ``final`` and each it lacks is removed from ``final`` (other files in
+    ``final`` stay).  On an error nothing in ``final`` changes."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
+    try:
+        yield tmp
+        extra = sorted(set(os.listdir(tmp)) - set(names))
+        if extra:  # pragma: no cover - a programming error, not a user's
+            raise RuntimeError(f"unlisted eval outputs {extra}")
+        final.mkdir(exist_ok=True)
+        for n in names:
+            if (tmp / n).exists():
+                os.replace(tmp / n, final / n)
+            else:
+                (final / n).unlink(missing_ok=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def load_controllers(workdir: Path, specs: list[str] | None):
     """{role: (path, LoadedController)} of the neural models, and (path, kernel operator) or
     None.  Without specs, the default model directories under workdir/models that exist."""
@@ -125,8 +157,13 @@ def load_controllers(workdir: Path, specs: list[str] | None):
 
     todo, kop = [], None
     if specs:
+        seen = {}
         for spec in specs:
             role, path = _role_of(spec)
+            if role in seen:
+                raise UserError(f"--checkpoint {spec}: role {role} is already given to "
+                                f"{seen[role]}; each role takes one model (write ROLE=DIR)")
+            seen[role] = path
             if role == "kernel-operator":
                 kop = path
             else:
@@ -198,8 +235,6 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     d = cfg.data
     sim = validate(d)  # the simulator the data config implies
     controllers, params, sources = build_controllers(cfg, sim, workdir, specs, log)
-    out = workdir / "eval"
-    out.mkdir(parents=True, exist_ok=True)
 
     # --- Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split.  When all
     # cases fit one batch they run as one (each controller compiled once: the tiny and quick
@@ -245,47 +280,50 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
                 E_u=None if name == "backstepping" else float(m[name].E_u[i]),
                 E_U=None if name == "backstepping" else float(m[name].E_U[i]),
             ))
-    atomic_write_json(out / "table1.json", rows)
-    atomic_write_text(out / "table1.md", table_markdown(rows))
+    # every output of this run is built in a staging folder and moved into eval/ at the
+    # end; an output this run does not make (no test split, no fields) is removed there
+    with _staged(workdir / "eval", EVAL_FILES) as out:
+        atomic_write_json(out / "table1.json", rows)
+        atomic_write_text(out / "table1.md", table_markdown(rows))
 
-    # --- figures
-    t = sim.t
-    figs = []
-    k = nus.index(6.5) if 6.5 in nus else len(nus) // 2
-    nu_f = nus[k]
-    fields = {n: tr[n].u_xt[k] for n in ("backstepping", "mse", "mod") if n in tr}
-    if len(fields) > 1:
-        plots.surfaces(t, x, fields, out / "surfaces.png",
-                       title=f"Closed-loop responses, nu = {nu_f}, u0 = sin(pi x)")
-        figs.append(("Closed-loop responses and differences", "surfaces.png"))
-    closed = [n for n in ORDER if n in tr and n != "open-loop"]
-    plots.control_inputs(t, {n: tr[n].U[k] for n in closed}, out / "control.png",
-                         title=f"Boundary control, nu = {nu_f}")
-    figs.append(("Boundary control input", "control.png"))
-    plots.l2_norms(t, {n: tr[n].l2[k] for n in closed}, out / "l2.png",
-                   title=f"Closed-loop L2 norm, nu = {nu_f}")
-    figs.append(("L2 norm of the closed-loop state", "l2.png"))
-    plots.open_loop(t, {nu: tr["open-loop"].l2[i] for i, nu in enumerate(nus)},
-                    out / "open_loop.png")
-    figs.append(("Open-loop divergence", "open_loop.png"))
-    histories = {}
-    for role, path in sources.items():
-        h = _find_history(Path(path))
-        if h:
-            histories[role] = h
-    if histories:
-        plots.training_losses(histories, out / "loss.png")
-        figs.append(("Training and validation loss", "loss.png"))
+        # figures
+        t = sim.t
+        figs = []
+        k = nus.index(6.5) if 6.5 in nus else len(nus) // 2
+        nu_f = nus[k]
+        fields = {n: tr[n].u_xt[k] for n in ("backstepping", "mse", "mod") if n in tr}
+        if len(fields) > 1:
+            plots.surfaces(t, x, fields, out / "surfaces.png",
+                           title=f"Closed-loop responses, nu = {nu_f}, u0 = sin(pi x)")
+            figs.append(("Closed-loop responses and differences", "surfaces.png"))
+        closed = [n for n in ORDER if n in tr and n != "open-loop"]
+        plots.control_inputs(t, {n: tr[n].U[k] for n in closed}, out / "control.png",
+                             title=f"Boundary control, nu = {nu_f}")
+        figs.append(("Boundary control input", "control.png"))
+        plots.l2_norms(t, {n: tr[n].l2[k] for n in closed}, out / "l2.png",
+                       title=f"Closed-loop L2 norm, nu = {nu_f}")
+        figs.append(("L2 norm of the closed-loop state", "l2.png"))
+        plots.open_loop(t, {nu: tr["open-loop"].l2[i] for i, nu in enumerate(nus)},
+                        out / "open_loop.png")
+        figs.append(("Open-loop divergence", "open_loop.png"))
+        histories = {}
+        for role, path in sources.items():
+            h = _find_history(Path(path))
+            if h:
+                histories[role] = h
+        if histories:
+            plots.training_losses(histories, out / "loss.png")
+            figs.append(("Training and validation loss", "loss.png"))
 
-    # --- held-out test split
-    stats = bands = None
-    if n_test:
-        stats = summary_stats(m_test)
-        atomic_write_json(out / "test_stats.json", stats)
-        atomic_write_text(out / "test_stats.md", stats_markdown(stats))
-        bands = band_stats(m_test, nu_test, band_edges(cfg.data.nu_min, cfg.data.nu_max))
-        atomic_write_json(out / "test_bands.json", bands)
-        atomic_write_text(out / "test_bands.md", bands_markdown(bands))
+        # held-out test split
+        stats = bands = None
+        if n_test:
+            stats = summary_stats(m_test)
+            atomic_write_json(out / "test_stats.json", stats)
+            atomic_write_text(out / "test_stats.md", stats_markdown(stats))
+            bands = band_stats(m_test, nu_test, band_edges(cfg.data.nu_min, cfg.data.nu_max))
+            atomic_write_json(out / "test_bands.json", bands)
+            atomic_write_text(out / "test_bands.md", bands_markdown(bands))
 
     report = [f"# rdjax evaluation: config `{cfg.name}`\n"]
     report.append("Models: " + (", ".join(f"{r} = `{p}`" for r, p in sources.items()) or "none")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sys
 from pathlib import Path
@@ -22,7 +23,7 @@ def cmd_finetune(args) -> None:
 
     from rdjax.config import get_config
     from rdjax.data import initial_condition, load_split, sim_config
-    from rdjax.finetune import finetune, save_finetuned
+    from rdjax.finetune import NonFiniteObjective, finetune, save_finetuned
     from rdjax.neural import load_neural_controller
 
     cfg = get_config(args.config)
@@ -36,15 +37,22 @@ def cmd_finetune(args) -> None:
     out = Path(args.out or workdir / "models" / "deeponet-lstm-finetuned")
     if args.steps < 1 or args.batch < 1:
         raise UserError("--steps and --batch must be >= 1")
-    if not (0 < args.T <= cfg.data.T):
-        raise UserError(f"--T must be in (0, {cfg.data.T}], got {args.T}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise UserError(f"--lr must be a positive number, got {args.lr}")
+    if args.seed < 0:
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
+    T = min(1.0, cfg.data.T) if args.T is None else args.T
+    if not (0 < T <= cfg.data.T):
+        raise UserError(f"--T must be in (0, {cfg.data.T}], got {T}")
     if out.exists() and not args.overwrite:
         raise UserError(f"{out} exists; pass --overwrite to replace it")
     loaded = load_neural_controller(src, kind="neural")
     d = cfg.data
-    sim = sim_config(d, T=args.T)
-    if sim.n_samples % int(round(loaded.dt_sample / d.dt_sample)):
-        raise UserError(f"--T {args.T} is not a whole number of control periods")
+    every = loaded.control_every(d.dt_sample)  # UserError unless the data step divides it
+    sim = sim_config(d, T=T)
+    if sim.n_samples % every:
+        raise UserError(f"--T {T} is not a whole number of control periods "
+                        f"({loaded.dt_sample:g} s)")
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
     x = sim.x
     lam_t, u0_t = tr.lam, tr.u0_coeffs
@@ -64,6 +72,8 @@ def cmd_finetune(args) -> None:
         lam_1, u0_1 = single_mode_cases(lam_t, u0_t, args.single_mode,
                                         decay=d.ic_decay, seed=args.seed)
         lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
+    if lam_t.shape[0] < args.batch or (args.w_sup > 0 and int(keep.sum()) < args.batch):
+        raise UserError(f"--batch {args.batch} exceeds the {int(keep.sum())} training cases")
     lam_v, u0_v = _validation_cases(args, d, va)
     fc = _objective_config(args, n_val=lam_v.shape[0], steps=args.steps, batch=args.batch,
                            lr=args.lr, seed=args.seed, detach_plant=args.detach_plant)
@@ -75,17 +85,25 @@ def cmd_finetune(args) -> None:
     def log(rec, _net):
         print(json.dumps(rec), file=sys.stderr, flush=True)
 
-    net, hist, sec = finetune(
-        loaded,
-        (lam_t, np.asarray(initial_condition(u0_t, x))),
-        (lam_v, np.asarray(initial_condition(u0_v, x))),
-        sim=sim, fc=fc, on_eval=log, sup_data=sup_data,
-    )
-    with atomic_dir(out) as tmp:
-        save_finetuned(src, tmp, net, hist, fc)
-        for f in ("config.json", "history.jsonl", "loss.png"):
-            if (src / f).is_file():
-                shutil.copy2(src / f, tmp / f)
+    def write(net, hist):
+        with atomic_dir(out) as tmp:
+            save_finetuned(src, tmp, net, hist, fc)
+            if (src / "config.json").is_file():
+                shutil.copy2(src / "config.json", tmp / "config.json")
+
+    try:
+        net, hist, sec = finetune(
+            loaded,
+            (lam_t, np.asarray(initial_condition(u0_t, x))),
+            (lam_v, np.asarray(initial_condition(u0_v, x))),
+            sim=sim, fc=fc, on_eval=log, sup_data=sup_data,
+        )
+    except NonFiniteObjective as e:
+        write(e.best_net, e.history)
+        k = min(e.history, key=lambda h: h["val"])["step"]
+        raise UserError(f"{e}; stopped, and wrote the best network so far (validation at step "
+                        f"{k}) to {out}") from None
+    write(net, hist)
     print(f"fine-tuned {args.steps} steps in {sec:.0f} s; best validation objective "
           f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
 
@@ -110,8 +128,11 @@ def _validation_cases(args, d, va):
     single-mode ones (a fixed seed: every run selects on the same cases)."""
     import numpy as np
 
-    if args.n_val < 1:
-        raise UserError(f"--n-val must be >= 1, got {args.n_val}")
+    n = va.lam.shape[0]
+    if args.n_val is None:  # the default: 32, or the whole split where it is smaller
+        args.n_val = min(32, n)
+    if not 1 <= args.n_val <= n:
+        raise UserError(f"--n-val must be in [1, {n}] (the validation split), got {args.n_val}")
     lam_v, u0_v = va.lam[: args.n_val], va.u0_coeffs[: args.n_val]
     if args.val_single_mode:
         from rdjax.finetune import single_mode_cases
@@ -191,7 +212,9 @@ def _add_objective_args(p) -> None:
     """The objective's options, shared by finetune and blend."""
     from rdjax.finetune import IMIT, TAIL_REF, FinetuneConfig
 
-    p.add_argument("--n-val", type=int, default=32, help="validation closed loops (default 32)")
+    p.add_argument("--n-val", type=int, default=None,
+                   help="validation closed loops (default 32, or the whole validation split "
+                   "where it is smaller)")
     p.add_argument("--val-single-mode", type=float, default=0.0, metavar="F",
                    help="add F x --n-val single-mode cases (as --single-mode, from the val "
                    "split's lams, a fixed seed) to the validation set that picks the best "
@@ -241,9 +264,9 @@ def register(subparsers) -> None:
     p.add_argument("--batch", type=int, default=8, help="closed loops per step (default 8)")
     p.add_argument("--lr", type=float, default=3e-5,
                    help="peak learning rate (default 3e-5; 2e-4 destabilised the quick model)")
-    p.add_argument("--T", type=float, default=1.0,
-                   help="horizon of the training closed loops in s (default 1; truncation "
-                   "bounds cost and memory)")
+    p.add_argument("--T", type=float, default=None,
+                   help="horizon of the training closed loops in s (default 1, or the data "
+                   "horizon where that is shorter; truncation bounds cost and memory)")
     _add_objective_args(p)
     p.add_argument("--detach-plant", action="store_true",
                    help="no gradient through the plant: the network sees stop_gradient(p) "

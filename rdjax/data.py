@@ -168,8 +168,9 @@ def sim_config(dc: DataConfig, *, T: float | None = None, control_every: int = 1
     try:
         return SimConfig(nx=dc.nx, n_cheb=dc.n_cheb, T=dc.T if T is None else T,
                          dt_sample=dc.dt_sample, control_every=control_every)
-    except ValueError as e:
-        raise UserError(f"data config: {e}") from None
+    except ValueError as e:  # name the data config only where it alone is at fault
+        raise UserError(str(e) if (T, control_every) != (None, 1) else f"data config: {e}") \
+            from None
 
 
 def split_counts(n_lam: int, fractions) -> tuple[int, int, int]:

@@ -21,7 +21,8 @@ import numpy as np
 from rdjax.kernels import gains
 from rdjax.simulate import BACKSTEPPING, Controller, SimConfig, simulate_with_gains
 
-# the row order of every table (controllers not listed go last)
+# the row order of every table (Table 1 and the test statistics show only these;
+# the band table and the robustness table put any other controller last)
 ORDER = (
     "backstepping", "sampled-backstepping", "digital-backstepping", "mse", "mod", "dagger",
     "finetuned", "deeponet", "kernel-operator", "open-loop",
@@ -191,7 +192,14 @@ def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = 1e-2) -> d
 
 def band_edges(nu_min: float, nu_max: float, width: float = 0.5) -> np.ndarray:
     """Edges of the nu bands the test split is summarised in: [nu_min, nu_max] cut into
-    round((nu_max - nu_min) / width) equal bands (at least one)."""
+    round((nu_max - nu_min) / width) equal bands (at least one); a single nu (nu_min ==
+    nu_max) gets the one band nu +- width / 2."""
+    if not (np.isfinite(width) and width > 0):
+        raise ValueError(f"band width must be a positive number, got {width}")
+    if not (np.isfinite(nu_min) and np.isfinite(nu_max) and nu_min <= nu_max):
+        raise ValueError(f"need finite nu_min <= nu_max, got {nu_min}, {nu_max}")
+    if nu_min == nu_max:
+        return np.array([nu_min - width / 2, nu_max + width / 2])
     n = max(1, int(round((nu_max - nu_min) / width)))
     return np.linspace(nu_min, nu_max, n + 1)
 

@@ -37,8 +37,9 @@ E_U = ||U_nn - U_bs|| / ||U_bs|| is measured on the network's *own* closed-loop 
 reference of each case is computed inside the same jitted step (no gradient).  Memory is
 bounded by rematerialising each control period (``simulate_with_gains(..., remat=True)``).
 
-Checkpoints use the training stage's orbax format (best on the validation objective and
-latest), so a fine-tuned model loads like any other:
+The output uses the training stage's orbax checkpoint format, the network with the best
+validation objective written as both its best and its latest checkpoint (the weights of the
+last step are not kept), so a fine-tuned model loads like any other:
 ``rdjax simulate --controller neural --checkpoint runs/paper/models/deeponet-lstm-finetuned``.
 """
 
@@ -191,6 +192,17 @@ def single_mode_cases(lams, coeffs, frac: float, *, decay: float, seed: int = 0)
     return lams[i], c
 
 
+class NonFiniteObjective(UserError):
+    """The training objective became NaN or infinite: the run stops.  Carries the best network
+    so far (on the validation objective) and the validation history up to the stop, so that
+    the caller can keep them (``rdjax finetune`` writes them, as ``rdjax train`` keeps its last
+    good checkpoint)."""
+
+    def __init__(self, msg: str, *, best_net, history: list[dict]):
+        super().__init__(msg)
+        self.best_net, self.history = best_net, history
+
+
 class Reference(NamedTuple):
     k1: jax.Array
     g1: jax.Array
@@ -338,8 +350,8 @@ def finetune(
         net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]),
                                 jax.tree.map(lambda a, i=idx: jnp.asarray(a[i]), ref_t), seqs)
         if not np.isfinite(float(val)):
-            raise UserError(f"fine-tuning objective is {float(val)} at step {s}; stopped "
-                            f"(the best checkpoint so far is kept)")
+            raise NonFiniteObjective(f"fine-tuning objective is {float(val)} at step {s}",
+                                     best_net=best[1], history=history)
         if s % fc.val_every == 0 or s == fc.steps:
             v, aux = validate(net)
             rec = {"step": s, "train": float(val), **validation_summary(v, aux),

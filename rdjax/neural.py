@@ -111,9 +111,11 @@ def load_neural_controller(
         which = "latest"
     cfg, mkind, loss, graphdef, params, nrm, meta = load_trained(root, which=which)
     if kind is not None and _KINDS[kind] is not mkind:
+        lstm = mkind is ModelKind.DEEPONET_LSTM
         raise UserError(
-            f"{checkpoint_dir} holds a {mkind.value} model; use --controller "
-            f"{'neural' if mkind is ModelKind.DEEPONET_LSTM else 'deeponet'}"
+            f"{checkpoint_dir} holds a {mkind.value} model, not a {_KINDS[kind].value} one "
+            f"(simulate it with --controller {'neural' if lstm else 'deeponet'}; evaluate it "
+            f"as {'mod=DIR (or another DeepONet-LSTM role)' if lstm else 'deeponet=DIR'})"
         )
     nx = int(meta.get("data", {}).get("nx", cfg.data.nx))
     ctrl, p = neural_controller(graphdef, params, nrm, mkind)

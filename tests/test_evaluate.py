@@ -16,6 +16,10 @@ def test_band_edges_cut_the_training_range_into_half_units():
     np.testing.assert_allclose(band_edges(4.0, 9.0), np.arange(4.0, 9.01, 0.5))
     np.testing.assert_allclose(band_edges(4.0, 4.2), [4.0, 4.2])  # narrower than a band
     assert len(band_edges(3.0, 10.0, width=1.0)) == 8
+    np.testing.assert_allclose(band_edges(5.0, 5.0), [4.75, 5.25])  # a single-nu data set
+    for bad in ((4.0, 9.0, 0.0), (4.0, 9.0, -0.5), (9.0, 4.0, 0.5), (4.0, np.nan, 0.5)):
+        with pytest.raises(ValueError):
+            band_edges(*bad)
 
 
 def test_band_stats_medians_per_band_with_the_last_band_closed():
@@ -53,3 +57,41 @@ def test_bands_markdown_has_a_row_per_band_and_a_column_per_controller():
     assert md[0] == "| nu | n | mod | finetuned |"  # rdjax.evaluate.ORDER, backstepping left out
     assert md[2] == "| 4-4.5 | 1 | 3.00e-02 / 1.0e-05 | 1.00e-02 / 1.0e-06 |"
     assert md[3] == "| 4.5-5 | 2 | 6.00e-02 / 1.0e-05 | 3.00e-02 / 1.0e-06 |"
+
+
+def test_eval_outputs_are_staged_stale_ones_removed_and_a_failure_changes_nothing(tmp_path):
+    from rdjax.cli_eval import EVAL_FILES, _staged
+
+    final = tmp_path / "eval"
+    final.mkdir()
+    for name in ("table1.json", "test_stats.json", "robustness.md"):
+        (final / name).write_text("old")
+    with pytest.raises(RuntimeError, match="boom"):
+        with _staged(final, EVAL_FILES) as out:
+            (out / "table1.json").write_text("new")
+            raise RuntimeError("boom")
+    assert {p.name: p.read_text() for p in final.iterdir()} == {
+        "table1.json": "old", "test_stats.json": "old", "robustness.md": "old"}
+    with _staged(final, EVAL_FILES) as out:  # a run without a test split
+        (out / "table1.json").write_text("new")
+    # this run's output replaces the old one, the one it did not make is gone, and what
+    # another command wrote there (rdjax robustness) stays; no staging folder is left behind
+    assert {p.name: p.read_text() for p in final.iterdir()} == {
+        "table1.json": "new", "robustness.md": "old"}
+    assert [p.name for p in tmp_path.iterdir()] == ["eval"]
+
+
+def test_checkpoint_roles_from_names_and_a_repeated_role_is_refused(tmp_path):
+    from rdjax.cli_eval import _role_of, load_controllers
+    from rdjax.errors import UserError
+
+    assert _role_of("runs/quick/models/deeponet-lstm-mse")[0] == "mse"
+    assert _role_of("runs/quick/models/deeponet-mse")[0] == "deeponet"  # the ablation, mse
+    assert _role_of("runs/quick/models/deeponet-mod/")[0] == "deeponet"
+    assert _role_of("pretrained/paper-deeponet")[0] == "deeponet"
+    assert _role_of("pretrained/paper-05ms-mod-long")[0] == "mod"
+    assert _role_of("finetuned=pretrained/paper-mod") == ("finetuned", "pretrained/paper-mod")
+    with pytest.raises(UserError, match="role mod is already given to a/paper-mod"):
+        load_controllers(tmp_path, ["a/paper-mod", "b/paper-05ms-mod-long"])
+    with pytest.raises(UserError, match="role kernel-operator is already given"):
+        load_controllers(tmp_path, ["kernel-operator=x", "kernel-operator=y"])

@@ -219,6 +219,33 @@ def _finetune_untrained(sup=False, **objective):
     return hist
 
 
+def test_finetune_stops_on_a_non_finite_objective_and_hands_back_the_best_network(
+        monkeypatch):
+    """An update that makes the weights NaN: the validation after it is NaN (never the best),
+    the next step's objective is NaN, and the run stops with the best network so far (here
+    the starting one) and the history up to the stop, for the caller to keep."""
+    import optax
+
+    from rdjax.finetune import FinetuneConfig, NonFiniteObjective, finetune
+
+    ctrl, params = _controller()
+    ld = _loaded(ctrl, params)
+    sim = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.05, dt_sample=CFG.data.dt_sample)
+    lams = np.asarray(chebyshev_lam(jnp.asarray([8.3, 8.8]), X))
+    u0s = np.repeat(np.sin(np.pi * X)[None], 2, 0)
+    u0s[:, -1] = 0.0
+    monkeypatch.setattr(optax, "apply_updates", lambda p, u: jax.tree.map(
+        lambda a: a * jnp.nan, p))
+    fc = FinetuneConfig(steps=5, batch=1, lr=1e-3, val_every=1, n_val=1, w_tail=0.0)
+    with pytest.raises(NonFiniteObjective, match="at step 2") as e:
+        finetune(ld, (lams[:1], u0s[:1]), (lams[1:], u0s[1:]), sim=sim, fc=fc)
+    assert [h["step"] for h in e.value.history] == [0, 1]
+    assert np.isfinite(e.value.history[0]["val"]) and np.isnan(e.value.history[1]["val"])
+    for a, b in zip(jax.tree.leaves(e.value.best_net), jax.tree.leaves(params["net"]),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_closed_loop_finetuning_lowers_its_objective():
     """A few optimiser steps through the differentiable closed loop lower the closed-loop
     objective of an untrained network on held-out cases (nu = 8.8: open-loop stable)."""

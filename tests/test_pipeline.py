@@ -131,15 +131,21 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     assert r.returncode == 2 and "--alphas must lie in [0, 1]" in r.stderr
     assert not (tmp_path / "bad").exists()
     # refuses to overwrite without --overwrite
+    # (and --T defaults to the tiny data's horizon, 0.5 s: no complaint about it)
     r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch", "1",
-              "--T", "0.5", "--n-val", "1", "--out", out, check=False)
-    assert r.returncode == 2 and "--overwrite" in r.stderr
+              "--n-val", "1", "--out", out, check=False)
+    assert r.returncode == 2 and "--overwrite" in r.stderr, r.stderr
     # bad ranges and weights are refused before anything runs
     for bad, msg in ((("--nu-range", "9.5", "10"), "leaves 0 training cases"),
                      (("--nu-range", "7", "6"), "LO < HI"),
                      (("--single-mode", "-1"), "single-mode fraction"),
                      (("--w-sup", "nan"), "--w-sup must be"),
-                     (("--n-val", "0"), "--n-val must be")):
+                     (("--n-val", "0"), "--n-val must be"),
+                     (("--n-val", "1000"), "--n-val must be in [1, "),
+                     (("--lr=-1e-5",), "--lr must be a positive number"),
+                     (("--lr", "nan"), "--lr must be a positive number"),
+                     (("--seed", "-1"), "--seed must be >= 0"),
+                     (("--batch", "1000"), "--batch 1000 exceeds the 16 training cases")):
         r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch",
                   "1", "--T", "0.5", *bad, "--out", tmp_path / "nr", check=False)
         assert r.returncode == 2 and msg in r.stderr, r.stderr
