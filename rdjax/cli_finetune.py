@@ -74,12 +74,12 @@ def cmd_finetune(args) -> None:
         lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
     if lam_t.shape[0] < args.batch or (args.w_sup > 0 and int(keep.sum()) < args.batch):
         raise UserError(f"--batch {args.batch} exceeds the {int(keep.sum())} training cases")
-    lam_v, u0_v = _validation_cases(args, d, va)
+    lam_v, u0_v, n_val = _validation_cases(args, d, va)
     fc = _objective_config(args, n_val=lam_v.shape[0], steps=args.steps, batch=args.batch,
                            lr=args.lr, seed=args.seed, detach_plant=args.detach_plant)
     sup_data = None
     if fc.w_sup > 0:
-        sup_data = (_sequences(loaded, d, tr, keep), _sequences(loaded, d, va, args.n_val))
+        sup_data = (_sequences(loaded, d, tr, keep), _sequences(loaded, d, va, n_val))
     fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
 
     def log(rec, _net):
@@ -124,23 +124,23 @@ def _objective_config(args, **kw):
 
 
 def _validation_cases(args, d, va):
-    """(lams, sine coefficients): the first --n-val val cases, plus --val-single-mode x as many
-    single-mode ones (a fixed seed: every run selects on the same cases)."""
+    """(lams, sine coefficients, n_val): the first n_val val cases (--n-val; by default 32, or
+    the whole split where it is smaller), plus --val-single-mode x as many single-mode ones (a
+    fixed seed: every run selects on the same cases)."""
     import numpy as np
 
     n = va.lam.shape[0]
-    if args.n_val is None:  # the default: 32, or the whole split where it is smaller
-        args.n_val = min(32, n)
-    if not 1 <= args.n_val <= n:
-        raise UserError(f"--n-val must be in [1, {n}] (the validation split), got {args.n_val}")
-    lam_v, u0_v = va.lam[: args.n_val], va.u0_coeffs[: args.n_val]
+    n_val = min(32, n) if args.n_val is None else args.n_val
+    if not 1 <= n_val <= n:
+        raise UserError(f"--n-val must be in [1, {n}] (the validation split), got {n_val}")
+    lam_v, u0_v = va.lam[:n_val], va.u0_coeffs[:n_val]
     if args.val_single_mode:
         from rdjax.finetune import single_mode_cases
 
         lam_1, u0_1 = single_mode_cases(lam_v, u0_v, args.val_single_mode,
                                         decay=d.ic_decay, seed=VAL_SEED)
         lam_v, u0_v = np.concatenate([lam_v, lam_1]), np.concatenate([u0_v, u0_1])
-    return lam_v, u0_v
+    return lam_v, u0_v, n_val
 
 
 def _sequences(loaded, d, split, rows):
@@ -182,10 +182,10 @@ def cmd_blend(args) -> None:
     d = cfg.data
     sim = sim_config(d)
     va = load_split(workdir, cfg, "val")
-    lam_v, u0_v = _validation_cases(args, d, va)
+    lam_v, u0_v, n_val = _validation_cases(args, d, va)
     fc = _objective_config(args, n_val=lam_v.shape[0])
     validate = make_validator(a, (lam_v, np.asarray(initial_condition(u0_v, sim.x))), sim=sim,
-                              fc=fc, sup_val=_sequences(a, d, va, args.n_val)
+                              fc=fc, sup_val=_sequences(a, d, va, n_val)
                               if fc.w_sup > 0 else None)
     hist, best = [], None
     for alpha in args.alphas:
