@@ -108,6 +108,20 @@ def run():
     yield _rec("control_step_lstm_single_call_us",
                1e6 * _time(lambda p: ls(params, state0, p), p_seq[0], repeats=50), "us")
 
+    lti = build_model(mc, ModelKind.DEEPONET_LTI, key=jax.random.PRNGKey(0))
+    lgd, lparams = nnx.split(lti, nnx.Param)
+    lstate0 = jax.jit(lambda p, lam: nnx.merge(lgd, p).init_state((lam.astype(F32) @ S.T) / 50.0))(
+        lparams, lams[0])
+
+    def lti_run(params, state, ps):
+        m = nnx.merge(lgd, params)
+        return jax.lax.scan(lambda s, p: m.step(s, p), state, ps)[1]
+
+    lt = _compiled(jax.jit(lti_run), lparams, lstate0, p_seq)
+    t_lti = _time(lambda ps: lt(lparams, lstate0, ps), p_seq, repeats=5) / n_steps
+    yield _rec("control_step_lti_in_scan_us", 1e6 * t_lti, "us",
+               note=f"DeepONet-LTI, {mc.lstm_hidden} complex modes, float32")
+
     lam = lams[0]
     kk, gg = gains(lam, sim.kernel)
     P = build_propagator(lam, kk, gg, cfg=sim, feedback=Feedback.OBSERVER)

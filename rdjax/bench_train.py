@@ -1,5 +1,6 @@
 """Benchmarks of the train stage: optimiser steps (forward + backward + AdamW) per second at the
-paper's model size, as sequence-steps/s and sequences/s, on whatever devices JAX sees."""
+paper's model size, as sequence-steps/s and sequences/s, on whatever devices JAX sees; the
+DeepONet-LSTM against the DeepONet-LTI on the 0.5 ms sequences."""
 
 from __future__ import annotations
 
@@ -52,6 +53,15 @@ def run():
     sec = _train_rate(cfg, "deeponet", batch=B, length=T)
     yield {"name": f"train deeponet (memoryless) sequences/s [paper size, batch {B}, {T} "
                    f"samples, {dev}]", "value": B / sec, "unit": "sequences/s"}
+    # the DeepONet-LTI: one FFT convolution per sequence instead of a recurrence
+    c05 = get_config("paper-05ms")
+    T05 = int(round(c05.data.T / (c05.train.stride * c05.data.dt_sample))) + 1
+    for k in ("deeponet-lstm", "deeponet-lti"):
+        sec = _train_rate(c05, k, batch=B, length=T05)
+        nk = param_counts(c05.model, k)["total"]
+        yield {"name": f"train {k} sequence-steps/s [paper-05ms ({nk} params), batch {B}, "
+                       f"{T05} samples, {dev}]", "value": B * T05 / sec,
+               "unit": "sequence-steps/s"}
     q = get_config("quick")
     Tq = int(round(q.data.T / (q.train.stride * q.data.dt_sample))) + 1
     sec = _train_rate(replace(q), "deeponet-lstm", batch=q.train.batch_size, length=Tq)

@@ -218,8 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
         ],
         help="open-loop (U=0), state-feedback (U = int k1 u), backstepping (observer-based "
         "output feedback), sampled-backstepping (the same law sampled every --dt-sample and "
-        "held), neural (DeepONet-LSTM) or deeponet (memoryless ablation; both need "
-        "--checkpoint)",
+        "held), neural (a recurrent model: DeepONet-LSTM or DeepONet-LTI) or deeponet "
+        "(memoryless ablation; both need --checkpoint)",
     )
     p.add_argument("--checkpoint", metavar="DIR", help="trained model for neural / deeponet")
     p.add_argument("--T", type=_finite_float, default=2.0, help="horizon in s (default 2)")

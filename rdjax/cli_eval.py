@@ -24,6 +24,8 @@ ROLES = {
     "deeponet": ("deeponet-mod", "deeponet"),
     "finetuned": ("deeponet-lstm-finetuned", "neural"),
     "dagger": ("deeponet-lstm-dagger", "neural"),
+    "lti": ("deeponet-lti-mod", "neural"),  # the DeepONet-LTI (rdjax.model.DeepONetLTI)
+    "lti-finetuned": ("deeponet-lti-finetuned", "neural"),
 }
 
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
@@ -45,12 +47,14 @@ def _role_of(spec: str) -> tuple[str, str]:
         if role not in (*ROLES, "kernel-operator"):
             raise UserError(
                 f"--checkpoint {spec}: unknown role {role!r}; use mse, mod, deeponet, dagger, "
-                f"finetuned or kernel-operator"
+                f"finetuned, lti, lti-finetuned or kernel-operator"
             )
         return role, path
     name = Path(spec.rstrip("/")).name
     if "kernel-operator" in name:
         return "kernel-operator", spec
+    if "lti" in name:
+        return ("lti-finetuned" if "finetune" in name else "lti"), spec
     if "finetune" in name:
         return "finetuned", spec
     if "dagger" in name:
@@ -379,8 +383,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--checkpoint", action="append", metavar="[ROLE=]DIR",
         help="model directory to evaluate instead of <workdir>/models/*; ROLE is mse, mod, "
-        "deeponet, dagger, finetuned or kernel-operator (guessed from the folder name if left "
-        "out); repeatable",
+        "deeponet, dagger, finetuned, lti, lti-finetuned or kernel-operator (guessed from the "
+        "folder name if left out); repeatable",
     )
     p.add_argument("--no-test-split", action="store_true",
                    help="skip the held-out test-split statistics")

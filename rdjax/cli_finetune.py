@@ -34,7 +34,6 @@ def cmd_finetune(args) -> None:
         src = workdir / "models" / "deeponet-lstm-dagger"
         if not src.is_dir():
             src = workdir / "models" / "deeponet-lstm-mod"
-    out = Path(args.out or workdir / "models" / "deeponet-lstm-finetuned")
     if args.steps < 1 or args.batch < 1:
         raise UserError("--steps and --batch must be >= 1")
     if not (math.isfinite(args.lr) and args.lr > 0):
@@ -44,9 +43,10 @@ def cmd_finetune(args) -> None:
     T = min(1.0, cfg.data.T) if args.T is None else args.T
     if not (0 < T <= cfg.data.T):
         raise UserError(f"--T must be in (0, {cfg.data.T}], got {T}")
+    loaded = load_neural_controller(src, kind="neural")
+    out = Path(args.out or workdir / "models" / f"{loaded.kind.value}-finetuned")
     if out.exists() and not args.overwrite:
         raise UserError(f"{out} exists; pass --overwrite to replace it")
-    loaded = load_neural_controller(src, kind="neural")
     d = cfg.data
     every = loaded.control_every(d.dt_sample)  # UserError unless the data step divides it
     sim = sim_config(d, T=T)
@@ -259,7 +259,8 @@ def register(subparsers) -> None:
                    help="model to start from (default <workdir>/models/deeponet-lstm-dagger if "
                    "present, else <workdir>/models/deeponet-lstm-mod)")
     p.add_argument("--out", default=None,
-                   help="output model (default <workdir>/models/deeponet-lstm-finetuned)")
+                   help="output model (default <workdir>/models/<kind>-finetuned, kind the "
+                   "source's: deeponet-lstm or deeponet-lti)")
     p.add_argument("--steps", type=int, default=200, help="optimiser steps (default 200)")
     p.add_argument("--batch", type=int, default=8, help="closed loops per step (default 8)")
     p.add_argument("--lr", type=float, default=3e-5,

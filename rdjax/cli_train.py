@@ -24,8 +24,11 @@ def register(subparsers) -> None:
     add_run_args(p)
     p.add_argument("--loss", choices=["mse", "mod"], default="mse",
                    help="mse (L_U) or mod (L_U + alpha L_dU + beta L_amp)")
-    p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm",
-                   help="deeponet-lstm (default) or deeponet (memoryless ablation)")
+    p.add_argument("--model", choices=["deeponet-lstm", "deeponet-lti", "deeponet"],
+                   default="deeponet-lstm",
+                   help="deeponet-lstm (default), deeponet-lti (lam-conditioned linear "
+                   "time-invariant memory, rdjax.model.DeepONetLTI) or deeponet (memoryless "
+                   "ablation)")
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
     p.add_argument("--lr", type=float, default=None, help="override train.lr (peak)")
     p.add_argument("--init-from", default=None, metavar="DIR",
@@ -41,7 +44,8 @@ def register(subparsers) -> None:
         description='Print {"total": N, "parts": {name: count}} for a config preset.',
     )
     add_run_args(p, workdir=False)
-    p.add_argument("--model", choices=["deeponet-lstm", "deeponet"], default="deeponet-lstm")
+    p.add_argument("--model", choices=["deeponet-lstm", "deeponet-lti", "deeponet"],
+                   default="deeponet-lstm")
     p.set_defaults(func=cmd_model_info)
 
 

@@ -25,7 +25,7 @@ from rdjax.simulate import BACKSTEPPING, Controller, SimConfig, simulate_with_ga
 # the band table and the robustness table put any other controller last)
 ORDER = (
     "backstepping", "sampled-backstepping", "digital-backstepping", "mse", "mod", "dagger",
-    "finetuned", "deeponet", "kernel-operator", "open-loop",
+    "finetuned", "lti", "lti-finetuned", "deeponet", "kernel-operator", "open-loop",
 )
 
 

@@ -45,6 +45,11 @@ F32 = jnp.float32
 class ModelKind(enum.Enum):
     DEEPONET_LSTM = "deeponet-lstm"
     DEEPONET = "deeponet"
+    DEEPONET_LTI = "deeponet-lti"
+
+
+# the recurrent controllers: they keep a memory of the measurement history
+RECURRENT = frozenset({ModelKind.DEEPONET_LSTM, ModelKind.DEEPONET_LTI})
 
 
 def model_kind(name: str | ModelKind) -> ModelKind:
@@ -259,7 +264,108 @@ class DeepONet(nnx.Module):
         return jnp.sum(b * self._trunk(p), axis=-1) + self._bias()
 
 
-_CLASSES = {ModelKind.DEEPONET_LSTM: DeepONetLSTM, ModelKind.DEEPONET: DeepONet}
+MIN_DECAY = 1e-4  # per sample: the filter bank's slowest possible decay
+
+
+class ModalFilterBank(nnx.Module):
+    """K stable complex modes shared by every lam: h_kj = lam_k h_k,j-1 + |1 - lam_k| p_j.
+
+    lam_k = exp(-(exp(a_k) + 1e-4) + i theta_k) per sample, so |lam_k| <= exp(-1e-4) < 1 in
+    float32 too, whatever a_k, theta_k: the filter bank is stable by construction (the floor
+    is 0.2 s^-1 at 0.5 ms, far below the slowest compensator pole).  The gain |1 - lam_k|
+    gives every mode unit gain at zero frequency.  Initialised with per-sample decay rates
+    log-uniform in [1e-3, 1] and frequencies uniform in [0, 0.2] rad per sample (at 0.5 ms:
+    2 to 2000 s^-1, 0 to 400 rad/s), a range that covers the observer-based compensator's
+    slowest poles (about -10 to -36 s^-1 at 15 to 52 rad/s,
+    ``experiments/compensator_poles.py``)."""
+
+    def __init__(self, n_modes: int, *, rngs: nnx.Rngs):
+        K = n_modes
+        u = (jnp.arange(K, dtype=F32) + 0.5) / K
+        self.log_decay = nnx.Param(jnp.log(1e-3) + u * (jnp.log(1.0) - jnp.log(1e-3)))
+        self.theta = nnx.Param(0.2 * jax.random.uniform(rngs.params(), (K,), F32))
+        self.n_modes = K
+
+    def poles(self):
+        """(log lam_k complex64 (K,), input gain |1 - lam_k| float32 (K,))."""
+        log_l = -(jnp.exp(self.log_decay[...]) + MIN_DECAY) + 1j * self.theta[...]
+        return log_l.astype(jnp.complex64), jnp.abs(1.0 - jnp.exp(log_l)).astype(F32)
+
+    def impulse(self, n_t: int):
+        """Response of each mode to a unit p at sample 0: (K, n_t) complex64, exactly the
+        recursion's (computed as gain * exp(n log lam) rather than by repeated products)."""
+        log_l, gain = self.poles()
+        n = jnp.arange(n_t, dtype=F32)
+        return gain[:, None] * jnp.exp(log_l[:, None] * n[None, :])
+
+
+class DeepONetLTI(nnx.Module):
+    """DeepONet encoder of lam + a linear time-invariant memory of p (``deeponet-lti``).
+
+    For every lam the output-feedback operator p -> U is linear and time invariant (the
+    observer-based compensator), and it is stable (``experiments/compensator_poles.py``).
+    This model has exactly that structure: a shared bank of K stable complex modes
+    (``ModalFilterBank``, K = ``cfg.lstm_hidden``) filters p, and the lam branch gives the
+    residues and the direct term::
+
+        z = E(D(lam))                              as in DeepONet-LSTM
+        (r_1..r_K, d) = R(z)                       residues (complex) and feedthrough
+        U_j = sum_k Re(r_k h_kj) + d p_j           h from ModalFilterBank
+
+    It is a DeepONet whose trunk is the filter bank's state: U is linear in p for every lam,
+    so p = 0 gives U = 0 exactly and the response to a measurement the training data never
+    showed is the same impulse response that fits the data.  The whole-sequence path is one
+    causal convolution per sequence with the impulse response sum_k Re(r_k g_k lam_k^n) + d
+    delta_n (FFT, O(T log T)); the one-sample path runs the recursion.  The two agree to
+    float32 tolerance."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.encoder = DeepONetEncoder(cfg, rngs=rngs)
+        self.embed = MLP(cfg.n_sensors, cfg.width, cfg.embed_depth, cfg.d_lam, rngs=rngs)
+        self.bank = ModalFilterBank(cfg.lstm_hidden, rngs=rngs)
+        self.r = MLP(cfg.d_lam, cfg.q_width, cfg.q_depth, 2 * cfg.lstm_hidden + 1, rngs=rngs)
+        last = self.r.layers[-1]
+        last.kernel[...] = 0.1 * last.kernel[...]  # start near U = 0
+
+    def encode(self, lam):
+        return self.embed(self.encoder(lam))
+
+    def _residues(self, lam):
+        """(r (..., K) complex64, d (...,) float32) for normalised lam (..., n_sensors)."""
+        out = self.r(self.encode(lam))
+        K = self.bank.n_modes
+        return (out[..., :K] + 1j * out[..., K : 2 * K]).astype(jnp.complex64), out[..., 2 * K]
+
+    def init_state(self, lam):
+        r, d = self._residues(lam)
+        return r, d, jnp.zeros(r.shape, jnp.complex64)
+
+    def step(self, state, p):
+        r, d, h = state
+        p = jnp.asarray(p, F32)
+        log_l, gain = self.bank.poles()
+        h = jnp.exp(log_l) * h + gain * p[..., None]
+        U = jnp.sum(jnp.real(r * h), axis=-1) + d * p
+        return (r, d, h), U
+
+    def impulse_response(self, lam, n_t: int):
+        """(..., n_t) float32: U for a unit p at sample 0 and zero after, per lam."""
+        r, d = self._residues(lam)
+        g = self.bank.impulse(n_t)  # (K, n_t)
+        kern = jnp.real(r) @ jnp.real(g) - jnp.imag(r) @ jnp.imag(g)
+        return kern.at[..., 0].add(d)
+
+    def __call__(self, lam, p):
+        p = jnp.asarray(p, F32)
+        n_t = p.shape[-1]
+        kern = self.impulse_response(lam, n_t)
+        n_fft = 1 << int(np.ceil(np.log2(2 * n_t)))
+        U = jnp.fft.irfft(jnp.fft.rfft(kern, n_fft) * jnp.fft.rfft(p, n_fft), n_fft)
+        return U[..., :n_t].astype(F32)
+
+
+_CLASSES = {ModelKind.DEEPONET_LSTM: DeepONetLSTM, ModelKind.DEEPONET: DeepONet,
+            ModelKind.DEEPONET_LTI: DeepONetLTI}
 
 
 def build_model(cfg: ModelConfig, kind: ModelKind | str, *, key: jax.Array) -> nnx.Module:

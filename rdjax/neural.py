@@ -29,7 +29,7 @@ from flax import nnx
 
 from rdjax.config import Config
 from rdjax.errors import UserError
-from rdjax.model import ModelKind
+from rdjax.model import RECURRENT, ModelKind
 from rdjax.simulate import Feedback
 from rdjax.train import LossKind, Normaliser, find_checkpoint_root, load_trained
 
@@ -41,7 +41,7 @@ class NeuralState(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class NeuralController:
-    """DeepONet-LSTM (or memoryless DeepONet) output-feedback controller."""
+    """DeepONet-LSTM, DeepONet-LTI (or memoryless DeepONet) output-feedback controller."""
 
     graphdef: nnx.GraphDef
     kind: ModelKind = ModelKind.DEEPONET_LSTM
@@ -88,10 +88,11 @@ class LoadedController:
         return int(round(every))
 
 
-_KINDS = {
-    "neural": ModelKind.DEEPONET_LSTM,
-    "deeponet-lstm": ModelKind.DEEPONET_LSTM,
-    "deeponet": ModelKind.DEEPONET,
+_KINDS = {  # the --controller name -> the model kinds it accepts
+    "neural": RECURRENT,
+    "deeponet-lstm": frozenset({ModelKind.DEEPONET_LSTM}),
+    "deeponet-lti": frozenset({ModelKind.DEEPONET_LTI}),
+    "deeponet": frozenset({ModelKind.DEEPONET}),
 }
 
 
@@ -100,7 +101,8 @@ def load_neural_controller(
 ) -> LoadedController:
     """Load the best (or latest) checkpoint of a model directory (or its checkpoints/ folder).
 
-    ``kind``: "neural" (DeepONet-LSTM), "deeponet" (memoryless ablation), or None for either.
+    ``kind``: "neural" (a recurrent model: DeepONet-LSTM or DeepONet-LTI), "deeponet-lstm",
+    "deeponet-lti", "deeponet" (memoryless ablation), or None for any.
     A corrupt checkpoint, or one holding the other kind of model, raises UserError."""
     if kind is not None and kind not in _KINDS:
         raise UserError(f"unknown neural controller {kind!r}; choose one of {sorted(_KINDS)}")
@@ -110,12 +112,13 @@ def load_neural_controller(
     if not (root / which).is_dir() and (root / "latest").is_dir():
         which = "latest"
     cfg, mkind, loss, graphdef, params, nrm, meta = load_trained(root, which=which)
-    if kind is not None and _KINDS[kind] is not mkind:
-        lstm = mkind is ModelKind.DEEPONET_LSTM
+    if kind is not None and mkind not in _KINDS[kind]:
+        rec = mkind in RECURRENT
+        want = "recurrent" if kind == "neural" else kind
         raise UserError(
-            f"{checkpoint_dir} holds a {mkind.value} model, not a {_KINDS[kind].value} one "
-            f"(simulate it with --controller {'neural' if lstm else 'deeponet'}; evaluate it "
-            f"as {'mod=DIR (or another DeepONet-LSTM role)' if lstm else 'deeponet=DIR'})"
+            f"{checkpoint_dir} holds a {mkind.value} model, not a {want} one "
+            f"(simulate it with --controller {'neural' if rec else 'deeponet'}; evaluate it "
+            f"as {'mod=DIR (or another recurrent role)' if rec else 'deeponet=DIR'})"
         )
     nx = int(meta.get("data", {}).get("nx", cfg.data.nx))
     ctrl, p = neural_controller(graphdef, params, nrm, mkind)

@@ -24,6 +24,8 @@ COLORS = {
     "digital-backstepping": "tab:olive",
     "sampled-backstepping": "tab:orange",
     "kernel-operator": "tab:brown",
+    "lti": "tab:cyan",
+    "lti-finetuned": "navy",
 }
 LABELS = {
     "backstepping": "backstepping",
@@ -36,6 +38,8 @@ LABELS = {
     "digital-backstepping": "backstepping, observer fed samples of p",
     "sampled-backstepping": "backstepping, sampled and held",
     "kernel-operator": "kernel operator (learned k1, g1; exact law)",
+    "lti": "DeepONet-LTI (modified loss)",
+    "lti-finetuned": "DeepONet-LTI (closed-loop fine-tuned)",
 }
 
 

@@ -118,7 +118,9 @@ def test_zero_preserving_maps_zero_history_to_zero(kind):
         assert np.all(np.asarray(plain(lam, np.zeros_like(p))) != 0)
     n_zp = param_counts(ZP, kind)["total"]
     n = param_counts(SMALL, kind)["total"]
-    drop = (ZP.d_lam + 1) * ZP.lstm_hidden + 1 if kind is ModelKind.DEEPONET_LSTM else 1 + ZP.m
+    drop = {ModelKind.DEEPONET_LSTM: (ZP.d_lam + 1) * ZP.lstm_hidden + 1,
+            ModelKind.DEEPONET: 1 + ZP.m,
+            ModelKind.DEEPONET_LTI: 0}[kind]  # the LTI model is linear in p in both forms
     assert n - n_zp == drop
 
 
@@ -159,7 +161,7 @@ def test_sensor_matrix_subsamples_or_interpolates():
     np.testing.assert_allclose(S2.sum(axis=1), 1.0, atol=1e-12)
 
 
-@pytest.mark.parametrize("model", ["deeponet-lstm", "deeponet"])
+@pytest.mark.parametrize("model", ["deeponet-lstm", "deeponet-lti", "deeponet"])
 def test_model_info_cli(capsys, model):
     assert main(["model-info", "--config", "paper", "--model", model]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -171,3 +173,32 @@ def test_model_info_bad_config(capsys):
     assert main(["model-info", "--config", "huge"]) == 2
     err = capsys.readouterr().err
     assert "unknown config" in err and err.count("\n") == 1
+
+
+def test_lti_model_is_a_stable_linear_time_invariant_filter_of_p():
+    m = build_model(ZP, "deeponet-lti", key=jax.random.key(6))
+    lam, p = _inputs(B=2, T=60, seed=1)
+    q = np.random.default_rng(2).normal(size=p.shape)
+    U = lambda x: np.asarray(m(lam, x), np.float64)
+    scale = np.max(np.abs(U(p))) + np.max(np.abs(U(q)))
+    # linear in p for each lam (superposition), with the impulse response as its kernel
+    np.testing.assert_allclose(U(2.0 * p - 3.0 * q), 2.0 * U(p) - 3.0 * U(q), atol=1e-5 * scale)
+    kern = np.asarray(m.impulse_response(lam, 60), np.float64)
+    conv = np.stack([np.convolve(kern[b], p[b])[:60] for b in range(2)])
+    np.testing.assert_allclose(U(p), conv, atol=1e-5 * scale)
+    # time invariant: delaying p by 7 samples delays U by 7 samples
+    shifted = np.concatenate([np.zeros((2, 7)), p[:, :-7]], axis=1)
+    np.testing.assert_allclose(U(shifted)[:, 7:], U(p)[:, :-7], atol=1e-5 * scale)
+    # the one-sample path gives the same impulse response
+    state = m.init_state(lam)
+    imp = []
+    for j in range(60):
+        state, u = m.step(state, np.full(2, 1.0 if j == 0 else 0.0))
+        imp.append(np.asarray(u))
+    np.testing.assert_allclose(np.stack(imp, 1), kern, rtol=1e-5, atol=1e-6)
+    # stable whatever the parameters: |lam_k| < 1 for any decay and frequency parameters
+    m.bank.log_decay[...] = jnp.asarray(np.linspace(-30.0, 5.0, ZP.lstm_hidden), jnp.float32)
+    m.bank.theta[...] = jnp.asarray(np.linspace(-50.0, 50.0, ZP.lstm_hidden), jnp.float32)
+    log_l, gain = m.bank.poles()
+    assert np.all(np.abs(np.exp(np.asarray(log_l))) < 1.0) and np.all(np.asarray(gain) > 0)
+    assert np.all(np.isfinite(np.asarray(m(lam, 1e3 * p))))

@@ -63,7 +63,8 @@ def test_controller_is_hashable_and_static():
 
 
 @pytest.mark.parametrize("kind", [
-    ModelKind.DEEPONET_LSTM, pytest.param(ModelKind.DEEPONET, marks=pytest.mark.slow)])
+    ModelKind.DEEPONET_LSTM, ModelKind.DEEPONET_LTI,
+    pytest.param(ModelKind.DEEPONET, marks=pytest.mark.slow)])
 def test_closed_loop_matches_sequence_model_on_its_own_p(case, kind):
     ctrl, params = _controller(kind)
     run = jax.jit(_sim, static_argnums=(0,))
@@ -80,8 +81,13 @@ def test_closed_loop_matches_sequence_model_on_its_own_p(case, kind):
     np.testing.assert_allclose(np.asarray(trf.U[::s]), np.asarray(tr.U), rtol=1e-6, atol=1e-9)
 
 
-def test_gradient_through_the_closed_loop_matches_finite_differences():
-    ctrl, params = _controller()
+@pytest.mark.parametrize(("kind", "weights"), [
+    (ModelKind.DEEPONET_LSTM, ((("lstm", "w_p"), 3), (("q", "layers", 1, "kernel"), 0))),
+    (ModelKind.DEEPONET_LTI, ((("bank", "theta"), 2), (("bank", "log_decay"), 5),
+                              (("r", "layers", 1, "kernel"), 0))),
+], ids=["lstm", "lti"])
+def test_gradient_through_the_closed_loop_matches_finite_differences(kind, weights):
+    ctrl, params = _controller(kind)
     lam = chebyshev_lam(8.8, X)  # a mild case: the loss is close to quadratic in a weight
     case = (lam, *gains(lam), jnp.asarray(np.sin(np.pi * X)))
 
@@ -94,7 +100,7 @@ def test_gradient_through_the_closed_loop_matches_finite_differences():
     assert all(np.all(np.isfinite(np.asarray(a))) for a in leaves)
     assert sum(float(jnp.sum(jnp.abs(a))) for a in leaves) > 0
     f = jax.jit(loss)
-    for path, idx in ((("lstm", "w_p"), 3), (("q", "layers", 1, "kernel"), 0)):
+    for path, idx in weights:
         leaf = params["net"]
         gl = g["net"]
         for k in path:
@@ -127,7 +133,7 @@ def trained(tmp_path_factory):
     wd = tmp_path_factory.mktemp("neural")
     cfg = replace(CFG, train=replace(CFG.train, epochs=2))
     return {k: T.train_model(cfg, workdir=wd, kind=k, data=data).model_dir
-            for k in ("deeponet-lstm", "deeponet")}
+            for k in ("deeponet-lstm", "deeponet-lti", "deeponet")}
 
 
 def test_load_neural_controller(trained, case):
@@ -148,6 +154,14 @@ def test_load_neural_controller(trained, case):
         load_neural_controller(trained["deeponet-lstm"], kind="deeponet")
     with pytest.raises(UserError, match="not found"):
         load_neural_controller(trained["deeponet"] / "nope")
+    # "neural" takes either recurrent model; the kind names take only their own
+    lti = load_neural_controller(trained["deeponet-lti"], kind="neural")
+    assert lti.kind is ModelKind.DEEPONET_LTI and lti.controller.kind is ModelKind.DEEPONET_LTI
+    assert np.all(np.isfinite(np.asarray(_sim(lti.controller, lti.params, case).U)))
+    assert load_neural_controller(trained["deeponet-lti"], kind="deeponet-lti").kind is lti.kind
+    for name, other in (("deeponet-lstm", "deeponet-lti"), ("deeponet-lti", "deeponet-lstm")):
+        with pytest.raises(UserError, match=f"holds a {other} model, not a {name} one"):
+            load_neural_controller(trained[other], kind=name)
 
 
 def test_cli_simulate_with_a_neural_checkpoint(trained, tmp_path, capsys):
@@ -194,17 +208,17 @@ def _loaded(ctrl, params):
 
     from rdjax.neural import LoadedController
 
-    return LoadedController(ctrl, params, DT, CFG.data.nx, CFG, ModelKind.DEEPONET_LSTM, None,
+    return LoadedController(ctrl, params, DT, CFG.data.nx, CFG, ctrl.kind, None,
                             CFG.train.stride, 0, Path("."))
 
 
-def _finetune_untrained(sup=False, **objective):
+def _finetune_untrained(sup=False, kind=ModelKind.DEEPONET_LSTM, **objective):
     """30 fine-tuning steps of an untrained tiny network on nu near 8.8 (open-loop stable);
     returns the validation history.  ``sup``: the recorded backstepping sequences of the same
     cases feed the supervised term."""
     from rdjax.finetune import FinetuneConfig, finetune
 
-    ld = _loaded(*_controller())
+    ld = _loaded(*_controller(kind))
     sim = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.2, dt_sample=CFG.data.dt_sample)
     lams = np.asarray(chebyshev_lam(jnp.asarray([8.3, 8.8, 9.0, 8.6]), X))
     u0s = np.repeat(np.sin(np.pi * X)[None], 4, 0)
@@ -246,10 +260,12 @@ def test_finetune_stops_on_a_non_finite_objective_and_hands_back_the_best_networ
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_closed_loop_finetuning_lowers_its_objective():
+@pytest.mark.parametrize("kind", [ModelKind.DEEPONET_LSTM, ModelKind.DEEPONET_LTI],
+                         ids=["lstm", "lti"])
+def test_closed_loop_finetuning_lowers_its_objective(kind):
     """A few optimiser steps through the differentiable closed loop lower the closed-loop
     objective of an untrained network on held-out cases (nu = 8.8: open-loop stable)."""
-    hist = _finetune_untrained(w_tail=0.0)
+    hist = _finetune_untrained(kind=kind, w_tail=0.0)
     vals = [h["val"] for h in hist]
     assert min(vals[1:]) < 0.5 * vals[0], vals
 

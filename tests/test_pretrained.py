@@ -58,6 +58,9 @@ GROUPS = [
     ("paper-05ms", "table1-05ms-sm2.json", {
         "finetuned": ("paper-05ms-finetuned-sm2", "neural"),
     }),
+    ("paper-05ms", "table1-05ms-lti.json", {
+        "lti": ("paper-05ms-lti", "neural"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,

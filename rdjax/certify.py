@@ -1,0 +1,110 @@
+"""Closed-loop eigenvalues of a DeepONet-LTI controller: a stability certificate per lam.
+
+For a fixed lam the DeepONet-LTI (``rdjax.model.DeepONetLTI``) is a linear time-invariant
+system from the samples p_j to the held inputs U_j, and the plant under a held input is
+propagated exactly over a sample period (``rdjax.simulate``).  The sampled-data closed loop
+is therefore one matrix M(lam),
+
+    X_{j+1} = M X_j,    X_j = [u_j (interior collocation nodes), U_{j-1}, Re h_{j-1}, Im h_{j-1}]
+
+with, at the control instant t_j,
+
+    p_j = c u_j + c_N U_{j-1}                 (boundary value held from the previous period)
+    h_j = Lam h_{j-1} + g p~_j,   p~ = p / p_scale
+    U_j = U_scale (Re(r . h_j) + d p~_j)
+    u_{j+1} = Phi u_j + Gamma U_j             (exact propagator, Feedback.NONE)
+
+built in float64 from the network's float32 weights.  The spectral radius rho(M) < 1 is
+exponential stability of the closed loop; log(rho) / dt is its decay rate (s^-1).  No such
+statement is available for the DeepONet-LSTM, whose memory is nonlinear.  The same matrix
+iterated from X_0 = [u0, 0, 0] reproduces ``simulate_with_gains`` with the neural controller
+(tested), so the certificate is about the very loop the evaluation runs.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rdjax.errors import UserError
+from rdjax.grid import Chebyshev, lagrange_matrix
+from rdjax.model import ModelKind
+from rdjax.simulate import Feedback, SimConfig, build_propagator
+
+
+_propagator = jax.jit(build_propagator, static_argnames=("cfg", "feedback"))
+
+
+def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig) -> np.ndarray:
+    """M(lam) (float64, (m + 1 + 2K) square) of a loaded DeepONet-LTI controller
+    (``rdjax.neural.LoadedController``) on the simulator ``sim``, whose sample period must
+    be the controller's (control_every = 1)."""
+    if loaded.kind is not ModelKind.DEEPONET_LTI:
+        raise UserError(f"{loaded.path}: closed-loop eigenvalues need a deeponet-lti model, "
+                        f"not {loaded.kind.value}")
+    if sim.control_every != 1 or abs(sim.dt_sample - loaded.dt_sample) > 1e-12:
+        raise UserError(f"the simulator must sample at the controller's period "
+                        f"{loaded.dt_sample:g} s with control_every = 1")
+    nrm = loaded.params["norm"]
+    if bool(jnp.any(nrm.log_w != 0)):
+        raise UserError("closed-loop eigenvalues need the plain scalar normalisation "
+                        "(train.norm_floor = 1): a time weight makes the loop time varying")
+    lam = jnp.asarray(lam, jnp.float64)
+    model = nnx.merge(loaded.controller.graphdef, loaded.params["net"])
+    r, d = model._residues(nrm.lam(lam))
+    log_l, gain = model.bank.poles()
+    r = np.asarray(r, np.complex128)
+    d = float(d)
+    lam_k = np.exp(np.asarray(log_l, np.complex128))
+    gain = np.asarray(gain, np.float64)
+    p_scale, U_scale = float(nrm.p_scale), float(nrm.U_scale)
+
+    prop = _propagator(lam, jnp.asarray(k1), jnp.asarray(g1), cfg=sim, feedback=Feedback.NONE)
+    m = sim.n_cheb - 1
+    Phi = np.asarray(prop.Phi)[:m, :m]  # the plant block (its input does not see uhat)
+    Gam = np.asarray(prop.Gamma)[:m]
+    D = Chebyshev(sim.n_cheb).D
+    c, c_N = np.asarray(D[0, 1:m + 1]), float(D[0, m + 1])
+
+    K = lam_k.shape[0]
+    n = m + 1 + 2 * K
+    # p_j and h_j as rows over X_j = [u, U_prev, hr, hi]
+    P = np.zeros(n)
+    P[:m], P[m] = c, c_N
+    Lr, Li = np.diag(lam_k.real), np.diag(lam_k.imag)
+    Hc = np.zeros((K, n), complex)  # h_j = Lam h_{j-1} + g p_j / p_scale, over X_j
+    Hc[:, m + 1:m + 1 + K] = Lr + 1j * Li
+    Hc[:, m + 1 + K:] = 1j * (Lr + 1j * Li)
+    Hc += np.outer(gain / p_scale, P)
+    H = np.concatenate([Hc.real, Hc.imag])  # rows of [Re h_j, Im h_j]
+    Urow = U_scale * ((r.real @ H[:K] - r.imag @ H[K:]) + d * P / p_scale)  # U_j
+    M = np.zeros((n, n))
+    M[:m, :m] = Phi
+    M[:m] += np.outer(Gam, Urow)  # u_{j+1} = Phi u_j + Gamma U_j
+    M[m] = Urow
+    M[m + 1:] = H
+    return M
+
+
+def decay_rate(M: np.ndarray, dt: float) -> float:
+    """log(spectral radius) / dt in s^-1: negative is exponentially stable."""
+    rho = float(np.max(np.abs(np.linalg.eigvals(M))))
+    return float(np.log(rho) / dt) if rho > 0 else -np.inf
+
+
+def iterate(M: np.ndarray, u0_grid, *, sim: SimConfig, n_steps: int) -> np.ndarray:
+    """U_j for j = 0..n_steps-1 from u(., 0) = u0 (equispaced grid), zero controller memory:
+    the closed loop run by the matrix, for comparison with the simulator."""
+    m = sim.n_cheb - 1
+    to = lagrange_matrix(sim.nx, Chebyshev(sim.n_cheb).x, sim.interp_order)
+    X = np.zeros(M.shape[0])
+    X[:m] = (to @ np.asarray(u0_grid, np.float64))[1:-1]
+    out = []
+    for _ in range(n_steps):
+        X = M @ X
+        out.append(X[m])
+    return np.asarray(out)
+
+

@@ -1,0 +1,101 @@
+"""Closed-loop eigenvalues of the DeepONet-LTI (rdjax.certify): the matrix is the loop the
+simulator runs, and its spectrum is the plant's where the controller outputs nothing."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rdjax.certify import closed_loop_matrix, decay_rate, iterate
+from rdjax.config import get_config
+from rdjax.errors import UserError
+from rdjax.kernels import gains
+from rdjax.lam import chebyshev_lam
+from rdjax.model import ModelKind, init_params
+from rdjax.neural import LoadedController, neural_controller
+from rdjax.simulate import SimConfig, simulate_with_gains
+from rdjax.train import fit_normaliser
+
+CFG = get_config("tiny")
+DT = CFG.train.stride * CFG.data.dt_sample
+SIM = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.3, dt_sample=DT)
+X = np.asarray(SIM.x)
+
+
+def _loaded(kind=ModelKind.DEEPONET_LTI, seed=0, floor=1.0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(31) * DT
+    p = rng.normal(size=(8, 1)) * np.exp(-5 * t) * 3
+    U = rng.normal(size=(8, 1)) * np.exp(-5 * t) * 5
+    lam = np.asarray(chebyshev_lam(rng.uniform(4, 9, 8), X))
+    nrm = fit_normaliser(lam, p, U, n_sensors=CFG.model.n_sensors, dt=DT, floor=floor)
+    g, params = init_params(CFG.model, kind, key=jax.random.key(seed))
+    ctrl, pp = neural_controller(g, params, nrm, kind)
+    return LoadedController(ctrl, pp, DT, CFG.data.nx, CFG, kind, None, CFG.train.stride, 0,
+                            "test")
+
+
+def _last_layer(ld):
+    """The residue head's output layer (its parameters, to edit in place)."""
+    layers = ld.params["net"]["r"]["layers"]
+    return layers[max(layers.keys())]
+
+
+def _case(nu):
+    lam = chebyshev_lam(jnp.float64(nu), jnp.asarray(X))
+    return (lam, *gains(lam))
+
+
+@pytest.mark.parametrize("nu", [4.3, 8.8])
+def test_the_matrix_runs_the_same_closed_loop_as_the_simulator(nu):
+    ld = _loaded()
+    # make the untrained controller act strongly enough to change the loop
+    last = _last_layer(ld)
+    last["kernel"][...] = 30.0 * last["kernel"][...]
+    lam, k1, g1 = _case(nu)
+    u0 = np.sin(np.pi * X) + 0.3 * np.sin(3 * np.pi * X)
+    u0[[0, -1]] = 0.0
+    tr = simulate_with_gains(lam, k1, g1, jnp.asarray(u0), cfg=SIM, controller=ld.controller,
+                             params=ld.params)
+    M = closed_loop_matrix(ld, lam, k1, g1, sim=SIM)
+    m, K = SIM.n_cheb - 1, CFG.model.lstm_hidden
+    assert M.shape == (m + 1 + 2 * K,) * 2
+    U = np.asarray(tr.U)[:-1]
+    Ui = iterate(M, u0, sim=SIM, n_steps=SIM.n_samples)
+    assert np.max(np.abs(U)) > 1e-2
+    np.testing.assert_allclose(Ui, U, atol=2e-5 * np.max(np.abs(U)))
+
+
+def test_a_silent_controller_leaves_the_plant_spectrum():
+    """With zero residues and feedthrough the loop is the open plant plus the filter bank's
+    own poles: the decay rate is the larger of the plant's growth rate and the slowest mode."""
+    ld = _loaded()
+    last = _last_layer(ld)
+    last["kernel"][...] = 0.0 * last["kernel"][...]
+    last["bias"][...] = 0.0 * last["bias"][...]
+    lam, k1, g1 = _case(4.3)
+    M = closed_loop_matrix(ld, lam, k1, g1, sim=SIM)
+    from rdjax.grid import Chebyshev, lagrange_matrix
+
+    ch = Chebyshev(SIM.n_cheb)
+    n = SIM.n_cheb
+    lam_c = lagrange_matrix(SIM.nx, ch.x, SIM.interp_order) @ np.asarray(lam)
+    plant = np.max(np.linalg.eigvals(ch.D2[1:n, 1:n] + np.diag(lam_c[1:-1])).real)
+    assert plant == pytest.approx(7.55, abs=0.01)  # experiments/compensator_poles.py at 4.3
+    from flax import nnx
+
+    log_l, _ = nnx.merge(ld.controller.graphdef, ld.params["net"]).bank.poles()
+    slowest = float(np.max(np.asarray(log_l).real)) / DT
+    assert decay_rate(M, DT) == pytest.approx(max(plant, slowest), rel=1e-6)
+
+
+def test_only_an_lti_model_at_its_own_period_with_a_scalar_normaliser_is_certified():
+    lam, k1, g1 = _case(6.5)
+    with pytest.raises(UserError, match="need a deeponet-lti model"):
+        closed_loop_matrix(_loaded(ModelKind.DEEPONET_LSTM), lam, k1, g1, sim=SIM)
+    fine = SimConfig(nx=SIM.nx, n_cheb=SIM.n_cheb, T=SIM.T, dt_sample=CFG.data.dt_sample,
+                     control_every=CFG.train.stride)
+    with pytest.raises(UserError, match="controller's period"):
+        closed_loop_matrix(_loaded(), lam, k1, g1, sim=fine)
+    with pytest.raises(UserError, match="scalar normalisation"):
+        closed_loop_matrix(_loaded(floor=1e-2), lam, k1, g1, sim=SIM)
