@@ -33,7 +33,6 @@ from rdjax.grid import Chebyshev, lagrange_matrix
 from rdjax.model import ModelKind
 from rdjax.simulate import Feedback, SimConfig, build_propagator
 
-
 _propagator = jax.jit(build_propagator, static_argnames=("cfg", "feedback"))
 
 

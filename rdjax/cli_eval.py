@@ -53,7 +53,7 @@ def _role_of(spec: str) -> tuple[str, str]:
     name = Path(spec.rstrip("/")).name
     if "kernel-operator" in name:
         return "kernel-operator", spec
-    if "lti" in name:
+    if "lti" in name.replace("_", "-").split("-"):  # a DeepONet-LTI (a word of the name)
         return ("lti-finetuned" if "finetune" in name else "lti"), spec
     if "finetune" in name:
         return "finetuned", spec

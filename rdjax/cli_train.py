@@ -14,7 +14,8 @@ from rdjax.errors import UserError
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "train",
-        help="train the DeepONet-LSTM (or the memoryless DeepONet) on the data stage's output",
+        help="train the DeepONet-LSTM (or the DeepONet-LTI, or the memoryless DeepONet) on the "
+        "data stage's output",
         description=(
             "Train one model on <workdir>/data and write <workdir>/models/<model>-<loss>/ "
             "(orbax checkpoints best/ and latest/, history.jsonl, loss.png). Rerunning resumes "

@@ -44,7 +44,7 @@ class ModelConfig:
     m: int = 64  # DeepONet basis size
     embed_depth: int = 2  # hidden layers of the embedding MLP E (eta -> z_lam)
     d_lam: int = 32  # coefficient embedding z_lam
-    lstm_hidden: int = 64
+    lstm_hidden: int = 64  # LSTM hidden units; DeepONet-LTI: the number of complex modes
     q_width: int = 128  # output net Q hidden width
     q_depth: int = 1  # hidden layers of Q
     zero_preserving: bool = True  # p = 0 -> U = 0 exactly (rdjax.model.LSTMCell); False: the
@@ -109,6 +109,11 @@ PRESETS: dict[str, Config] = {
     # that the 1 ms hold alone (1.39e-2 / 1.91e-2) already misses; twice the 1 ms cost
     "paper-05ms": Config(name="paper-05ms", data=DataConfig(dt_sample=5e-4),
                          train=TrainConfig(stride=1)),
+    # the same data with a wider DeepONet-LTI (rdjax.model.DeepONetLTI; lstm_hidden is its
+    # number of modes): 256 shared modes and a 256-wide residue net
+    "paper-05ms-lti": Config(name="paper-05ms-lti", data=DataConfig(dt_sample=5e-4),
+                             model=ModelConfig(lstm_hidden=256, q_width=256),
+                             train=TrainConfig(stride=1)),
     "quick": Config(
         name="quick",
         data=DataConfig(n_lam=100, n_ic=4, chunk_lam=50),

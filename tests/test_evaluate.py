@@ -90,6 +90,11 @@ def test_checkpoint_roles_from_names_and_a_repeated_role_is_refused(tmp_path):
     assert _role_of("runs/quick/models/deeponet-mod/")[0] == "deeponet"
     assert _role_of("pretrained/paper-deeponet")[0] == "deeponet"
     assert _role_of("pretrained/paper-05ms-mod-long")[0] == "mod"
+    assert _role_of("runs/paper-05ms/models/deeponet-lti-mod")[0] == "lti"
+    assert _role_of("pretrained/paper-05ms-lti")[0] == "lti"
+    assert _role_of("pretrained/paper-05ms-lti-finetuned")[0] == "lti-finetuned"
+    assert _role_of("pretrained/paper-05ms-finetuned-sm2")[0] == "finetuned"
+    assert _role_of("runs/multi-mod")[0] == "mod"  # "lti" only as a word of the name
     assert _role_of("finetuned=pretrained/paper-mod") == ("finetuned", "pretrained/paper-mod")
     with pytest.raises(UserError, match="role mod is already given to a/paper-mod"):
         load_controllers(tmp_path, ["a/paper-mod", "b/paper-05ms-mod-long"])

@@ -223,3 +223,33 @@ def test_compensator_poles_script_stable_compensator_and_the_known_plant_rates()
     assert rows[4.3]["plant_growth_rate"] > 0 > rows[8.8]["plant_growth_rate"]
     r = _script("compensator_poles.py", "--dt", 0)
     assert r.returncode != 0 and "--dt must be positive" in r.stderr
+
+
+def test_lti_certificate_agrees_with_the_simulated_closed_loop():
+    """experiments/lti_certificate.py on the committed DeepONet-LTI: certified stable at
+    nu = 6.5 and 9.5, unstable at 10 (README), and at 10 the simulated closed loop grows at
+    the certified rate (the slowest mode dominates the second half of the 2 s horizon)."""
+    import jax.numpy as jnp
+
+    from rdjax.data import sim_config
+    from rdjax.lam import chebyshev_lam
+    from rdjax.simulate import simulate_jit
+
+    d = PRE / "paper-05ms-lti"
+    if not d.exists():
+        pytest.skip("pretrained/paper-05ms-lti is not in this checkout")
+    r = _script("lti_certificate.py", d, "--nus", 6.5, 9.5, 10)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = {row["nu"]: row for row in map(json.loads, r.stdout.splitlines())}
+    assert rows[6.5]["stable"] and rows[9.5]["stable"] and not rows[10.0]["stable"]
+    assert rows[6.5]["rate_network"] == pytest.approx(-4.20, abs=0.02)
+    assert rows[6.5]["rate_backstepping"] == pytest.approx(-np.pi**2, abs=1e-3)
+    ld = load_neural_controller(d, kind="deeponet-lti")
+    sim = sim_config(get_config("paper-05ms").data)
+    x = jnp.asarray(sim.x)
+    u0 = jnp.sin(jnp.pi * x).at[-1].set(0.0)
+    tr = simulate_jit(chebyshev_lam(jnp.float64(10.0), x), u0, cfg=sim,
+                      controller=ld.controller, params=ld.params)
+    l2 = np.asarray(tr.l2)
+    grow = np.log(l2[-1] / l2[len(l2) // 2]) / (sim.T / 2)  # over the second second
+    assert grow == pytest.approx(rows[10.0]["rate_network"], rel=0.05)
