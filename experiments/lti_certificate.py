@@ -5,8 +5,9 @@
 # is one matrix M(lam) (`rdjax.certify`): the spectral radius of M decides exponential
 # stability, and log(rho) / dt is the decay rate.  This script prints one JSON line per nu of
 # Table 1's family lam = 50 cos(nu arccos x) (default: 3 to 10, past the training range 4 to
-# 9), with the closed-loop rate of the network and of continuous backstepping on the same
-# collocation, and with `--split test` a summary over a data split's lam:
+# 9), with the closed-loop rate of the network (the whole state; and of the slowest mode in
+# which the plant states take part, rdjax.certify.plant_rate) and of continuous backstepping
+# on the same collocation, and with `--split test` a summary over a data split's lam:
 #
 #     python experiments/lti_certificate.py pretrained/paper-05ms-lti --split test
 #
@@ -25,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.certify import closed_loop_matrix, decay_rate
+from rdjax.certify import closed_loop_matrix, decay_rate, plant_rate
 from rdjax.data import load_split, sim_config
 from rdjax.errors import UserError
 from rdjax.kernels import gains
@@ -64,24 +65,26 @@ _bs = jax.jit(lambda lam, k1, g1: build_propagator(lam, k1, g1, cfg=sim,
 
 def rates(lam):
     k1, g1 = _gains(lam)
-    net = decay_rate(closed_loop_matrix(loaded, lam, k1, g1, sim=sim), dt)
+    M = closed_loop_matrix(loaded, lam, k1, g1, sim=sim)
     bs = _bs(lam, k1, g1)
-    return net, decay_rate(np.asarray(bs), dt)
+    return decay_rate(M, dt), plant_rate(M, sim.n_cheb - 1, dt), decay_rate(np.asarray(bs), dt)
 
 
 # %%
 for nu in args.nus:
-    net, bs = rates(chebyshev_lam(jnp.float64(nu), x))
-    print(json.dumps({"nu": round(float(nu), 4), "rate_network": net, "rate_backstepping": bs,
-                      "stable": net < 0}))
+    net, plant, bs = rates(chebyshev_lam(jnp.float64(nu), x))
+    print(json.dumps({"nu": round(float(nu), 4), "rate_network": net, "rate_plant_modes": plant,
+                      "rate_backstepping": bs, "stable": net < 0}))
 
 # %%
 if split is not None:
     t0 = time.perf_counter()
     lams = np.unique(np.asarray(split.lam), axis=0)  # one row per lam, not per trajectory
-    got = np.array([rates(jnp.asarray(lam))[0] for lam in lams])
-    print(json.dumps({"split": args.split, "n": int(got.size),
-                      "stable_fraction": float(np.mean(got < 0)),
-                      "rate_max": float(got.max()), "rate_median": float(np.median(got)),
-                      "rate_min": float(got.min()),
+    got = np.array([rates(jnp.asarray(lam))[:2] for lam in lams])
+    net, plant = got[:, 0], got[:, 1]
+    print(json.dumps({"split": args.split, "n": int(net.size),
+                      "stable_fraction": float(np.mean(net < 0)),
+                      "rate_max": float(net.max()), "rate_median": float(np.median(net)),
+                      "rate_min": float(net.min()), "rate_plant_modes_max": float(plant.max()),
+                      "rate_plant_modes_median": float(np.median(plant)),
                       "seconds": round(time.perf_counter() - t0, 1)}))

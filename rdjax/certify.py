@@ -15,7 +15,10 @@ with, at the control instant t_j,
     u_{j+1} = Phi u_j + Gamma U_j             (exact propagator, Feedback.NONE)
 
 built in float64 from the network's float32 weights.  The spectral radius rho(M) < 1 is
-exponential stability of the closed loop; log(rho) / dt is its decay rate (s^-1).  No such
+exponential stability of the closed loop; log(rho) / dt is its decay rate (s^-1), a bound
+for the whole state, the controller's filter states included.  ``plant_rate`` is the rate of
+the slowest mode in which the plant takes part (modal participation), which can be faster
+when a filter mode the loop barely drives sets rho.  No such
 statement is available for the DeepONet-LSTM, whose memory is nonlinear.  The same matrix
 iterated from X_0 = [u0, 0, 0] reproduces ``simulate_with_gains`` with the neural controller
 (tested), so the certificate is about the very loop the evaluation runs.
@@ -46,6 +49,9 @@ def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig) -> np.ndarray:
     if sim.control_every != 1 or abs(sim.dt_sample - loaded.dt_sample) > 1e-12:
         raise UserError(f"the simulator must sample at the controller's period "
                         f"{loaded.dt_sample:g} s with control_every = 1")
+    if np.shape(lam)[-1] != sim.nx or sim.nx != loaded.nx:
+        raise UserError(f"lam on {np.shape(lam)[-1]} points, the simulator grid has {sim.nx} "
+                        f"and the controller expects {loaded.nx}")
     nrm = loaded.params["norm"]
     if bool(jnp.any(nrm.log_w != 0)):
         raise UserError("closed-loop eigenvalues need the plain scalar normalisation "
@@ -91,6 +97,21 @@ def decay_rate(M: np.ndarray, dt: float) -> float:
     """log(spectral radius) / dt in s^-1: negative is exponentially stable."""
     rho = float(np.max(np.abs(np.linalg.eigvals(M))))
     return float(np.log(rho) / dt) if rho > 0 else -np.inf
+
+
+def plant_rate(M: np.ndarray, n_plant: int, dt: float, *, share: float = 0.01) -> float:
+    """The decay rate (s^-1) of the slowest closed-loop mode in which the plant states take
+    part: modal participation factors |v_ik w_ik| / |w_i . v_i| (right and left eigenvectors;
+    invariant to the scaling of each state) summed over the first ``n_plant`` states, modes
+    with a plant share >= ``share`` only.  ``decay_rate`` bounds the whole state, controller
+    memory included; a filter mode that the loop barely drives or sees can set it while the
+    plant decays faster, which this rate shows."""
+    ev, V = np.linalg.eig(M)
+    W = np.linalg.inv(V).T  # left eigenvectors as columns, normalised so that W^T V = I
+    part = np.abs(V * W)  # (state, mode): participation of state k in mode i
+    plant = part[:n_plant].sum(axis=0) / part.sum(axis=0)
+    keep = plant >= share
+    return float(np.max(np.log(np.abs(ev[keep]))) / dt)
 
 
 def iterate(M: np.ndarray, u0_grid, *, sim: SimConfig, n_steps: int) -> np.ndarray:

@@ -19,7 +19,13 @@ def cmd_dagger(args) -> None:
         cfg = replace(cfg, train=replace(cfg.train, scale_max=args.scale_max))
     workdir = Path(args.workdir or f"runs/{cfg.name}")
     src = Path(args.source or workdir / "models" / "deeponet-lstm-mod")
-    out = Path(args.out or workdir / "models" / "deeponet-lstm-dagger")
+    if args.out is None:  # named after the source's kind (deeponet-lstm or deeponet-lti)
+        from rdjax.neural import load_neural_controller
+
+        kind = load_neural_controller(src, kind="neural").kind.value
+        out = workdir / "models" / f"{kind}-dagger"
+    else:
+        out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise UserError(f"{out} exists; pass --overwrite to replace it")
     if not (workdir / "data").is_dir():
@@ -53,7 +59,8 @@ def register(subparsers) -> None:
     p.add_argument("--from", dest="source", default=None,
                    help="model to start from (default <workdir>/models/deeponet-lstm-mod)")
     p.add_argument("--out", default=None,
-                   help="output model (default <workdir>/models/deeponet-lstm-dagger)")
+                   help="output model (default <workdir>/models/<kind>-dagger, kind the "
+                   "source's: deeponet-lstm or deeponet-lti)")
     p.add_argument("--rounds", type=int, default=d.rounds, help=f"default {d.rounds}")
     p.add_argument("--epochs", type=int, default=d.epochs,
                    help=f"training epochs per round (default {d.epochs})")

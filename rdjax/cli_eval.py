@@ -18,14 +18,14 @@ from rdjax.errors import UserError
 from rdjax.evaluate import CHUNK, ORDER
 
 # role -> default model directory under <workdir>/models and the controller kind
-ROLES = {
-    "mse": ("deeponet-lstm-mse", "neural"),
-    "mod": ("deeponet-lstm-mod", "neural"),
+ROLES = {  # each role takes only its kind of model, so that tables and figures label it right
+    "mse": ("deeponet-lstm-mse", "deeponet-lstm"),
+    "mod": ("deeponet-lstm-mod", "deeponet-lstm"),
     "deeponet": ("deeponet-mod", "deeponet"),
-    "finetuned": ("deeponet-lstm-finetuned", "neural"),
-    "dagger": ("deeponet-lstm-dagger", "neural"),
-    "lti": ("deeponet-lti-mod", "neural"),  # the DeepONet-LTI (rdjax.model.DeepONetLTI)
-    "lti-finetuned": ("deeponet-lti-finetuned", "neural"),
+    "finetuned": ("deeponet-lstm-finetuned", "deeponet-lstm"),
+    "dagger": ("deeponet-lstm-dagger", "deeponet-lstm"),
+    "lti": ("deeponet-lti-mod", "deeponet-lti"),  # the DeepONet-LTI (rdjax.model.DeepONetLTI)
+    "lti-finetuned": ("deeponet-lti-finetuned", "deeponet-lti"),
 }
 
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
@@ -171,7 +171,7 @@ def load_controllers(workdir: Path, specs: list[str] | None):
             if role == "kernel-operator":
                 kop = path
             else:
-                todo.append((role, path, "deeponet" if role == "deeponet" else "neural"))
+                todo.append((role, path, ROLES[role][1]))
     else:
         for role, (dirname, kind) in ROLES.items():
             path = workdir / "models" / dirname

@@ -1,5 +1,5 @@
-"""DAgger for the DeepONet-LSTM: train on the network's own closed loops, labelled by
-backstepping.
+"""DAgger for the recurrent models (DeepONet-LSTM, DeepONet-LTI): train on the network's own
+closed loops, labelled by backstepping.
 
 Supervised training sees p only along backstepping's trajectories; in closed loop the network
 makes its own, and its errors compound (paper config, 2 ms model: E_U median 1.8e-2

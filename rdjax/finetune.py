@@ -1,8 +1,9 @@
-"""Closed-loop fine-tuning of a trained DeepONet-LSTM through the differentiable simulator.
+"""Closed-loop fine-tuning of a trained DeepONet-LSTM (or DeepONet-LTI) through the
+differentiable simulator.
 
 Starting from a supervised model, the network weights are optimised by backpropagating
 through the whole closed loop (plant + observer + neural controller, ``lax.scan`` with the
-LSTM stepped inside) over (lam, u0) pairs sampled from the training split:
+network stepped inside) over (lam, u0) pairs sampled from the training split:
 
     L = mean over cases of   w_imit I(E_U)                          (imitation, in closed loop)
                            + w_track int (U - sg(U_obs))^2 dt / int U_bs^2 dt

@@ -10,7 +10,8 @@ weights through the whole closed-loop scan works like for any JAX function.
 
 At each sample t_j the controller reads p_j, normalises it (float64, ``Normaliser.p``), steps
 the network in float32 and returns U_j in physical units as float64, held by the simulator
-over [t_j, t_{j+1}).  The LSTM memory starts from zero and z_lam is computed once, in ``init``.
+over [t_j, t_{j+1}).  The memory (LSTM carry, or the DeepONet-LTI's filter states) starts from
+zero and z_lam is computed once, in ``init``.
 The memoryless DeepONet uses the same adapter (its state is the branch output).
 
 The controller's sample period is the one it was trained at, ``stride * dt_sample`` of the
@@ -35,7 +36,8 @@ from rdjax.train import LossKind, Normaliser, find_checkpoint_root, load_trained
 
 
 class NeuralState(NamedTuple):
-    net: Any  # the model's one-sample state (LSTM: gate constants and carry)
+    net: Any  # the model's one-sample state (LSTM: gate constants and carry; LTI: residues,
+    #           feedthrough and filter states)
     j: jax.Array  # sample index, t_j = j * dt
 
 
@@ -115,10 +117,13 @@ def load_neural_controller(
     if kind is not None and mkind not in _KINDS[kind]:
         rec = mkind in RECURRENT
         want = "recurrent" if kind == "neural" else kind
+        role = {ModelKind.DEEPONET_LSTM: "mod=DIR (or another DeepONet-LSTM role)",
+                ModelKind.DEEPONET_LTI: "lti=DIR or lti-finetuned=DIR",
+                ModelKind.DEEPONET: "deeponet=DIR"}[mkind]
         raise UserError(
             f"{checkpoint_dir} holds a {mkind.value} model, not a {want} one "
             f"(simulate it with --controller {'neural' if rec else 'deeponet'}; evaluate it "
-            f"as {'mod=DIR (or another recurrent role)' if rec else 'deeponet=DIR'})"
+            f"as {role})"
         )
     nx = int(meta.get("data", {}).get("nx", cfg.data.nx))
     ctrl, p = neural_controller(graphdef, params, nrm, mkind)

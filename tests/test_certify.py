@@ -66,36 +66,55 @@ def test_the_matrix_runs_the_same_closed_loop_as_the_simulator(nu):
     np.testing.assert_allclose(Ui, U, atol=2e-5 * np.max(np.abs(U)))
 
 
-def test_a_silent_controller_leaves_the_plant_spectrum():
-    """With zero residues and feedthrough the loop is the open plant plus the filter bank's
-    own poles: the decay rate is the larger of the plant's growth rate and the slowest mode."""
+@pytest.mark.parametrize("nu", [4.3, 8.8])
+def test_a_silent_controller_leaves_the_plant_and_filter_spectra(nu):
+    """With zero residues and feedthrough the loop is the open plant beside the filter bank:
+    the spectrum of M is eig(Phi_plant), the bank's poles and their conjugates, and 0 (the
+    held input).  At nu = 4.3 the plant grows and sets the rate; at 8.8 it decays (-4.49) and
+    the slowest filter mode sets the whole state's rate, while the plant-mode rate stays the
+    plant's."""
+    from flax import nnx
+
+    from rdjax.certify import plant_rate
+    from rdjax.grid import Chebyshev, lagrange_matrix
+
     ld = _loaded()
     last = _last_layer(ld)
     last["kernel"][...] = 0.0 * last["kernel"][...]
     last["bias"][...] = 0.0 * last["bias"][...]
-    lam, k1, g1 = _case(4.3)
+    lam, k1, g1 = _case(nu)
     M = closed_loop_matrix(ld, lam, k1, g1, sim=SIM)
-    from rdjax.grid import Chebyshev, lagrange_matrix
-
     ch = Chebyshev(SIM.n_cheb)
     n = SIM.n_cheb
     lam_c = lagrange_matrix(SIM.nx, ch.x, SIM.interp_order) @ np.asarray(lam)
-    plant = np.max(np.linalg.eigvals(ch.D2[1:n, 1:n] + np.diag(lam_c[1:-1])).real)
-    assert plant == pytest.approx(7.55, abs=0.01)  # experiments/compensator_poles.py at 4.3
-    from flax import nnx
-
+    A = ch.D2[1:n, 1:n] + np.diag(lam_c[1:-1])
+    plant = np.linalg.eigvals(A)
     log_l, _ = nnx.merge(ld.controller.graphdef, ld.params["net"]).bank.poles()
-    slowest = float(np.max(np.asarray(log_l).real)) / DT
-    assert decay_rate(M, DT) == pytest.approx(max(plant, slowest), rel=1e-6)
+    mu = np.exp(np.asarray(log_l, np.complex128))
+    want = np.concatenate([np.exp(plant * DT), mu, mu.conj(), [0.0]])
+    got = np.linalg.eigvals(M)
+    # every expected eigenvalue is found (the filter poles to float32 rounding of theta, a)
+    dist = np.abs(want[:, None] - got[None, :]).min(axis=1)
+    assert np.all(dist < 1e-6), dist.max()
+    slowest = float(np.max(np.log(np.abs(mu)))) / DT
+    top = float(np.max(plant.real))
+    assert top == pytest.approx({4.3: 7.55, 8.8: -4.49}[nu], abs=0.01)  # compensator_poles.py
+    assert decay_rate(M, DT) == pytest.approx(max(top, slowest), rel=1e-6, abs=1e-6)
+    assert plant_rate(M, n - 1, DT) == pytest.approx(top, rel=1e-6)
+    if nu == 8.8:
+        assert slowest > top  # the whole state's rate is the filter's, not the plant's
 
 
 def test_only_an_lti_model_at_its_own_period_with_a_scalar_normaliser_is_certified():
     lam, k1, g1 = _case(6.5)
     with pytest.raises(UserError, match="need a deeponet-lti model"):
         closed_loop_matrix(_loaded(ModelKind.DEEPONET_LSTM), lam, k1, g1, sim=SIM)
-    fine = SimConfig(nx=SIM.nx, n_cheb=SIM.n_cheb, T=SIM.T, dt_sample=CFG.data.dt_sample,
-                     control_every=CFG.train.stride)
-    with pytest.raises(UserError, match="controller's period"):
-        closed_loop_matrix(_loaded(), lam, k1, g1, sim=fine)
+    for bad in (SimConfig(nx=SIM.nx, n_cheb=SIM.n_cheb, T=SIM.T, dt_sample=CFG.data.dt_sample,
+                          control_every=CFG.train.stride),  # held by the simulator
+                SimConfig(nx=SIM.nx, n_cheb=SIM.n_cheb, T=SIM.T, dt_sample=DT / 2)):
+        with pytest.raises(UserError, match="controller's period"):
+            closed_loop_matrix(_loaded(), lam, k1, g1, sim=bad)
+    with pytest.raises(UserError, match="simulator grid has"):
+        closed_loop_matrix(_loaded(), lam[::2], k1[::2], g1[::2], sim=SIM)
     with pytest.raises(UserError, match="scalar normalisation"):
         closed_loop_matrix(_loaded(floor=1e-2), lam, k1, g1, sim=SIM)

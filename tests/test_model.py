@@ -202,3 +202,23 @@ def test_lti_model_is_a_stable_linear_time_invariant_filter_of_p():
     log_l, gain = m.bank.poles()
     assert np.all(np.abs(np.exp(np.asarray(log_l))) < 1.0) and np.all(np.asarray(gain) > 0)
     assert np.all(np.isfinite(np.asarray(m(lam, 1e3 * p))))
+
+
+def test_lti_paths_agree_over_a_paper_length_horizon():
+    """4001 samples (the 0.5 ms data): the FFT convolution and the recursion stay within
+    float32 tolerance of each other along the whole horizon."""
+    m = build_model(ZP, "deeponet-lti", key=jax.random.key(7))
+    m.bank.log_decay[...] = jnp.linspace(np.log(2e-3), 0.0, ZP.lstm_hidden, dtype=jnp.float32)
+    lam, _ = _inputs(B=2, T=1, seed=3)
+    t = np.arange(4001) * 5e-4
+    p = np.stack([np.exp(-3 * t) * np.sin(40 * t + k) for k in range(2)])
+    U_seq = np.asarray(m(lam, p), np.float64)
+    g, params = split(m)
+
+    @jax.jit
+    def run(params, ps):
+        mm = nnx.merge(g, params)
+        return jax.lax.scan(lambda s, q: mm.step(s, q), mm.init_state(lam), ps)[1]
+
+    U_step = np.asarray(run(params, jnp.asarray(p.T, jnp.float32)), np.float64).T
+    np.testing.assert_allclose(U_step, U_seq, atol=1e-5 * np.max(np.abs(U_seq)))

@@ -387,3 +387,18 @@ def test_finetune_imitation_terms_are_the_stated_functions_of_E_U():
         FinetuneConfig(tail_ref="late")
     with pytest.raises(UserError, match="imit must be one of"):
         FinetuneConfig(imit="cube")
+
+
+def test_eval_roles_take_only_their_kind_of_model(trained, tmp_path):
+    """An LSTM given the role lti (or an LTI given mod) would be labelled as the other model in
+    every table and figure: refused with the role to use instead."""
+    from rdjax.cli_eval import load_controllers
+
+    with pytest.raises(UserError, match="holds a deeponet-lstm model, not a deeponet-lti one"):
+        load_controllers(tmp_path, [f"lti={trained['deeponet-lstm']}"])
+    with pytest.raises(UserError, match="evaluate it as lti=DIR or lti-finetuned=DIR"):
+        load_controllers(tmp_path, [f"mod={trained['deeponet-lti']}"])
+    found, _ = load_controllers(tmp_path, [f"lti={trained['deeponet-lti']}",
+                                           f"mod={trained['deeponet-lstm']}"])
+    assert found["lti"][1].kind is ModelKind.DEEPONET_LTI
+    assert found["mod"][1].kind is ModelKind.DEEPONET_LSTM
