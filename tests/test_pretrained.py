@@ -59,7 +59,10 @@ GROUPS = [
         "finetuned": ("paper-05ms-finetuned-sm2", "neural"),
     }),
     ("paper-05ms", "table1-05ms-lti.json", {
-        "lti": ("paper-05ms-lti", "neural"),
+        "lti": ("paper-05ms-lti", "deeponet-lti"),
+    }),
+    ("paper-05ms", "table1-05ms-lti-finetuned.json", {
+        "lti-finetuned": ("paper-05ms-lti-finetuned", "deeponet-lti"),
     }),
 ]
 CASES = [
