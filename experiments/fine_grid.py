@@ -23,7 +23,7 @@ from rdjax.neural import load_neural_controller
 from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
 ap = argparse.ArgumentParser()
-ap.add_argument("models", nargs="+", help="DeepONet-LSTM model directories")
+ap.add_argument("models", nargs="+", help="DeepONet-LSTM or DeepONet-LTI model directories")
 ap.add_argument("--dt", type=float, default=1e-4, help="output grid (s); default 1e-4")
 args = ap.parse_args()
 

@@ -5,7 +5,7 @@
 #
 #     python experiments/notebook_closed_loop.py [MODEL_DIR] [--out FIG.png]
 #
-# MODEL_DIR is a trained DeepONet-LSTM model directory (default
+# MODEL_DIR is a trained DeepONet-LSTM (or DeepONet-LTI) model directory (default
 # runs/quick/models/deeponet-lstm-mod, made by `make data train`; or pretrained/paper-mod).
 # The tests run this file on a tiny model.
 
@@ -82,7 +82,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
 t = np.asarray(bs.t)
 ax[0].plot(t, bs.U, "k--", label="backstepping")
-ax[0].plot(t, nn.U, "r", label="DeepONet-LSTM")
+name = "DeepONet-LTI" if loaded.kind.value == "deeponet-lti" else "DeepONet-LSTM"
+ax[0].plot(t, nn.U, "r", label=name)
 ax[0].set_xlabel("t")
 ax[0].set_ylabel("U(t)")
 ax[0].legend()

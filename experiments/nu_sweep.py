@@ -28,7 +28,7 @@ from rdjax.evaluate import evaluate_cases, table1_cases
 from rdjax.neural import load_neural_controller
 
 ap = argparse.ArgumentParser()
-ap.add_argument("models", nargs="+", help="DeepONet-LSTM model directories")
+ap.add_argument("models", nargs="+", help="DeepONet-LSTM or DeepONet-LTI model directories")
 ap.add_argument("--config", default="paper-05ms", help="grid, horizon and sample period")
 ap.add_argument("--centres", type=float, nargs="+", default=[4.3, 6.5, 8.8])
 ap.add_argument("--half-width", type=float, default=0.2,

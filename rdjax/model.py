@@ -1,4 +1,5 @@
-"""DeepONet-LSTM (paper section IV) and the memoryless DeepONet ablation, in Flax NNX, float32.
+"""DeepONet-LSTM (paper section IV), the memoryless DeepONet ablation and the DeepONet-LTI (a
+lam-conditioned linear time-invariant memory of p, ``DeepONetLTI``), in Flax NNX, float32.
 
 Both models work in *normalised* units (see ``rdjax.train.Normaliser``): ``lam`` is the
 reaction coefficient at the ``n_sensors`` sensor points, standardised; ``p`` and the output

@@ -1,4 +1,5 @@
-"""DeepONet-LSTM and memoryless DeepONet: shapes, dtypes, gradients, the two LSTM paths."""
+"""DeepONet-LSTM, DeepONet-LTI and memoryless DeepONet: shapes, dtypes, gradients, the
+sequence and one-sample paths, the LTI model's linearity and stability."""
 
 import json
 
