@@ -109,11 +109,6 @@ PRESETS: dict[str, Config] = {
     # that the 1 ms hold alone (1.39e-2 / 1.91e-2) already misses; twice the 1 ms cost
     "paper-05ms": Config(name="paper-05ms", data=DataConfig(dt_sample=5e-4),
                          train=TrainConfig(stride=1)),
-    # the same data with a wider DeepONet-LTI (rdjax.model.DeepONetLTI; lstm_hidden is its
-    # number of modes): 256 shared modes and a 256-wide residue net
-    "paper-05ms-lti": Config(name="paper-05ms-lti", data=DataConfig(dt_sample=5e-4),
-                             model=ModelConfig(lstm_hidden=256, q_width=256),
-                             train=TrainConfig(stride=1)),
     "quick": Config(
         name="quick",
         data=DataConfig(n_lam=100, n_ic=4, chunk_lam=50),
