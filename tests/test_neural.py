@@ -260,8 +260,10 @@ def test_finetune_stops_on_a_non_finite_objective_and_hands_back_the_best_networ
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize("kind", [ModelKind.DEEPONET_LSTM, ModelKind.DEEPONET_LTI],
-                         ids=["lstm", "lti"])
+@pytest.mark.parametrize("kind", [
+    ModelKind.DEEPONET_LSTM,
+    # slow: 20 s; the LTI's closed-loop gradient is checked against finite differences above
+    pytest.param(ModelKind.DEEPONET_LTI, marks=pytest.mark.slow)], ids=["lstm", "lti"])
 def test_closed_loop_finetuning_lowers_its_objective(kind):
     """A few optimiser steps through the differentiable closed loop lower the closed-loop
     objective of an untrained network on held-out cases (nu = 8.8: open-loop stable)."""
