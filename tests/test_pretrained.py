@@ -61,6 +61,9 @@ GROUPS = [
     ("paper-05ms", "table1-05ms-lti.json", {
         "lti": ("paper-05ms-lti", "deeponet-lti"),
     }),
+    ("paper-05ms", "table1-05ms-lti-long.json", {
+        "lti": ("paper-05ms-lti-long", "deeponet-lti"),
+    }),
     ("paper-05ms", "table1-05ms-lti-finetuned.json", {
         "lti-finetuned": ("paper-05ms-lti-finetuned", "deeponet-lti"),
     }),
