@@ -64,6 +64,9 @@ GROUPS = [
     ("paper-05ms", "table1-05ms-lti-long.json", {
         "lti": ("paper-05ms-lti-long", "deeponet-lti"),
     }),
+    ("paper-05ms", "table1-05ms-lti-long-finetuned.json", {
+        "lti-finetuned": ("paper-05ms-lti-long-finetuned", "deeponet-lti"),
+    }),
     ("paper-05ms", "table1-05ms-lti-finetuned.json", {
         "lti-finetuned": ("paper-05ms-lti-finetuned", "deeponet-lti"),
     }),
