@@ -46,7 +46,7 @@ def _case(nu):
     return (lam, *gains(lam))
 
 
-@pytest.mark.parametrize("nu", [4.3, 8.8])
+@pytest.mark.parametrize("nu", [4.3, pytest.param(8.8, marks=pytest.mark.slow)])
 def test_the_matrix_runs_the_same_closed_loop_as_the_simulator(nu):
     ld = _loaded()
     # make the untrained controller act strongly enough to change the loop

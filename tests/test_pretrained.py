@@ -234,6 +234,7 @@ def test_compensator_poles_script_stable_compensator_and_the_known_plant_rates()
     assert r.returncode != 0 and "--dt must be positive" in r.stderr
 
 
+@pytest.mark.slow  # 22 s; the default tier checks the matrix against the simulator (test_certify)
 def test_lti_certificate_agrees_with_the_simulated_closed_loop():
     """experiments/lti_certificate.py on the committed DeepONet-LTI: certified stable at
     nu = 6.5 and 9.5, unstable at 10 (README), and at 10 the simulated closed loop grows at
