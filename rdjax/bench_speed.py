@@ -95,12 +95,17 @@ def run():
     state0 = n1(params, lams[0])
     p_seq = jnp.asarray(np.sin(np.linspace(0, 20, n_steps)), F32)
 
-    def lstm_run(params, state, ps):
-        m = nnx.merge(gd, params)
-        return jax.lax.scan(lambda s, p: m.step(s, p), state, ps)[1]
+    def step_seconds(graphdef, params, state, ps):
+        """Seconds per control step of a model's one-sample path inside a jitted scan."""
 
-    lr = _compiled(jax.jit(lstm_run), params, state0, p_seq)
-    t_lstm = _time(lambda ps: lr(params, state0, ps), p_seq, repeats=5) / n_steps
+        def run(params, state, ps):
+            m = nnx.merge(graphdef, params)
+            return jax.lax.scan(lambda s, p: m.step(s, p), state, ps)[1]
+
+        f = _compiled(jax.jit(run), params, state, ps)
+        return _time(lambda q: f(params, state, q), ps, repeats=5) / ps.shape[0]
+
+    t_lstm = step_seconds(gd, params, state0, p_seq)
     yield _rec("control_step_lstm_in_scan_us", 1e6 * t_lstm, "us",
                note=f"hidden {mc.lstm_hidden}, Q width {mc.q_width}, float32")
     ls = _compiled(jax.jit(lambda params, s, p: nnx.merge(gd, params).step(s, p)), params,
@@ -112,13 +117,7 @@ def run():
     lgd, lparams = nnx.split(lti, nnx.Param)
     lstate0 = jax.jit(lambda p, lam: nnx.merge(lgd, p).init_state((lam.astype(F32) @ S.T) / 50.0))(
         lparams, lams[0])
-
-    def lti_run(params, state, ps):
-        m = nnx.merge(lgd, params)
-        return jax.lax.scan(lambda s, p: m.step(s, p), state, ps)[1]
-
-    lt = _compiled(jax.jit(lti_run), lparams, lstate0, p_seq)
-    t_lti = _time(lambda ps: lt(lparams, lstate0, ps), p_seq, repeats=5) / n_steps
+    t_lti = step_seconds(lgd, lparams, lstate0, p_seq)
     yield _rec("control_step_lti_in_scan_us", 1e6 * t_lti, "us",
                note=f"DeepONet-LTI, {mc.lstm_hidden} complex modes, float32")
 
