@@ -32,9 +32,8 @@ import numpy as np
 from flax import nnx
 
 from rdjax.errors import UserError
-from rdjax.grid import Chebyshev, lagrange_matrix
 from rdjax.model import ModelKind
-from rdjax.simulate import Feedback, SimConfig, build_propagator
+from rdjax.simulate import Feedback, SimConfig, _ops, build_propagator
 
 _propagator = jax.jit(build_propagator, static_argnames=("cfg", "feedback"))
 
@@ -70,8 +69,8 @@ def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig) -> np.ndarray:
     m = sim.n_cheb - 1
     Phi = np.asarray(prop.Phi)[:m, :m]  # the plant block (its input does not see uhat)
     Gam = np.asarray(prop.Gamma)[:m]
-    D = Chebyshev(sim.n_cheb).D
-    c, c_N = np.asarray(D[0, 1:m + 1]), float(D[0, m + 1])
+    o = _ops(sim)  # the simulator's own measurement row p = c u + c_N U
+    c, c_N = np.asarray(o.cp_int), o.cp_N
 
     K = lam_k.shape[0]
     n = m + 1 + 2 * K
@@ -118,7 +117,7 @@ def iterate(M: np.ndarray, u0_grid, *, sim: SimConfig, n_steps: int) -> np.ndarr
     """U_j for j = 0..n_steps-1 from u(., 0) = u0 (equispaced grid), zero controller memory:
     the closed loop run by the matrix, for comparison with the simulator."""
     m = sim.n_cheb - 1
-    to = lagrange_matrix(sim.nx, Chebyshev(sim.n_cheb).x, sim.interp_order)
+    to = _ops(sim).to_cheb  # the simulator's equispaced -> Chebyshev interpolation
     X = np.zeros(M.shape[0])
     X[:m] = (to @ np.asarray(u0_grid, np.float64))[1:-1]
     out = []
