@@ -150,7 +150,7 @@ def _sequences(loaded, d, split, rows):
 
     m = slice(0, rows) if isinstance(rows, int) else rows
     return subsample(split.lam[m], split.p[m], split.U[m], stride=loaded.control_every(
-        d.dt_sample), hold_mean=loaded.config.train.hold_mean)
+        d.dt_sample), hold_mean=loaded.config.train.hold_mean, lead=loaded.config.train.lead)
 
 
 def cmd_blend(args) -> None:

@@ -36,6 +36,13 @@ def register(subparsers) -> None:
                    help="start from the weights and normaliser scales of a trained model with "
                    "the same network config (e.g. a 1 ms model for the 0.5 ms config) instead "
                    "of a fresh initialisation")
+    p.add_argument("--lead", type=float, default=None, metavar="FRAC",
+                   help="override train.lead: targets U(t_j + FRAC * dt) instead of U(t_j) "
+                   "(0.5 compensates the zero-order hold's half-sample lag)")
+    p.add_argument("--lti-min-rate", type=float, default=None, metavar="RATE",
+                   help="DeepONet-LTI: every filter mode decays at least at RATE s^-1 (sets "
+                   "model.lti_min_decay = RATE * the controller period; default 0.2 s^-1 at "
+                   "0.5 ms); an --init-from source with another floor is moved to this one")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -71,7 +78,10 @@ def init_from(path, cfg, *, kind: str):
     src_cfg, src_kind, _, _, params, nrm, _ = load_trained(path)
     if src_kind is not model_kind(kind):
         raise UserError(f"--init-from {path} holds a {src_kind.value} model, not {kind}")
+    # the DeepONet-LTI's decay floor only shifts the same parameters' poles: the new run
+    # starts from the source's weights under its own floor
     have, want = to_dict(src_cfg.model), to_dict(cfg.model)
+    have["lti_min_decay"] = want["lti_min_decay"]
     if have != want:
         diff = sorted(k for k, v in want.items() if have.get(k) != v)
         raise UserError(f"--init-from {path}: its network differs from the {cfg.name} "
@@ -94,6 +104,19 @@ def cmd_train(args) -> None:
         if not (math.isfinite(args.lr) and args.lr > 0):
             raise UserError(f"--lr must be a positive number, got {args.lr}")
         cfg = replace(cfg, train=replace(cfg.train, lr=args.lr))
+    if args.lead is not None:
+        if not (math.isfinite(args.lead) and 0.0 <= args.lead <= 1.0):
+            raise UserError(f"--lead must be in [0, 1] (a fraction of the sample period), "
+                            f"got {args.lead}")
+        cfg = replace(cfg, train=replace(cfg.train, lead=args.lead))
+    if args.lti_min_rate is not None:
+        dt = cfg.train.stride * cfg.data.dt_sample
+        if args.model != "deeponet-lti":
+            raise UserError("--lti-min-rate applies to --model deeponet-lti only")
+        if not (math.isfinite(args.lti_min_rate) and 0.0 < args.lti_min_rate * dt < 1.0):
+            raise UserError(f"--lti-min-rate must be a positive rate below {1 / dt:g} s^-1 "
+                            f"(one e-fold per sample), got {args.lti_min_rate}")
+        cfg = replace(cfg, model=replace(cfg.model, lti_min_decay=args.lti_min_rate * dt))
     workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "

@@ -49,6 +49,9 @@ class ModelConfig:
     q_depth: int = 1  # hidden layers of Q
     zero_preserving: bool = True  # p = 0 -> U = 0 exactly (rdjax.model.LSTMCell); False: the
     #                               paper's unconstrained LSTM
+    lti_min_decay: float = 1e-4  # DeepONet-LTI: every mode decays at least this much per
+    #                              sample (|mu_k| <= exp(-lti_min_decay)); `rdjax train
+    #                              --lti-min-rate` sets it in s^-1
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,9 @@ class TrainConfig:
     stride: int = 2  # controller sample period = stride * data dt_sample
     norm_floor: float = 1.0  # time weight of the normaliser (rdjax.train); 1 = paper's plain
     hold_mean: bool = True  # targets: mean of U over each hold interval (False: U(t_j))
+    lead: float = 0.0  # > 0: targets U(t_j + lead * dt) (linear interpolation of the data),
+    #                    in place of hold_mean; 0.5 compensates the zero-order hold's half-sample
+    #                    lag (rdjax.train.subsample)
     mix_prob: float = 0.0  # probability a training sequence is replaced by a random
     #                        combination of the sequences sharing its lam (exact: p -> U is linear)
     scale_max: float = 1.0  # > 1: each training sequence (p, U) times c, log c ~ U[-log s, log s]

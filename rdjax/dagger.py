@@ -109,7 +109,7 @@ def on_policy_sequences(loaded, ts, cfg: Config, dc: DaggerConfig):
     if not np.any(keep):
         return None, keep, p
     seq = subsample(ts.lam[keep], p[keep], U[keep], stride=cfg.train.stride,
-                    hold_mean=cfg.train.hold_mean)
+                    hold_mean=cfg.train.hold_mean, lead=cfg.train.lead)
     return Sequences(*seq), keep, p
 
 
@@ -143,9 +143,12 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
         raise UserError("rounds, epochs and cl_cases must be >= 1 and lr > 0")
     loaded = load_neural_controller(source, kind="neural")
     root = find_checkpoint_root(source)
+    # the new rounds keep the source's targets (train.lead is how it was trained, not data)
+    cfg = replace(cfg, train=replace(cfg.train, lead=loaded.config.train.lead))
     check_config(to_dict(loaded.config), cfg, what=f"the model in {source}", resume=False)
     ts = load_split(workdir, cfg, "train")
-    base = subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean)
+    base = subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean,
+                     lead=cfg.train.lead)
     data = {"val": load_sequences(workdir, cfg, "val"),
             "closed_loop": load_closed_loop_cases(workdir, cfg, dc.cl_cases)}
     rcfg = replace(cfg, train=replace(cfg.train, epochs=dc.epochs, lr=dc.lr, warmup_epochs=1,

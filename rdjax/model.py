@@ -265,23 +265,27 @@ class DeepONet(nnx.Module):
         return jnp.sum(b * self._trunk(p), axis=-1) + self._bias()
 
 
-MIN_DECAY = 1e-4  # per sample: the filter bank's slowest possible decay
+MIN_DECAY = 1e-4  # per sample: the filter bank's default slowest possible decay
 
 
 class ModalFilterBank(nnx.Module):
     """K stable complex modes shared by every lam: h_kj = lam_k h_k,j-1 + |1 - lam_k| p_j.
 
-    lam_k = exp(-(exp(a_k) + 1e-4) + i theta_k) per sample, so |lam_k| <= exp(-1e-4) < 1 in
-    float32 too, whatever a_k, theta_k: the filter bank is stable by construction (the floor
-    is 0.2 s^-1 at 0.5 ms, far below the slowest compensator pole).  The gain |1 - lam_k|
-    gives every mode unit gain at zero frequency.  Initialised with per-sample decay rates
-    log-uniform in [1e-3, 1] and frequencies uniform in [0, 0.2] rad per sample (at 0.5 ms:
-    2 to 2000 s^-1, 0 to 400 rad/s), a range that covers the observer-based compensator's
-    slowest poles (about -10 to -36 s^-1 at 15 to 52 rad/s,
+    lam_k = exp(-(exp(a_k) + m) + i theta_k) per sample, so |lam_k| <= exp(-m) < 1 in
+    float32 too, whatever a_k, theta_k: the filter bank is stable by construction.  The floor
+    m (``ModelConfig.lti_min_decay``) is 1e-4 by default, 0.2 s^-1 at 0.5 ms, far below the
+    slowest compensator pole; a floor near that pole (4e-3 = 8 s^-1 at 0.5 ms) keeps the
+    bank from the slow, lightly damped modes that the fit never pays for (the data's p
+    decays at pi^2 s^-1) and that the closed loop then keeps as its slowest modes.  The gain
+    |1 - lam_k| gives every mode unit gain at zero frequency.  Initialised with per-sample
+    decay rates exp(a_k) log-uniform in [1e-3, 1] and frequencies uniform in [0, 0.2] rad per
+    sample (at 0.5 ms: 2 to 2000 s^-1, 0 to 400 rad/s), a range that covers the
+    observer-based compensator's slowest poles (about -10 to -36 s^-1 at 15 to 52 rad/s,
     ``experiments/compensator_poles.py``)."""
 
-    def __init__(self, n_modes: int, *, rngs: nnx.Rngs):
+    def __init__(self, n_modes: int, *, min_decay: float = MIN_DECAY, rngs: nnx.Rngs):
         K = n_modes
+        self.min_decay = float(min_decay)
         u = (jnp.arange(K, dtype=F32) + 0.5) / K
         self.log_decay = nnx.Param(jnp.log(1e-3) + u * (jnp.log(1.0) - jnp.log(1e-3)))
         self.theta = nnx.Param(0.2 * jax.random.uniform(rngs.params(), (K,), F32))
@@ -289,7 +293,7 @@ class ModalFilterBank(nnx.Module):
 
     def poles(self):
         """(log lam_k complex64 (K,), input gain |1 - lam_k| float32 (K,))."""
-        log_l = -(jnp.exp(self.log_decay[...]) + MIN_DECAY) + 1j * self.theta[...]
+        log_l = -(jnp.exp(self.log_decay[...]) + self.min_decay) + 1j * self.theta[...]
         return log_l.astype(jnp.complex64), jnp.abs(1.0 - jnp.exp(log_l)).astype(F32)
 
     def impulse(self, n_t: int):
@@ -324,7 +328,7 @@ class DeepONetLTI(nnx.Module):
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         self.encoder = DeepONetEncoder(cfg, rngs=rngs)
         self.embed = MLP(cfg.n_sensors, cfg.width, cfg.embed_depth, cfg.d_lam, rngs=rngs)
-        self.bank = ModalFilterBank(cfg.lstm_hidden, rngs=rngs)
+        self.bank = ModalFilterBank(cfg.lstm_hidden, min_decay=cfg.lti_min_decay, rngs=rngs)
         self.r = MLP(cfg.d_lam, cfg.q_width, cfg.q_depth, 2 * cfg.lstm_hidden + 1, rngs=rngs)
         last = self.r.layers[-1]
         last.kernel[...] = 0.1 * last.kernel[...]  # start near U = 0
@@ -400,6 +404,9 @@ def check_model_config(cfg: ModelConfig) -> None:
         v = getattr(cfg, name)
         if not (isinstance(v, int) and v >= 0):
             raise UserError(f"model.{name} must be a non-negative integer, got {v!r}")
+    if not (isinstance(cfg.lti_min_decay, float) and 0.0 < cfg.lti_min_decay < 1.0):
+        raise UserError(f"model.lti_min_decay must be a number in (0, 1) (per sample), got "
+                        f"{cfg.lti_min_decay!r}")
     if cfg.n_sensors < 2:
         raise UserError(f"model.n_sensors must be >= 2, got {cfg.n_sensors}")
 

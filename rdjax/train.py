@@ -188,10 +188,16 @@ class Sequences(NamedTuple):
     U: np.ndarray  # (N, T)
 
 
-def subsample(lam, p, U, *, stride: int, hold_mean: bool = False) -> Sequences:
+def subsample(lam, p, U, *, stride: int, hold_mean: bool = False, lead: float = 0.0) -> Sequences:
     """p_j = p(t_j) at t_j = j * stride * dt_sample.  Targets: U(t_j), or with ``hold_mean``
     the mean of U over the hold interval [t_j, t_{j+1}) (the best constant for a zero-order
-    hold; U(T) at the last sample)."""
+    hold; U(T) at the last sample), or with ``lead`` > 0 (which takes precedence) U(t_j + lead
+    * dt), linear between the data's samples and U(T) past the end.
+
+    A held input lags the law it samples by half a period; ``lead=0.5`` targets the value
+    half a period ahead, which a controller that reads only p up to t_j must predict.  For
+    backstepping fed the samples of p at 0.5 ms (``rdjax.digital``), the same lead taken by
+    extrapolation lowers E_u at nu = 6.5 from 1.6e-2 to 1.7e-3."""
     lam, p, U = (np.asarray(a, np.float64) for a in (lam, p, U))
     if p.ndim != 2 or p.shape != U.shape or lam.ndim != 2 or lam.shape[0] != p.shape[0]:
         raise UserError(
@@ -207,8 +213,16 @@ def subsample(lam, p, U, *, stride: int, hold_mean: bool = False) -> Sequences:
     for name, a in (("lam", lam), ("p", p), ("U", U)):
         if not np.all(np.isfinite(a)):
             raise UserError(f"the training data contain non-finite {name}")
+    if not (math.isfinite(lead) and 0.0 <= lead <= 1.0):
+        raise UserError(f"train.lead must be in [0, 1] (a fraction of the sample period), "
+                        f"got {lead!r}")
     Us = U[:, ::stride].copy()
-    if hold_mean and stride > 1:
+    if lead > 0:
+        pos = np.minimum(np.arange(Us.shape[1]) * stride + lead * stride, U.shape[1] - 1)
+        i0 = np.minimum(np.floor(pos).astype(int), U.shape[1] - 2)
+        w = pos - i0
+        Us = (1.0 - w) * U[:, i0] + w * U[:, i0 + 1]
+    elif hold_mean and stride > 1:
         n = (U.shape[1] - 1) // stride
         Us[:, :n] = U[:, :-1].reshape(U.shape[0], n, stride).mean(axis=2)
     return Sequences(lam, p[:, ::stride].copy(), Us)
@@ -268,7 +282,8 @@ def load_sequences(workdir, cfg: Config, split_name: str) -> Sequences:
     from rdjax.data import load_split  # the data stage
 
     ts = load_split(workdir, cfg, split_name)
-    return subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean)
+    return subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean,
+                     lead=cfg.train.lead)
 
 
 class ClosedLoopCases(NamedTuple):
@@ -642,7 +657,7 @@ def model_dir(workdir, kind, loss) -> Path:
 # Fields of the resolved config that a checkpoint must share with the config it is used with.
 _MATCH_KEYS = {
     "model": None,  # every model field
-    "train": ("stride", "norm_floor", "hold_mean", "cl_val_every"),
+    "train": ("stride", "norm_floor", "hold_mean", "lead", "cl_val_every"),
     "data": ("nx", "dt_sample", "T"),
 }
 
@@ -652,14 +667,17 @@ def check_config(stored: dict, cfg: Config, *, what: str, resume: bool = True) -
     ``resume=False`` checks only what defines the trained function (not how the best
     checkpoint was selected), for stages that start a new model from it (rdjax.dagger)."""
     cur = to_dict(cfg)
+    defaults = to_dict(Config())
     for section, keys in _MATCH_KEYS.items():
         if not resume and keys is not None:
             keys = tuple(k for k in keys if k != "cl_val_every")
         if section not in stored:
             raise UserError(f"{what} has no {section!r} section in its stored config")
+        # a field added after the checkpoint was written has its default's meaning there
+        have = {**defaults[section], **stored[section]}
         if keys is None:
-            keys = tuple(sorted(set(stored[section]) | set(cur[section])))
-        check_matches(stored[section], cur[section], what=what, keys=keys)
+            keys = tuple(sorted(set(have) | set(cur[section])))
+        check_matches(have, cur[section], what=what, keys=keys)
 
 
 def _ocp():
@@ -947,7 +965,7 @@ def train_model(
     if t_cfg.excite_per_lam > 0:
         cb("excite", {"per_lam": t_cfg.excite_per_lam})
         ex = excitation_sequences(cfg, tr.lam, key=k_excite, per_lam=t_cfg.excite_per_lam)
-        ex = subsample(*ex, stride=t_cfg.stride, hold_mean=t_cfg.hold_mean)
+        ex = subsample(*ex, stride=t_cfg.stride, hold_mean=t_cfg.hold_mean, lead=t_cfg.lead)
         tr = Sequences(*(np.concatenate([a, b]) for a, b in zip(tr, ex, strict=True)))
 
     mesh = data_mesh(devices)

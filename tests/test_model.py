@@ -205,6 +205,25 @@ def test_lti_model_is_a_stable_linear_time_invariant_filter_of_p():
     assert np.all(np.isfinite(np.asarray(m(lam, 1e3 * p))))
 
 
+def test_lti_decay_floor_bounds_every_mode_and_is_checked():
+    """model.lti_min_decay m: |mu_k| <= exp(-m) for any parameters, and the same weights under
+    another floor have every mode's decay moved by the difference (what --init-from does)."""
+    from dataclasses import replace
+
+    cfg = replace(ZP, lti_min_decay=4e-3)
+    a = build_model(ZP, "deeponet-lti", key=jax.random.key(8))
+    b = build_model(cfg, "deeponet-lti", key=jax.random.key(8))
+    for m in (a, b):
+        m.bank.log_decay[...] = jnp.linspace(-40.0, 2.0, ZP.lstm_hidden, dtype=jnp.float32)
+    la, lb = (np.asarray(m.bank.poles()[0], np.complex128) for m in (a, b))
+    assert np.max(np.real(lb)) <= -4e-3 * (1 - 1e-6) and np.max(np.real(la)) < -0.9e-4
+    np.testing.assert_allclose(np.real(la - lb), 4e-3 - 1e-4, rtol=1e-3)
+    np.testing.assert_array_equal(np.imag(la), np.imag(lb))
+    for bad in (0.0, 1.0, -1e-3, float("nan")):
+        with pytest.raises(UserError, match="lti_min_decay must be a number in"):
+            build_model(replace(ZP, lti_min_decay=bad), "deeponet-lti", key=jax.random.key(0))
+
+
 def test_lti_paths_agree_over_a_paper_length_horizon():
     """4001 samples (the 0.5 ms data): the FFT convolution and the recursion stay within
     float32 tolerance of each other along the whole horizon."""

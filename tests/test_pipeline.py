@@ -166,11 +166,18 @@ def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
     (tmp_path / "data").symlink_to(wd / "data")
     src = wd / "models" / "deeponet-lstm-mod"
     rdjax("train", "--config", "tiny", "--loss", "mse", "--workdir", tmp_path, "--epochs", "1",
-          "--lr", "1e-12", "--init-from", src, "--no-progress")
+          "--lr", "1e-12", "--init-from", src, "--lead", "0.5", "--no-progress")
     a = load_trained(src)[4]
-    b = load_trained(tmp_path / "models" / "deeponet-lstm-mse", which="latest")[4]
-    diffs = jax.tree.leaves(jax.tree.map(lambda x, y: float(np.max(np.abs(x - y))), a, b))
+    new = load_trained(tmp_path / "models" / "deeponet-lstm-mse", which="latest")
+    diffs = jax.tree.leaves(jax.tree.map(lambda x, y: float(np.max(np.abs(x - y))), a, new[4]))
     assert max(diffs) < 1e-8, max(diffs)
+    # the targets' lead is part of the model: stored, and a resume with another one refused
+    assert new[0].train.lead == 0.5 and load_trained(src)[0].train.lead == 0.0
+    r = rdjax("train", "--config", "tiny", "--loss", "mse", "--workdir", tmp_path, "--epochs",
+              "2", "--no-progress", check=False)
+    assert r.returncode == 2 and "lead=0.5" in r.stderr, r.stderr
+    r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--lead", "2", check=False)
+    assert r.returncode == 2 and "--lead must be in [0, 1]" in r.stderr, r.stderr
     r = rdjax("train", "--config", "tiny", "--loss", "mod", "--workdir", tmp_path,
               "--init-from", wd / "models" / "deeponet-mod", check=False)
     assert r.returncode == 2 and "holds a deeponet model" in r.stderr

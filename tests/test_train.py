@@ -169,6 +169,37 @@ def test_subsample_and_hold_mean():
         T.subsample(lam, p, U2, stride=3)
 
 
+def test_subsample_lead_targets_ahead_of_the_sample():
+    """lead=f targets U(t_j + f dt): exact for U linear in t, linear interpolation between the
+    data's samples (error h^2 U''/8 at mid-interval), U(T) past the end; it takes precedence
+    over hold_mean."""
+    lam = np.zeros((1, 5))
+    t = np.arange(7.0)
+    for stride, lead in ((1, 0.5), (3, 0.5), (2, 0.25)):
+        s = T.subsample(lam, t[None], 2.0 * t[None], stride=stride, lead=lead, hold_mean=True)
+        tj = t[::stride]
+        want = 2.0 * np.minimum(tj + lead * stride, t[-1])
+        np.testing.assert_allclose(s.U[0], want, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(s.p[0], tj)  # measurements stay at the samples
+    q = T.subsample(lam, t[None], (t**2)[None], stride=1, lead=0.5)
+    np.testing.assert_allclose(q.U[0, :-1] - (t[:-1] + 0.5) ** 2, 0.25, atol=1e-12)
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(UserError, match="train.lead must be in"):
+            T.subsample(lam, t[None], t[None], stride=1, lead=bad)
+
+
+def test_check_config_reads_a_missing_field_as_its_default():
+    """A checkpoint written before train.lead existed has lead 0 (its targets were U(t_j))."""
+    from rdjax.config import to_dict
+
+    cfg = get_config("tiny")
+    stored = to_dict(cfg)
+    del stored["train"]["lead"]
+    T.check_config(stored, cfg, what="m")
+    with pytest.raises(UserError, match="lead"):
+        T.check_config(stored, replace(cfg, train=replace(cfg.train, lead=0.5)), what="m")
+
+
 def test_mixing_is_exact_superposition():
     rng = np.random.default_rng(0)
     lam = np.repeat(rng.normal(size=(3, 4)), 2, axis=0)  # 3 lam x 2 sequences each
