@@ -10,7 +10,13 @@
 # - `digital-backstepping`: the exact law with its observer fed only the samples of p, as one
 #   would deploy it beside a sampled neural controller (hold and sampled measurement).
 #
-# This script prints both for each period, on an output grid equal to the period (as
+# and a third that is not a floor:
+#
+# - `digital-lead-0.5`: digital backstepping applying U_k + 0.5 (U_k - U_{k-1}), the law
+#   extrapolated half a period ahead, which removes the hold's half-period lag (what
+#   `rdjax train --lead 0.5` asks of a network): E_u about ten times lower at each period.
+#
+# This script prints the three for each period, on an output grid equal to the period (as
 # `rdjax eval` does for a controller of that period), u0 = sin(pi x), T = 2:
 #
 #     python experiments/hold_floors.py --periods 1e-3 5e-4 2.5e-4
@@ -41,7 +47,8 @@ except ValueError as e:
 for h, cfg in cfgs.items():
     lams, u0s = table1_cases(cfg.x, nus)
     ctrls = {"sampled-backstepping": (SAMPLED_BACKSTEPPING, 1),
-             "digital-backstepping": (DigitalBackstepping(dt=h), 1)}
+             "digital-backstepping": (DigitalBackstepping(dt=h), 1),
+             "digital-lead-0.5": (DigitalBackstepping(dt=h, lead=0.5), 1)}
     ms, _ = evaluate_cases(lams, u0s, cfg=cfg, controllers=ctrls, params={}, chunk=len(nus))
     for name in ctrls:
         m = ms[name]

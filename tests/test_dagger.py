@@ -84,6 +84,12 @@ def test_digital_backstepping_converges_to_backstepping_at_first_order():
     noisy = simulate_jit(lam, u0, cfg=c,
                          controller=NoisyController(DigitalBackstepping(dt=c.dt_control), 0.1))
     assert float(jnp.max(jnp.abs(noisy.U - clean.U))) > 1e-3
+    # extrapolated half a period ahead (lead 0.5), the held input no longer lags the law:
+    # its error is well under half (1 ms, nu = 6.5, T = 2: 2.76e-2 -> 1.12e-2)
+    ahead = simulate_jit(lam, u0, cfg=c, controller=DigitalBackstepping(dt=c.dt_control,
+                                                                        lead=0.5))
+    e_ahead = float(jnp.linalg.norm(ahead.U - bs.U) / jnp.linalg.norm(bs.U))
+    assert e_ahead < 0.5 * errs[2], (e_ahead, errs)
 
 
 def test_a_dagger_model_can_seed_another_round_but_not_a_resume():

@@ -149,6 +149,9 @@ def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
         assert E_u == pytest.approx(rows[name]["E_u"], rel=1e-2), name
         for k in range(2):
             assert 0.4 <= got[(0.5, name)][k] / got[(1.0, name)][k] <= 0.6, (name, got)
+    # half a period of lead: E_u about ten times lower than digital backstepping's
+    for h in (1.0, 0.5):
+        assert got[(h, "digital-lead-0.5")][1] < 0.15 * got[(h, "digital-backstepping")][1], got
 
 
 def _error_budget(*args):
