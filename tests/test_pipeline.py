@@ -178,6 +178,20 @@ def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
     assert r.returncode == 2 and "lead=0.5" in r.stderr, r.stderr
     r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--lead", "2", check=False)
     assert r.returncode == 2 and "--lead must be in [0, 1]" in r.stderr, r.stderr
+    r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--lti-min-rate", "8",
+              check=False)
+    assert r.returncode == 2 and "applies to --model deeponet-lti only" in r.stderr, r.stderr
+    r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--model", "deeponet-lti",
+              "--lti-min-rate", "1e4", check=False)  # tiny's period is 10 ms: below 100 s^-1
+    assert r.returncode == 2 and "positive rate below 100 s^-1" in r.stderr, r.stderr
+    rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--model", "deeponet-lti",
+          "--epochs", "1", "--lti-min-rate", "20", "--no-progress")
+    lti = load_trained(tmp_path / "models" / "deeponet-lti-mse", which="latest")
+    assert lti[0].model.lti_min_decay == pytest.approx(0.2)  # 20 s^-1 x 10 ms
+    from rdjax.model import merge
+
+    rates = np.real(np.asarray(merge(lti[3], lti[4]).bank.poles()[0])) / 1e-2
+    assert np.all(rates <= -20.0 * (1 - 1e-5)), rates.max()
     r = rdjax("train", "--config", "tiny", "--loss", "mod", "--workdir", tmp_path,
               "--init-from", wd / "models" / "deeponet-mod", check=False)
     assert r.returncode == 2 and "holds a deeponet model" in r.stderr
