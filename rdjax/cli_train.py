@@ -43,6 +43,9 @@ def register(subparsers) -> None:
                    help="DeepONet-LTI: every filter mode decays at least at RATE s^-1 (sets "
                    "model.lti_min_decay = RATE * the controller period; default 0.2 s^-1 at "
                    "0.5 ms); an --init-from source with another floor is moved to this one")
+    p.add_argument("--late-rate", type=float, default=None, metavar="RATE",
+                   help="override train.late_rate: L_U weights min(exp(2 RATE t), "
+                   "train.late_cap) that make the fit after the first 0.2 s count")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -109,6 +112,10 @@ def cmd_train(args) -> None:
             raise UserError(f"--lead must be in [0, 1] (a fraction of the sample period), "
                             f"got {args.lead}")
         cfg = replace(cfg, train=replace(cfg.train, lead=args.lead))
+    if args.late_rate is not None:
+        if not (math.isfinite(args.late_rate) and args.late_rate >= 0):
+            raise UserError(f"--late-rate must be a rate >= 0 in s^-1, got {args.late_rate}")
+        cfg = replace(cfg, train=replace(cfg.train, late_rate=args.late_rate))
     if args.lti_min_rate is not None:
         dt = cfg.train.stride * cfg.data.dt_sample
         if args.model != "deeponet-lti":

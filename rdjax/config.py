@@ -80,6 +80,9 @@ class TrainConfig:
     excite_decay_max: float = 8.0  # disturbance envelope e^{-r t}, r ~ U[0, this]
     early_weight: float = 0.0  # L_U sample weights 1 + early_weight exp(-t / early_tau)
     early_tau: float = 0.02  # s
+    late_rate: float = 0.0  # > 0: L_U sample weights also times min(exp(2 late_rate t), late_cap):
+    #                         the tail, where U is small and the loop amplifies a misfit, counts
+    late_cap: float = 1e3
     rel_weight: float = 0.5  # weigh sequences by (mean U~^2)^-rel_weight (1: relative error)
     full_every: int = 4  # every n-th optimiser step uses whole sequences, the others ...
     prefix_frac: float = 0.125  # ... their first prefix_frac of the horizon (from t = 0)

@@ -567,6 +567,16 @@ def early_weight(n: int, dt: float, a: float, tau: float) -> np.ndarray:
     return (w / w.mean()).astype(np.float32)
 
 
+def late_weight(n: int, dt: float, rate: float, cap: float) -> np.ndarray:
+    """Per-sample weights min(exp(2 rate t_j), cap) over n samples, mean 1.  The closed
+    loop's U decays at about pi^2 s^-1, so a plain L_U ignores the fit after the first 0.2 s
+    (1 % of U's energy), and the loop then amplifies that misfit (``experiments/
+    error_budget.py``); rate = 5 s^-1 weighs a sample at 0.5 s 150 times one at t = 0."""
+    t = np.arange(n) * dt
+    w = np.minimum(np.exp(np.minimum(2.0 * rate * t, 700.0)), cap) if rate > 0 else np.ones(n)
+    return (w / w.mean()).astype(np.float32)
+
+
 def make_steps(graphdef, tx, *, alpha: float, beta: float, mesh, rel_weight: float = 0.0,
                time_w=None):
     """Jitted train and evaluation steps: params replicated, batches sharded on 'data'.
@@ -612,6 +622,9 @@ def _steps_for(graphdef, train_cfg, spe, n_epochs, alpha, beta, devices, loss_fn
     tw = None
     if train_cfg.early_weight > 0:
         tw = early_weight(n_t, dt, train_cfg.early_weight, train_cfg.early_tau)
+    if train_cfg.late_rate > 0:
+        lw = late_weight(n_t, dt, train_cfg.late_rate, train_cfg.late_cap)
+        tw = lw if tw is None else (tw * lw / np.mean(tw * lw)).astype(np.float32)
     train_step, eval_step = make_steps(graphdef, tx, alpha=alpha, beta=beta,
                                        mesh=data_mesh(devices), rel_weight=train_cfg.rel_weight,
                                        time_w=tw)

@@ -101,6 +101,14 @@ def test_relative_sequence_weights():
     assert per[0] == pytest.approx(per[1])
 
 
+def test_late_weight_grows_as_exp_2rt_to_its_cap_with_mean_1():
+    w = T.late_weight(2001, 1e-3, rate=5.0, cap=1e3)
+    assert abs(float(np.mean(w)) - 1.0) < 1e-6
+    assert w[500] / w[0] == pytest.approx(np.exp(5.0), rel=1e-5)  # t = 0.5 s
+    assert w[-1] / w[0] == pytest.approx(1e3, rel=1e-5) and np.all(np.diff(w) >= 0)
+    np.testing.assert_array_equal(T.late_weight(5, 0.01, rate=0.0, cap=1e3), 1.0)
+
+
 def test_early_weight():
     w = T.early_weight(101, 0.01, a=9.0, tau=0.1)
     assert w.mean() == pytest.approx(1.0, rel=1e-6)
