@@ -38,10 +38,12 @@ from rdjax.simulate import Feedback, SimConfig, _ops, build_propagator
 _propagator = jax.jit(build_propagator, static_argnames=("cfg", "feedback"))
 
 
-def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig) -> np.ndarray:
+def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig, first: bool = False) -> np.ndarray:
     """M(lam) (float64, (m + 1 + 2K) square) of a loaded DeepONet-LTI controller
     (``rdjax.neural.LoadedController``) on the simulator ``sim``, whose sample period must
-    be the controller's (control_every = 1)."""
+    be the controller's (control_every = 1).  ``first=True`` gives the matrix of the first
+    step instead, where the controller weighs p_0 by ``model.lti_first_weight`` (equal to M
+    when that is 1); the spectrum of M alone decides stability."""
     if loaded.kind is not ModelKind.DEEPONET_LTI:
         raise UserError(f"{loaded.path}: closed-loop eigenvalues need a deeponet-lti model, "
                         f"not {loaded.kind.value}")
@@ -77,6 +79,8 @@ def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig) -> np.ndarray:
     # p_j and h_j as rows over X_j = [u, U_prev, hr, hi]
     P = np.zeros(n)
     P[:m], P[m] = c, c_N
+    if first:
+        P *= model.first_weight  # the controller's input p_0, weighted
     Lr, Li = np.diag(lam_k.real), np.diag(lam_k.imag)
     Hc = np.zeros((K, n), complex)  # h_j = Lam h_{j-1} + g p_j / p_scale, over X_j
     Hc[:, m + 1:m + 1 + K] = Lr + 1j * Li
@@ -113,16 +117,18 @@ def plant_rate(M: np.ndarray, n_plant: int, dt: float, *, share: float = 0.01) -
     return float(np.max(np.log(np.abs(ev[keep]))) / dt)
 
 
-def iterate(M: np.ndarray, u0_grid, *, sim: SimConfig, n_steps: int) -> np.ndarray:
+def iterate(M: np.ndarray, u0_grid, *, sim: SimConfig, n_steps: int,
+            M_first: np.ndarray | None = None) -> np.ndarray:
     """U_j for j = 0..n_steps-1 from u(., 0) = u0 (equispaced grid), zero controller memory:
-    the closed loop run by the matrix, for comparison with the simulator."""
+    the closed loop run by the matrix (the first step by ``M_first`` when given), for
+    comparison with the simulator."""
     m = sim.n_cheb - 1
     to = _ops(sim).to_cheb  # the simulator's equispaced -> Chebyshev interpolation
     X = np.zeros(M.shape[0])
     X[:m] = (to @ np.asarray(u0_grid, np.float64))[1:-1]
     out = []
-    for _ in range(n_steps):
-        X = M @ X
+    for j in range(n_steps):
+        X = (M if j or M_first is None else M_first) @ X
         out.append(X[m])
     return np.asarray(out)
 

@@ -46,6 +46,10 @@ def register(subparsers) -> None:
     p.add_argument("--late-rate", type=float, default=None, metavar="RATE",
                    help="override train.late_rate: L_U weights min(exp(2 RATE t), "
                    "train.late_cap) that make the fit after the first 0.2 s count")
+    p.add_argument("--lti-first-weight", type=float, default=None, metavar="W",
+                   help="DeepONet-LTI: weigh the first sample p_0 by W in the convolution "
+                   "(model.lti_first_weight; 0.5: the trapezoid rule for a history that "
+                   "starts at t = 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -81,10 +85,11 @@ def init_from(path, cfg, *, kind: str):
     src_cfg, src_kind, _, _, params, nrm, _ = load_trained(path)
     if src_kind is not model_kind(kind):
         raise UserError(f"--init-from {path} holds a {src_kind.value} model, not {kind}")
-    # the DeepONet-LTI's decay floor only shifts the same parameters' poles: the new run
-    # starts from the source's weights under its own floor
+    # the DeepONet-LTI's decay floor and first-sample weight act on the same parameters:
+    # the new run starts from the source's weights under its own setting
     have, want = to_dict(src_cfg.model), to_dict(cfg.model)
-    have["lti_min_decay"] = want["lti_min_decay"]
+    for k in ("lti_min_decay", "lti_first_weight"):
+        have[k] = want[k]
     if have != want:
         diff = sorted(k for k, v in want.items() if have.get(k) != v)
         raise UserError(f"--init-from {path}: its network differs from the {cfg.name} "
@@ -124,6 +129,12 @@ def cmd_train(args) -> None:
             raise UserError(f"--lti-min-rate must be a positive rate below {1 / dt:g} s^-1 "
                             f"(one e-fold per sample), got {args.lti_min_rate}")
         cfg = replace(cfg, model=replace(cfg.model, lti_min_decay=args.lti_min_rate * dt))
+    if args.lti_first_weight is not None:
+        if args.model != "deeponet-lti":
+            raise UserError("--lti-first-weight applies to --model deeponet-lti only")
+        if not (math.isfinite(args.lti_first_weight) and 0.0 <= args.lti_first_weight <= 1.0):
+            raise UserError(f"--lti-first-weight must be in [0, 1], got {args.lti_first_weight}")
+        cfg = replace(cfg, model=replace(cfg.model, lti_first_weight=args.lti_first_weight))
     workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "

@@ -52,6 +52,9 @@ class ModelConfig:
     lti_min_decay: float = 1e-4  # DeepONet-LTI: every mode decays at least this much per
     #                              sample (|mu_k| <= exp(-lti_min_decay)); `rdjax train
     #                              --lti-min-rate` sets it in s^-1
+    lti_first_weight: float = 1.0  # DeepONet-LTI: the weight of the first sample p_0 in its
+    #                                convolution; 0.5 is the trapezoid rule's for a history
+    #                                that starts at t = 0 (rdjax.model.DeepONetLTI)
 
 
 @dataclass(frozen=True)

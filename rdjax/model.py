@@ -318,6 +318,12 @@ class DeepONetLTI(nnx.Module):
         (r_1..r_K, d) = R(z)                       residues (complex) and feedthrough
         U_j = sum_k Re(r_k h_kj) + d p_j           h from ModalFilterBank
 
+    ``cfg.lti_first_weight`` w multiplies the first sample p_0 (in both paths).  The exact
+    law is a convolution integral from t = 0, int_0^t k(t - s) p(s) ds, and p jumps at t = 0
+    (p(0) = u0'(0) with the observer at rest); a sum over the samples with a fixed kernel
+    gives p_0 the full weight of an interior sample, where the trapezoid rule gives it half,
+    an error 1/2 dt k(t_j) p_0 that lasts as long as the kernel.  w = 0.5 removes it.
+
     It is a DeepONet whose trunk is the filter bank's state: U is linear in p for every lam,
     so p = 0 gives U = 0 exactly and the response to a measurement the training data never
     showed is the same impulse response that fits the data.  The whole-sequence path is one
@@ -330,6 +336,7 @@ class DeepONetLTI(nnx.Module):
         self.embed = MLP(cfg.n_sensors, cfg.width, cfg.embed_depth, cfg.d_lam, rngs=rngs)
         self.bank = ModalFilterBank(cfg.lstm_hidden, min_decay=cfg.lti_min_decay, rngs=rngs)
         self.r = MLP(cfg.d_lam, cfg.q_width, cfg.q_depth, 2 * cfg.lstm_hidden + 1, rngs=rngs)
+        self.first_weight = float(cfg.lti_first_weight)
         last = self.r.layers[-1]
         last.kernel[...] = 0.1 * last.kernel[...]  # start near U = 0
 
@@ -343,19 +350,22 @@ class DeepONetLTI(nnx.Module):
         return (out[..., :K] + 1j * out[..., K : 2 * K]).astype(jnp.complex64), out[..., 2 * K]
 
     def init_state(self, lam):
+        """(residues, feedthrough, filter states, weight of the next sample)."""
         r, d = self._residues(lam)
-        return r, d, jnp.zeros(r.shape, jnp.complex64)
+        w = jnp.full(d.shape, self.first_weight, F32)
+        return r, d, jnp.zeros(r.shape, jnp.complex64), w
 
     def step(self, state, p):
-        r, d, h = state
-        p = jnp.asarray(p, F32)
+        r, d, h, w = state
+        p = w * jnp.asarray(p, F32)
         log_l, gain = self.bank.poles()
         h = jnp.exp(log_l) * h + gain * p[..., None]
         U = jnp.sum(jnp.real(r * h), axis=-1) + d * p
-        return (r, d, h), U
+        return (r, d, h, jnp.ones_like(w)), U
 
     def impulse_response(self, lam, n_t: int):
-        """(..., n_t) float32: U for a unit p at sample 0 and zero after, per lam."""
+        """(..., n_t) float32 per lam: the convolution kernel, U for a unit p at one sample
+        and zero elsewhere (the first sample p_0 enters times ``first_weight``)."""
         r, d = self._residues(lam)
         g = self.bank.impulse(n_t)  # (K, n_t)
         kern = jnp.real(r) @ jnp.real(g) - jnp.imag(r) @ jnp.imag(g)
@@ -363,6 +373,8 @@ class DeepONetLTI(nnx.Module):
 
     def __call__(self, lam, p):
         p = jnp.asarray(p, F32)
+        if self.first_weight != 1.0:
+            p = p.at[..., 0].multiply(self.first_weight)
         n_t = p.shape[-1]
         kern = self.impulse_response(lam, n_t)
         n_fft = 1 << int(np.ceil(np.log2(2 * n_t)))
@@ -407,6 +419,9 @@ def check_model_config(cfg: ModelConfig) -> None:
     if not (isinstance(cfg.lti_min_decay, float) and 0.0 < cfg.lti_min_decay < 1.0):
         raise UserError(f"model.lti_min_decay must be a number in (0, 1) (per sample), got "
                         f"{cfg.lti_min_decay!r}")
+    if not (isinstance(cfg.lti_first_weight, float) and 0.0 <= cfg.lti_first_weight <= 1.0):
+        raise UserError(f"model.lti_first_weight must be a number in [0, 1], got "
+                        f"{cfg.lti_first_weight!r}")
     if cfg.n_sensors < 2:
         raise UserError(f"model.n_sensors must be >= 2, got {cfg.n_sensors}")
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rdjax.certify import closed_loop_matrix, decay_rate, iterate
-from rdjax.config import get_config
+from rdjax.config import get_config, replace
 from rdjax.errors import UserError
 from rdjax.kernels import gains
 from rdjax.lam import chebyshev_lam
@@ -22,14 +22,15 @@ SIM = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.3, dt_sample=DT)
 X = np.asarray(SIM.x)
 
 
-def _loaded(kind=ModelKind.DEEPONET_LTI, seed=0, floor=1.0):
+def _loaded(kind=ModelKind.DEEPONET_LTI, seed=0, floor=1.0, first=1.0):
     rng = np.random.default_rng(seed)
     t = np.arange(31) * DT
     p = rng.normal(size=(8, 1)) * np.exp(-5 * t) * 3
     U = rng.normal(size=(8, 1)) * np.exp(-5 * t) * 5
     lam = np.asarray(chebyshev_lam(rng.uniform(4, 9, 8), X))
     nrm = fit_normaliser(lam, p, U, n_sensors=CFG.model.n_sensors, dt=DT, floor=floor)
-    g, params = init_params(CFG.model, kind, key=jax.random.key(seed))
+    mcfg = replace(CFG.model, lti_first_weight=first)
+    g, params = init_params(mcfg, kind, key=jax.random.key(seed))
     ctrl, pp = neural_controller(g, params, nrm, kind)
     return LoadedController(ctrl, pp, DT, CFG.data.nx, CFG, kind, None, CFG.train.stride, 0,
                             "test")
@@ -46,9 +47,12 @@ def _case(nu):
     return (lam, *gains(lam))
 
 
-@pytest.mark.parametrize("nu", [4.3, pytest.param(8.8, marks=pytest.mark.slow)])
-def test_the_matrix_runs_the_same_closed_loop_as_the_simulator(nu):
-    ld = _loaded()
+@pytest.mark.parametrize("nu,first", [(4.3, 1.0), (4.3, 0.5),
+                                      pytest.param(8.8, 1.0, marks=pytest.mark.slow)])
+def test_the_matrix_runs_the_same_closed_loop_as_the_simulator(nu, first):
+    """... also when the controller weighs its first sample by 1/2 (the first step's own
+    matrix, M's spectrum unchanged)."""
+    ld = _loaded(first=first)
     # make the untrained controller act strongly enough to change the loop
     last = _last_layer(ld)
     last["kernel"][...] = 30.0 * last["kernel"][...]
@@ -61,9 +65,14 @@ def test_the_matrix_runs_the_same_closed_loop_as_the_simulator(nu):
     m, K = SIM.n_cheb - 1, CFG.model.lstm_hidden
     assert M.shape == (m + 1 + 2 * K,) * 2
     U = np.asarray(tr.U)[:-1]
-    Ui = iterate(M, u0, sim=SIM, n_steps=SIM.n_samples)
+    M0 = closed_loop_matrix(ld, lam, k1, g1, sim=SIM, first=True)
+    assert (np.array_equal(M0, M)) == (first == 1.0)
+    Ui = iterate(M, u0, sim=SIM, n_steps=SIM.n_samples, M_first=M0)
     assert np.max(np.abs(U)) > 1e-2
     np.testing.assert_allclose(Ui, U, atol=2e-5 * np.max(np.abs(U)))
+    if first != 1.0:  # and without the first step's matrix the loop is another one
+        assert np.max(np.abs(iterate(M, u0, sim=SIM, n_steps=SIM.n_samples) - U)) > 1e-3 * \
+            np.max(np.abs(U))
 
 
 @pytest.mark.parametrize("nu", [4.3, 8.8])
