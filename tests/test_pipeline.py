@@ -178,26 +178,39 @@ def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
     assert r.returncode == 2 and "lead=0.5" in r.stderr, r.stderr
     r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--lead", "2", check=False)
     assert r.returncode == 2 and "--lead must be in [0, 1]" in r.stderr, r.stderr
-    r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--lti-min-rate", "8",
-              check=False)
-    assert r.returncode == 2 and "applies to --model deeponet-lti only" in r.stderr, r.stderr
-    r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--model", "deeponet-lti",
-              "--lti-min-rate", "1e4", check=False)  # tiny's period is 10 ms: below 100 s^-1
-    assert r.returncode == 2 and "positive rate below 100 s^-1" in r.stderr, r.stderr
-    rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--model", "deeponet-lti",
-          "--epochs", "1", "--lti-min-rate", "20", "--no-progress")
-    lti = load_trained(tmp_path / "models" / "deeponet-lti-mse", which="latest")
-    assert lti[0].model.lti_min_decay == pytest.approx(0.2)  # 20 s^-1 x 10 ms
-    from rdjax.model import merge
-
-    rates = np.real(np.asarray(merge(lti[3], lti[4]).bank.poles()[0])) / 1e-2
-    assert np.all(rates <= -20.0 * (1 - 1e-5)), rates.max()
     r = rdjax("train", "--config", "tiny", "--loss", "mod", "--workdir", tmp_path,
               "--init-from", wd / "models" / "deeponet-mod", check=False)
     assert r.returncode == 2 and "holds a deeponet model" in r.stderr
     assert not (tmp_path / "models" / "deeponet-lstm-mod").exists()
     with pytest.raises(UserError, match="its network differs .* in d_lam"):
         init_from(src, get_config("quick"), kind="deeponet-lstm")
+
+
+@pytest.mark.slow  # four CLI runs, one of them a training (30 s)
+def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
+    """--lti-min-rate becomes model.lti_min_decay (rate x period) and bounds every mode;
+    --lti-first-weight is stored; both are refused for another model or out of range."""
+    from rdjax.model import merge
+    from rdjax.train import load_trained
+
+    wd, _ = run_dir
+    (tmp_path / "data").symlink_to(wd / "data")
+    for args, msg in (  # tiny's period is 10 ms: rates below 100 s^-1
+        (("--lti-min-rate", "8"), "applies to --model deeponet-lti only"),
+        (("--model", "deeponet-lti", "--lti-min-rate", "1e4"), "positive rate below 100 s^-1"),
+        (("--model", "deeponet-lti", "--lti-first-weight", "2"), "must be in [0, 1]"),
+    ):
+        r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, *args, check=False)
+        assert r.returncode == 2 and msg in r.stderr, r.stderr
+    rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--model", "deeponet-lti",
+          "--epochs", "1", "--lti-min-rate", "20", "--lti-first-weight", "0.5", "--no-progress")
+    lti = load_trained(tmp_path / "models" / "deeponet-lti-mse", which="latest")
+    assert lti[0].model.lti_min_decay == pytest.approx(0.2)  # 20 s^-1 x 10 ms
+    assert lti[0].model.lti_first_weight == 0.5
+    net = merge(lti[3], lti[4])
+    assert net.first_weight == 0.5
+    rates = np.real(np.asarray(net.bank.poles()[0])) / 1e-2
+    assert np.all(rates <= -20.0 * (1 - 1e-5)), rates.max()
 
 
 @pytest.mark.slow  # 50 s; rdjax.dagger's pieces are tested in tests/test_dagger.py

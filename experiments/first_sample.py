@@ -1,0 +1,69 @@
+# %% [markdown]
+# # How much of a network's Table 1 error is its first sample?
+#
+# The exact law is a convolution from t = 0, U(t) = int_0^t k(t - s) p(s) ds (plus the
+# observer's state, zero at t = 0), and p jumps at t = 0: p(0) = u0'(0).  A recurrent
+# network that sums its samples gives p_0 the weight of every later sample, where the
+# trapezoid rule gives it half; the error, 1/2 dt k(t_j) p_0, lasts as long as the kernel.
+# This probe runs Table 1 (u0 = sin(pi x)) with the controller's first measurement scaled by
+# each c (the network itself unchanged) and prints one JSON line per (c, nu):
+#
+#     python experiments/first_sample.py runs/late5/models/deeponet-lti-mod --c 1 0.75 0.5
+#
+# A network trained under c = 1 has partly absorbed the error into its kernel, so its best c
+# need not be 1/2; `rdjax train --model deeponet-lti --lti-first-weight 0.5` trains the
+# network under the trapezoid weight instead (rdjax.model.DeepONetLTI).
+
+# %%
+import argparse
+import dataclasses
+import json
+import sys
+from typing import Any
+
+import jax.numpy as jnp
+
+import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.data import validate
+from rdjax.errors import UserError
+from rdjax.evaluate import evaluate_cases, table1_cases
+from rdjax.neural import load_neural_controller
+from rdjax.simulate import Feedback
+
+
+@dataclasses.dataclass(frozen=True)
+class FirstScaled:
+    """A controller whose first measurement is multiplied by ``c`` before ``inner`` reads it."""
+
+    inner: Any
+    c: float
+    feedback: Feedback = Feedback.NONE
+
+    def init(self, params, lam):
+        return self.inner.init(params, lam), jnp.zeros((), jnp.int32)
+
+    def step(self, params, state, p):
+        s, j = state
+        s, U = self.inner.step(params, s, jnp.where(j == 0, self.c * p, p))
+        return (s, j + 1), U
+
+
+ap = argparse.ArgumentParser()
+ap.add_argument("checkpoint", help="a DeepONet-LSTM or DeepONet-LTI model directory")
+ap.add_argument("--c", type=float, nargs="+", default=[1.0, 0.75, 0.5])
+args = ap.parse_args()
+try:
+    ld = load_neural_controller(args.checkpoint)
+except UserError as e:
+    sys.exit(f"error: {e}")
+cfg = ld.config
+sim = validate(cfg.data)
+lams, u0s = table1_cases(sim.x, cfg.eval.nus)
+ctrls = {f"c={c:g}": (FirstScaled(ld.controller, float(c)), ld.control_every(sim.dt_sample))
+         for c in args.c}
+m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls,
+                      params={k: ld.params for k in ctrls}, chunk=len(cfg.eval.nus))
+for c, name in zip(args.c, ctrls, strict=True):
+    for i, nu in enumerate(cfg.eval.nus):
+        print(json.dumps({"c": c, "nu": nu, "l2T": float(m[name].l2T[i]),
+                          "E_u": float(m[name].E_u[i]), "E_U": float(m[name].E_U[i])}))
