@@ -73,6 +73,9 @@ GROUPS = [
     ("paper-05ms", "table1-05ms-lti-lead.json", {
         "lti": ("paper-05ms-lti-lead", "deeponet-lti"),
     }),
+    ("paper-05ms", "table1-05ms-lti-lead-finetuned.json", {
+        "lti-finetuned": ("paper-05ms-lti-lead-finetuned", "deeponet-lti"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
