@@ -37,7 +37,7 @@ from rdjax.train import LossKind, Normaliser, find_checkpoint_root, load_trained
 
 class NeuralState(NamedTuple):
     net: Any  # the model's one-sample state (LSTM: gate constants and carry; LTI: residues,
-    #           feedthrough and filter states)
+    #           feedthrough, filter states and the next sample's weight)
     j: jax.Array  # sample index, t_j = j * dt
 
 
