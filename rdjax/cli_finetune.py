@@ -146,11 +146,11 @@ def _validation_cases(args, d, va):
 def _sequences(loaded, d, split, rows):
     """(lam, p, U) of a split's recorded sequences (``rows``: a mask or a count) at the
     controller's period, as in training: the supervised term's data."""
-    from rdjax.train import subsample
+    from rdjax.train import subsample, target_options
 
     m = slice(0, rows) if isinstance(rows, int) else rows
     return subsample(split.lam[m], split.p[m], split.U[m], stride=loaded.control_every(
-        d.dt_sample), hold_mean=loaded.config.train.hold_mean, lead=loaded.config.train.lead)
+        d.dt_sample), **target_options(loaded.config.train))
 
 
 def cmd_blend(args) -> None:

@@ -90,7 +90,7 @@ def on_policy_sequences(loaded, ts, cfg: Config, dc: DaggerConfig):
     ``ts``: rdjax.data.TrajectorySet.  Returns (Sequences at the controller period, kept mask,
     p at the data period)."""
     from rdjax.data import initial_condition
-    from rdjax.train import Sequences, map_chunks, subsample
+    from rdjax.train import Sequences, map_chunks, subsample, target_options
 
     u0 = initial_condition(ts.u0_coeffs, ts.x)
     p = map_chunks(make_rollout(loaded, cfg), (ts.lam, ts.k1, ts.g1, u0), dc.chunk)
@@ -109,7 +109,7 @@ def on_policy_sequences(loaded, ts, cfg: Config, dc: DaggerConfig):
     if not np.any(keep):
         return None, keep, p
     seq = subsample(ts.lam[keep], p[keep], U[keep], stride=cfg.train.stride,
-                    hold_mean=cfg.train.hold_mean, lead=cfg.train.lead)
+                    **target_options(cfg.train))
     return Sequences(*seq), keep, p
 
 
@@ -136,6 +136,7 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
         load_sequences,
         model_dir,
         subsample,
+        target_options,
         train_model,
     )
 
@@ -147,8 +148,7 @@ def dagger(cfg: Config, *, workdir, source, out, dc: DaggerConfig, log=print) ->
     cfg = replace(cfg, train=replace(cfg.train, lead=loaded.config.train.lead))
     check_config(to_dict(loaded.config), cfg, what=f"the model in {source}", resume=False)
     ts = load_split(workdir, cfg, "train")
-    base = subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean,
-                     lead=cfg.train.lead)
+    base = subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, **target_options(cfg.train))
     data = {"val": load_sequences(workdir, cfg, "val"),
             "closed_loop": load_closed_loop_cases(workdir, cfg, dc.cl_cases)}
     rcfg = replace(cfg, train=replace(cfg.train, epochs=dc.epochs, lr=dc.lr, warmup_epochs=1,

@@ -188,6 +188,13 @@ class Sequences(NamedTuple):
     U: np.ndarray  # (N, T)
 
 
+def target_options(t) -> dict:
+    """The ``subsample`` keywords that define a model's targets, from its TrainConfig: every
+    caller that builds training sequences for a model passes these, so a new target option
+    is threaded in one place."""
+    return {"hold_mean": t.hold_mean, "lead": t.lead}
+
+
 def subsample(lam, p, U, *, stride: int, hold_mean: bool = False, lead: float = 0.0) -> Sequences:
     """p_j = p(t_j) at t_j = j * stride * dt_sample.  Targets: U(t_j), or with ``hold_mean``
     the mean of U over the hold interval [t_j, t_{j+1}) (the best constant for a zero-order
@@ -282,8 +289,7 @@ def load_sequences(workdir, cfg: Config, split_name: str) -> Sequences:
     from rdjax.data import load_split  # the data stage
 
     ts = load_split(workdir, cfg, split_name)
-    return subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, hold_mean=cfg.train.hold_mean,
-                     lead=cfg.train.lead)
+    return subsample(ts.lam, ts.p, ts.U, stride=cfg.train.stride, **target_options(cfg.train))
 
 
 class ClosedLoopCases(NamedTuple):
@@ -978,7 +984,7 @@ def train_model(
     if t_cfg.excite_per_lam > 0:
         cb("excite", {"per_lam": t_cfg.excite_per_lam})
         ex = excitation_sequences(cfg, tr.lam, key=k_excite, per_lam=t_cfg.excite_per_lam)
-        ex = subsample(*ex, stride=t_cfg.stride, hold_mean=t_cfg.hold_mean, lead=t_cfg.lead)
+        ex = subsample(*ex, stride=t_cfg.stride, **target_options(t_cfg))
         tr = Sequences(*(np.concatenate([a, b]) for a, b in zip(tr, ex, strict=True)))
 
     mesh = data_mesh(devices)
