@@ -75,8 +75,22 @@ def cmd_finetune(args) -> None:
     if lam_t.shape[0] < args.batch or (args.w_sup > 0 and int(keep.sum()) < args.batch):
         raise UserError(f"--batch {args.batch} exceeds the {int(keep.sum())} training cases")
     lam_v, u0_v, n_val = _validation_cases(args, d, va)
+    if loaded.kind.value != "deeponet-lti" and (args.lr_decay_scale != 1.0
+                                                  or args.lti_min_rate is not None):
+        raise UserError("--lr-decay-scale and --lti-min-rate apply to a deeponet-lti model "
+                        f"(its filter bank), not {loaded.kind.value}")
+    projected = args.lti_min_rate is not None
+    if projected:
+        from rdjax.finetune import project_decay_floor
+
+        dt = loaded.dt_sample
+        if not (math.isfinite(args.lti_min_rate) and 0.0 < args.lti_min_rate * dt < 1.0):
+            raise UserError(f"--lti-min-rate must be a positive rate below {1 / dt:g} s^-1 "
+                            f"(one e-fold per sample), got {args.lti_min_rate}")
+        loaded = project_decay_floor(loaded, args.lti_min_rate * dt)
     fc = _objective_config(args, n_val=lam_v.shape[0], steps=args.steps, batch=args.batch,
-                           lr=args.lr, seed=args.seed, detach_plant=args.detach_plant)
+                           lr=args.lr, seed=args.seed, detach_plant=args.detach_plant,
+                           lr_decay_scale=args.lr_decay_scale)
     sup_data = None
     if fc.w_sup > 0:
         sup_data = (_sequences(loaded, d, tr, keep), _sequences(loaded, d, va, n_val))
@@ -87,8 +101,15 @@ def cmd_finetune(args) -> None:
 
     def write(net, hist):
         with atomic_dir(out) as tmp:
-            save_finetuned(src, tmp, net, hist, fc)
-            if (src / "config.json").is_file():
+            save_finetuned(src, tmp, net, hist, fc, config=loaded.config if projected else None)
+            if projected:
+                from rdjax.config import to_dict
+                from rdjax.io import atomic_write_json
+
+                atomic_write_json(tmp / "config.json", {
+                    "model": loaded.kind.value, "loss": loaded.loss.value,
+                    "config": to_dict(loaded.config)})
+            elif (src / "config.json").is_file():
                 shutil.copy2(src / "config.json", tmp / "config.json")
 
     try:
@@ -265,6 +286,14 @@ def register(subparsers) -> None:
     p.add_argument("--batch", type=int, default=8, help="closed loops per step (default 8)")
     p.add_argument("--lr", type=float, default=3e-5,
                    help="peak learning rate (default 3e-5; 2e-4 destabilised the quick model)")
+    p.add_argument("--lr-decay-scale", type=float, default=1.0, metavar="S",
+                   help="deeponet-lti: the filter bank's log decay rates step at S x --lr "
+                   "(default 1; a log-rate moves a pole's decay by the fraction lr per step, "
+                   "too little for fine-tuning to move the slow closed-loop modes)")
+    p.add_argument("--lti-min-rate", type=float, default=None, metavar="RATE",
+                   help="deeponet-lti: before fine-tuning, project the filter bank onto the "
+                   "decay floor RATE s^-1 (modes already faster keep their poles, slower ones "
+                   "go to the floor; stored as the model's lti_min_decay)")
     p.add_argument("--T", type=float, default=None,
                    help="horizon of the training closed loops in s (default 1, or the data "
                    "horizon where that is shorter; truncation bounds cost and memory)")

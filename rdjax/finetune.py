@@ -82,6 +82,9 @@ class FinetuneConfig:
     tail_ref: str = "total"  # "total": late energy / all of backstepping's (log, unbounded
     #                          below); "bs": / backstepping's own late energy, log10(r + 1)
     tail_eps: float = 1e-14
+    lr_decay_scale: float = 1.0  # the DeepONet-LTI's bank.log_decay steps at lr x this: a
+    #                              log-rate, moved by ~lr per Adam step, changes a pole's decay
+    #                              by the fraction lr (1500 steps at 3e-5: 4.5 % at most)
     val_every: int = 25
     n_val: int = 48
     seed: int = 0
@@ -89,9 +92,64 @@ class FinetuneConfig:
     def __post_init__(self):
         if self.imit not in IMIT:
             raise UserError(f"imit must be one of {', '.join(IMIT)}, got {self.imit!r}")
+        if not (np.isfinite(self.lr_decay_scale) and self.lr_decay_scale > 0):
+            raise UserError(f"lr_decay_scale must be a positive number, got "
+                            f"{self.lr_decay_scale}")
         if self.tail_ref not in TAIL_REF:
             raise UserError(f"tail_ref must be one of {', '.join(TAIL_REF)}, got "
                             f"{self.tail_ref!r}")
+
+
+def decay_step_scale(net, factor: float):
+    """optax transform multiplying the updates of the filter bank's log decay rates
+    (``bank.log_decay``, the DeepONet-LTI's) by ``factor``; the identity for other networks
+    or factor 1."""
+
+    def is_decay(path):
+        keys = [getattr(k, "key", getattr(k, "name", None)) for k in path]
+        return "bank" in keys and "log_decay" in keys
+
+    mult = jax.tree_util.tree_map_with_path(
+        lambda path, leaf: jnp.asarray(factor if is_decay(path) else 1.0, leaf.dtype), net)
+    return optax.stateless(lambda updates, params=None: jax.tree.map(jnp.multiply, updates, mult))
+
+
+FLOOR_EPS = 1e-7  # per sample: what a mode slower than a raised floor keeps above it
+
+
+def project_decay_floor(loaded, min_decay: float):
+    """``loaded`` (a DeepONet-LTI) with its filter bank's decay floor moved to ``min_decay`` per
+    sample (model.lti_min_decay): every mode that already decays faster keeps its pole exactly
+    (exp(a_k) is lowered by the change of floor), and every slower one is put on the new floor
+    (FLOOR_EPS above it).  The projection of the network onto the constraint "no mode slower
+    than the floor"; it changes nothing else."""
+    from rdjax.model import ModelKind, abstract_split, check_model_config
+
+    if loaded.kind is not ModelKind.DEEPONET_LTI:
+        raise UserError(f"a decay floor applies to a deeponet-lti model, not {loaded.kind.value}")
+    mc = replace(loaded.config.model, lti_min_decay=float(min_decay))
+    check_model_config(mc)
+    m_old = loaded.config.model.lti_min_decay
+    net = jax.tree.map(lambda a: a, loaded.params["net"])  # a new State, the leaves shared
+    a = net["bank"]["log_decay"][...]
+    rate = jnp.maximum(jnp.exp(a.astype(jnp.float64)) + m_old - mc.lti_min_decay, FLOOR_EPS)
+    net["bank"]["log_decay"][...] = jnp.log(rate).astype(a.dtype)
+    graphdef = abstract_split(mc, loaded.kind).graphdef
+    return replace(loaded, controller=replace(loaded.controller, graphdef=graphdef),
+                   params={**loaded.params, "net": net},
+                   config=replace(loaded.config, model=mc))
+
+
+def make_optimizer(net, fc: FinetuneConfig):
+    """Clipped Adam on a linear warm-up then cosine decay to 5 % of fc.lr, the bank's log decay
+    rates stepping at fc.lr_decay_scale x the rest."""
+    # a linear warm-up: a fresh Adam moves every weight by ~lr from the first step, which
+    # destabilised an already fine-tuned paper model within 25 steps (val norm u(T) 7e-5 -> 6e13)
+    warm = max(1, min(50, fc.steps // 10))
+    sched = optax.warmup_cosine_decay_schedule(0.0, fc.lr, warm, max(fc.steps, warm + 1),
+                                               end_value=0.05 * fc.lr)
+    return optax.chain(optax.clip_by_global_norm(fc.clip_norm), optax.adam(sched),
+                       decay_step_scale(net, fc.lr_decay_scale))
 
 
 def _imit(e2, fc: FinetuneConfig):
@@ -294,13 +352,8 @@ def finetune(
     controller, params = loaded.controller, loaded.params
     every = loaded.control_every(sim.dt_sample)
     loss = make_loss(controller, sim, every, fc)
-    # a linear warm-up: a fresh Adam moves every weight by ~lr from the first step, which
-    # destabilised an already fine-tuned paper model within 25 steps (val norm u(T) 7e-5 -> 6e13)
-    warm = max(1, min(50, fc.steps // 10))
-    sched = optax.warmup_cosine_decay_schedule(0.0, fc.lr, warm, max(fc.steps, warm + 1),
-                                               end_value=0.05 * fc.lr)
-    tx = optax.chain(optax.clip_by_global_norm(fc.clip_norm), optax.adam(sched))
     net, norm = params["net"], params["norm"]
+    tx = make_optimizer(net, fc)
     opt = tx.init(net)
 
     if fc.w_sup > 0 and sup_data is None:
@@ -366,10 +419,12 @@ def finetune(
 
 
 def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig, *,
-                   blend_info: dict | None = None) -> Path:
+                   blend_info: dict | None = None, config=None) -> Path:
     """Write ``net`` as an rdjax checkpoint (best and latest) under out_dir/checkpoints,
     carrying the source model's metadata (config, normaliser) plus the fine-tuning record
-    (``finetune_history.jsonl``), or with ``blend_info`` the blend's (``blend_history.jsonl``)."""
+    (``finetune_history.jsonl``), or with ``blend_info`` the blend's (``blend_history.jsonl``).
+    ``config``: the network's own Config where it is not the source's (a projected decay
+    floor), stored in its place (and the source's recorded as ``source_model``)."""
     from rdjax.io import atomic_write_text
     from rdjax.train import _manager, find_checkpoint_root, read_meta, save_checkpoint
 
@@ -381,6 +436,11 @@ def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig, *,
     meta = dict(meta)
     rec = {"from": str(src_dir), "config": dataclasses.asdict(fc),
            "final": history[-1] if history else None}
+    if config is not None:
+        from rdjax.config import to_dict
+
+        rec["source_model"] = meta["config"]["model"]
+        meta["config"] = to_dict(config)
     if blend_info is None:
         meta["finetune"] = rec
     else:

@@ -260,6 +260,82 @@ def test_finetune_stops_on_a_non_finite_objective_and_hands_back_the_best_networ
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_decay_floor_projection_keeps_faster_poles_and_lifts_slower_ones():
+    """project_decay_floor: the modes already faster than the new floor keep their poles, the
+    slower ones sit on it, the config carries it, and lowering the floor changes no pole; an
+    LSTM network is refused."""
+    from rdjax.finetune import FLOOR_EPS, project_decay_floor
+    from rdjax.model import merge
+
+    ld = _loaded(*_controller(ModelKind.DEEPONET_LTI))
+    poles = lambda l: np.asarray(merge(l.controller.graphdef, l.params["net"]).bank.poles()[0])
+    before = poles(ld)
+    rate = -np.real(before)  # per sample; initialised log-uniform in [1e-3, 1] + the floor
+    floor = float(np.median(rate))
+    up = project_decay_floor(ld, floor)
+    after = poles(up)
+    assert up.config.model.lti_min_decay == floor
+    assert merge(up.controller.graphdef, up.params["net"]).bank.min_decay == floor
+    fast = rate > floor
+    assert 0 < fast.sum() < rate.size
+    np.testing.assert_allclose(after[fast], before[fast], rtol=1e-5)
+    np.testing.assert_allclose(-np.real(after[~fast]), floor + FLOOR_EPS, rtol=1e-4)
+    np.testing.assert_array_equal(np.imag(after), np.imag(before))
+    down = project_decay_floor(up, 1e-5)
+    np.testing.assert_allclose(poles(down), after, rtol=1e-5)
+    # the source is untouched, and the projected controller runs in closed loop
+    np.testing.assert_array_equal(poles(ld), before)
+    sim = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.05, dt_sample=DT)
+    lam = chebyshev_lam(jnp.asarray(8.8), X)
+    u0 = jnp.sin(jnp.pi * X).at[-1].set(0.0)
+    tr = simulate_with_gains(lam, *gains(lam), u0, cfg=sim, controller=up.controller,
+                             params=up.params)
+    assert np.all(np.isfinite(np.asarray(tr.U)))
+    with pytest.raises(UserError, match="applies to a deeponet-lti model"):
+        project_decay_floor(_loaded(*_controller()), floor)
+
+
+def test_decay_scale_multiplies_only_the_bank_log_decay_steps():
+    """With lr_decay_scale = 10 the optimiser's updates of bank.log_decay are exactly 10 x
+    those with 1 (same gradients, every step), and every other weight's are the same; an LSTM
+    network (no bank) is untouched; a scale <= 0 is refused."""
+    from rdjax.finetune import FinetuneConfig, make_optimizer
+
+    net = _controller(ModelKind.DEEPONET_LTI)[1]["net"]
+    grads = [jax.tree.map(lambda a, i=i: jnp.sin(jnp.arange(a.size, dtype=a.dtype) + i)
+                          .reshape(a.shape), net) for i in range(3)]
+
+    def updates(scale):
+        tx = make_optimizer(net, FinetuneConfig(steps=30, lr=1e-3, lr_decay_scale=scale))
+        opt, out = tx.init(net), []
+        for g in grads:
+            u, opt = tx.update(g, opt, net)
+            out.append(u)
+        return out
+
+    n_decay = 0
+    for u1, u10 in zip(updates(1.0), updates(10.0), strict=True):
+        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(u1), jax.tree.leaves(u10),
+                                strict=True):
+            if "log_decay" in jax.tree_util.keystr(path):
+                n_decay += 1
+                np.testing.assert_allclose(np.asarray(b), 10.0 * np.asarray(a), rtol=1e-6)
+            else:
+                np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+    assert n_decay == 3
+    assert float(np.max(np.abs(np.asarray(updates(1.0)[2]["bank"]["log_decay"][...])))) > 0
+    lstm = _controller()[1]["net"]
+    tx = make_optimizer(lstm, FinetuneConfig(lr_decay_scale=10.0))
+    g = jax.tree.map(jnp.ones_like, lstm)
+    u10, _ = tx.update(g, tx.init(lstm), lstm)
+    tx1 = make_optimizer(lstm, FinetuneConfig())
+    u1, _ = tx1.update(g, tx1.init(lstm), lstm)
+    for a, b in zip(jax.tree.leaves(u1), jax.tree.leaves(u10), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(UserError, match="lr_decay_scale"):
+        FinetuneConfig(lr_decay_scale=0.0)
+
+
 @pytest.mark.parametrize("kind", [
     ModelKind.DEEPONET_LSTM,
     # slow: 20 s; the LTI's closed-loop gradient is checked against finite differences above

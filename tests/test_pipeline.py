@@ -107,6 +107,11 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     # the validation set: the first --n-val val cases plus as many single-mode ones
     meta, _ = read_meta(find_checkpoint_root(out), "best")
     assert meta["finetune"]["config"]["n_val"] == 4
+    for opt, val in (("--lti-min-rate", "5"), ("--lr-decay-scale", "10")):
+        bad = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--out", tmp_path / "no",
+                    opt, val, check=False)
+        assert bad.returncode == 2 and "apply to a deeponet-lti model" in bad.stderr
+        assert not (tmp_path / "no").exists()
 
     ld = load_neural_controller(out, kind="neural")
     assert ld.stride >= 1
@@ -186,12 +191,13 @@ def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
         init_from(src, get_config("quick"), kind="deeponet-lstm")
 
 
-@pytest.mark.slow  # four CLI runs, one of them a training (30 s)
+@pytest.mark.slow  # five CLI runs, a training and a fine-tuning (45 s)
 def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
-    """--lti-min-rate becomes model.lti_min_decay (rate x period) and bounds every mode;
+    """--lti-min-rate becomes model.lti_min_decay (rate x period) and bounds every mode (and
+    in rdjax finetune projects a trained bank onto a higher floor);
     --lti-first-weight is stored; both are refused for another model or out of range."""
     from rdjax.model import merge
-    from rdjax.train import load_trained
+    from rdjax.train import find_checkpoint_root, load_trained, read_meta
 
     wd, _ = run_dir
     (tmp_path / "data").symlink_to(wd / "data")
@@ -211,6 +217,23 @@ def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
     assert net.first_weight == 0.5
     rates = np.real(np.asarray(net.bank.poles()[0])) / 1e-2
     assert np.all(rates <= -20.0 * (1 - 1e-5)), rates.max()
+    # rdjax finetune --lti-min-rate projects the bank onto a higher floor and stores it (one
+    # step: the warm-up's first learning rate is 0, so the output is the projection itself)
+    out = tmp_path / "ft"
+    rdjax("finetune", "--config", "tiny", "--workdir", wd, "--from", tmp_path / "models" /
+          "deeponet-lti-mse", "--steps", "1", "--batch", "2", "--T", "0.5", "--n-val", "2",
+          "--lti-min-rate", "40", "--lr-decay-scale", "10", "--out", out)
+    ft = load_trained(out)
+    assert ft[0].model.lti_min_decay == pytest.approx(0.4)
+    assert json.loads((out / "config.json").read_text())["config"]["model"][
+        "lti_min_decay"] == pytest.approx(0.4)
+    after = np.real(np.asarray(merge(ft[3], ft[4]).bank.poles()[0])) / 1e-2
+    assert np.all(after <= -40.0 * (1 - 1e-5)), after.max()
+    fast = rates < -40.0
+    np.testing.assert_allclose(after[fast], rates[fast], rtol=1e-5)
+    meta = read_meta(find_checkpoint_root(out), "best")[0]
+    assert meta["finetune"]["source_model"]["lti_min_decay"] == pytest.approx(0.2)
+    assert meta["finetune"]["config"]["lr_decay_scale"] == 10.0
 
 
 @pytest.mark.slow  # 50 s; rdjax.dagger's pieces are tested in tests/test_dagger.py
