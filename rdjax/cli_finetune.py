@@ -141,7 +141,7 @@ def _objective_config(args, **kw):
             raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     return FinetuneConfig(w_imit=args.w_imit, imit=args.imit, w_track=args.w_track,
                           w_tail=args.w_tail, w_effort=args.w_effort, w_sup=args.w_sup,
-                          tail_ref=args.tail_ref, **kw)
+                          tail_ref=args.tail_ref, tail_from=args.tail_from, **kw)
 
 
 def _validation_cases(args, d, va):
@@ -256,6 +256,10 @@ def _add_objective_args(p) -> None:
                    help="late state energy against: total = all of backstepping's energy "
                    "(log, pushes without end), bs = backstepping's own late energy, "
                    "log10(ratio + 1) (no push below backstepping's final state)")
+    p.add_argument("--tail-from", type=float, default=FinetuneConfig.tail_from, metavar="F",
+                   help="the late window is [F T, T] (default 0.5; its energy is mostly that "
+                   "at F T, so a larger F weighs the slowest closed-loop modes, which set "
+                   "norm u(T))")
     p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
                    help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
     p.add_argument("--w-sup", type=float, default=FinetuneConfig.w_sup,

@@ -9,7 +9,8 @@ network stepped inside) over (lam, u0) pairs sampled from the training split:
                            + w_track int (U - sg(U_obs))^2 dt / int U_bs^2 dt
                                                                     (on-policy expert)
                            + w_tail * log10( int_{T/2}^T ||u||^2 dt / int_0^T ||u_bs||^2 dt
-                                             + eps )                (drive the late state to 0)
+                                             + eps )                (drive the late state to 0;
+                                                     the window starts at tail_from T, 1/2 here)
           (or, with tail_ref="bs", w_tail * log10( int_{T/2}^T ||u||^2 / int_{T/2}^T ||u_bs||^2
                                                     + 1 ): no push below backstepping's own
                                                     late state, where E_U would pay for it)
@@ -82,6 +83,8 @@ class FinetuneConfig:
     tail_ref: str = "total"  # "total": late energy / all of backstepping's (log, unbounded
     #                          below); "bs": / backstepping's own late energy, log10(r + 1)
     tail_eps: float = 1e-14
+    tail_from: float = 0.5  # the late window is [tail_from T, T]: at 0.5 its energy is that
+    #                         near T/2; 0.75 sees the slowest closed-loop modes, which set u(T)
     lr_decay_scale: float = 1.0  # the DeepONet-LTI's bank.log_decay steps at lr x this: a
     #                              log-rate, moved by ~lr per Adam step, changes a pole's decay
     #                              by the fraction lr (1500 steps at 3e-5: 4.5 % at most)
@@ -95,6 +98,8 @@ class FinetuneConfig:
         if not (np.isfinite(self.lr_decay_scale) and self.lr_decay_scale > 0):
             raise UserError(f"lr_decay_scale must be a positive number, got "
                             f"{self.lr_decay_scale}")
+        if not 0.0 <= self.tail_from < 1.0:
+            raise UserError(f"tail_from must be in [0, 1), got {self.tail_from}")
         if self.tail_ref not in TAIL_REF:
             raise UserError(f"tail_ref must be one of {', '.join(TAIL_REF)}, got "
                             f"{self.tail_ref!r}")
@@ -164,9 +169,10 @@ def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     ref = trap(U_bs**2)
     E_U2 = trap((U - U_bs) ** 2) / ref
     track = trap((U - jax.lax.stop_gradient(U_obs)) ** 2) / ref
-    late = trap(l2[..., n // 2 :] ** 2)
+    i0 = min(int(fc.tail_from * (n - 1) + 0.5), n - 2)  # n // 2 at 1/2; two samples at least
+    late = trap(l2[..., i0:] ** 2)
     if fc.tail_ref == "bs":  # the late energy against backstepping's own: saturates below it
-        tail = late / trap(l2_bs[..., n // 2 :] ** 2)
+        tail = late / trap(l2_bs[..., i0:] ** 2)
         tail_term = jnp.log10(tail + 1.0)
     else:
         tail = late / trap(l2_bs**2)

@@ -461,6 +461,14 @@ def test_finetune_imitation_terms_are_the_stated_functions_of_E_U():
     r = trap(np.asarray(l2[50:]) ** 2) / trap(np.asarray(l2_bs[50:]) ** 2)
     assert float(aux["tail"]) == pytest.approx(r, rel=1e-9)
     assert float(tot_bs) - E**2 == pytest.approx(0.5 * np.log10(r + 1), rel=1e-6)
+    # tail_from: the window [tail_from T, T]
+    fc = FinetuneConfig(imit="sq", w_tail=0.5, tail_from=0.75)
+    tot_75, aux = _objective(U, l2, U, U_bs, l2, dt, fc)
+    tail = trap(np.asarray(l2[75:]) ** 2) / trap(np.asarray(l2) ** 2)
+    assert float(aux["tail"]) == pytest.approx(tail, rel=1e-9)
+    assert float(tot_75) - E**2 == pytest.approx(0.5 * np.log10(tail), rel=1e-6)
+    with pytest.raises(UserError, match="tail_from"):
+        FinetuneConfig(tail_from=1.0)
     with pytest.raises(UserError, match="tail_ref"):
         FinetuneConfig(tail_ref="late")
     with pytest.raises(UserError, match="imit must be one of"):

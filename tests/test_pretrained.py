@@ -76,6 +76,9 @@ GROUPS = [
     ("paper-05ms", "table1-05ms-lti-lead-finetuned.json", {
         "lti-finetuned": ("paper-05ms-lti-lead-finetuned", "deeponet-lti"),
     }),
+    ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", {
+        "lti-finetuned": ("paper-05ms-lti-floor-finetuned", "deeponet-lti"),
+    }),
 ]
 CASES = [
     pytest.param(cfg, table, role, d, kind,
