@@ -84,7 +84,8 @@ class FinetuneConfig:
     #                          below); "bs": / backstepping's own late energy, log10(r + 1)
     tail_eps: float = 1e-14
     tail_from: float = 0.5  # the late window is [tail_from T, T]: at 0.5 its energy is that
-    #                         near T/2; 0.75 sees the slowest closed-loop modes, which set u(T)
+    #                         near T/2; 0.85 (T = 2) sees the slowest closed-loop modes, which
+    #                         set norm u(T) (pretrained/paper-05ms-lti-floor-finetuned)
     lr_decay_scale: float = 1.0  # the DeepONet-LTI's bank.log_decay steps at lr x this: a
     #                              log-rate, moved by ~lr per Adam step, changes a pole's decay
     #                              by the fraction lr (1500 steps at 3e-5: 4.5 % at most)
