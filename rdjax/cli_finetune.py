@@ -81,13 +81,11 @@ def cmd_finetune(args) -> None:
                         f"(its filter bank), not {loaded.kind.value}")
     projected = args.lti_min_rate is not None
     if projected:
+        from rdjax.cli_train import min_decay_of_rate
         from rdjax.finetune import project_decay_floor
 
-        dt = loaded.dt_sample
-        if not (math.isfinite(args.lti_min_rate) and 0.0 < args.lti_min_rate * dt < 1.0):
-            raise UserError(f"--lti-min-rate must be a positive rate below {1 / dt:g} s^-1 "
-                            f"(one e-fold per sample), got {args.lti_min_rate}")
-        loaded = project_decay_floor(loaded, args.lti_min_rate * dt)
+        loaded = project_decay_floor(loaded, min_decay_of_rate(args.lti_min_rate,
+                                                               loaded.dt_sample))
     fc = _objective_config(args, n_val=lam_v.shape[0], steps=args.steps, batch=args.batch,
                            lr=args.lr, seed=args.seed, detach_plant=args.detach_plant,
                            lr_decay_scale=args.lr_decay_scale)

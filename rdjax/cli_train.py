@@ -64,6 +64,14 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_model_info)
 
 
+def min_decay_of_rate(rate: float, dt: float) -> float:
+    """--lti-min-rate RATE (s^-1) as model.lti_min_decay (per sample of period dt)."""
+    if not (math.isfinite(rate) and 0.0 < rate * dt < 1.0):
+        raise UserError(f"--lti-min-rate must be a positive rate below {1 / dt:g} s^-1 "
+                        f"(one e-fold per sample), got {rate}")
+    return rate * dt
+
+
 def cmd_model_info(args) -> None:
     from rdjax.config import get_config
     from rdjax.model import model_kind, param_counts
@@ -125,10 +133,8 @@ def cmd_train(args) -> None:
         dt = cfg.train.stride * cfg.data.dt_sample
         if args.model != "deeponet-lti":
             raise UserError("--lti-min-rate applies to --model deeponet-lti only")
-        if not (math.isfinite(args.lti_min_rate) and 0.0 < args.lti_min_rate * dt < 1.0):
-            raise UserError(f"--lti-min-rate must be a positive rate below {1 / dt:g} s^-1 "
-                            f"(one e-fold per sample), got {args.lti_min_rate}")
-        cfg = replace(cfg, model=replace(cfg.model, lti_min_decay=args.lti_min_rate * dt))
+        cfg = replace(cfg, model=replace(cfg.model,
+                                         lti_min_decay=min_decay_of_rate(args.lti_min_rate, dt)))
     if args.lti_first_weight is not None:
         if args.model != "deeponet-lti":
             raise UserError("--lti-first-weight applies to --model deeponet-lti only")

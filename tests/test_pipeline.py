@@ -220,6 +220,10 @@ def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
     # rdjax finetune --lti-min-rate projects the bank onto a higher floor and stores it (one
     # step: the warm-up's first learning rate is 0, so the output is the projection itself)
     out = tmp_path / "ft"
+    bad = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--from", tmp_path / "models" /
+                "deeponet-lti-mse", "--lti-min-rate", "1e4", "--out", out, check=False)
+    assert bad.returncode == 2 and "positive rate below 100 s^-1" in bad.stderr, bad.stderr
+    assert not out.exists()
     rdjax("finetune", "--config", "tiny", "--workdir", wd, "--from", tmp_path / "models" /
           "deeponet-lti-mse", "--steps", "1", "--batch", "2", "--T", "0.5", "--n-val", "2",
           "--lti-min-rate", "40", "--lr-decay-scale", "10", "--out", out)
