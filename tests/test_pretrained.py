@@ -275,3 +275,30 @@ def test_lti_certificate_agrees_with_the_simulated_closed_loop():
     l2 = np.asarray(tr.l2)
     grow = np.log(l2[-1] / l2[len(l2) // 2]) / (sim.T / 2)  # over the second second
     assert grow == pytest.approx(rows[10.0]["rate_network"], rel=0.05)
+
+
+@pytest.mark.slow  # 20 s
+def test_floor_projection_probe_moves_the_slow_modes_of_the_committed_model():
+    """experiments/floor_projection.py: the unprojected rows are the committed Table 1 of
+    paper-05ms-lti-lead; the 7 s^-1 floor moves 13 modes and lowers norm u(T) at every nu
+    (README table); an LSTM model or a rate past one e-fold per sample is refused."""
+    d = PRE / "paper-05ms-lti-lead"
+    if not d.exists():
+        pytest.skip("pretrained/paper-05ms-lti-lead is not in this checkout")
+    r = _script("floor_projection.py", d, "--rates", 7)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    table = {row["nu"]: row for row in json.loads((PRE / "table1-05ms-lti-lead.json")
+                                                   .read_text()) if row["controller"] == "lti"}
+    base = {row["nu"]: row for row in rows if row["floor"] is None}
+    proj = {row["nu"]: row for row in rows if row["floor"] == 7.0}
+    assert set(base) == set(proj) == set(table) == {4.3, 6.5, 8.8}
+    for nu, row in base.items():
+        for k in ("l2T", "E_u", "E_U"):
+            assert row[k] == pytest.approx(table[nu][k], rel=1e-3), (nu, k)
+        assert proj[nu]["moved"] == 13
+        assert proj[nu]["l2T"] < 0.2 * row["l2T"], nu
+    bad = _script("floor_projection.py", d, "--rates", 1e4)
+    assert bad.returncode != 0 and "positive rate below 2000 s^-1" in bad.stderr
+    bad = _script("floor_projection.py", PRE / "paper-05ms-mod")
+    assert bad.returncode != 0 and "error:" in bad.stderr
