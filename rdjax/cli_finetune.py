@@ -101,12 +101,9 @@ def cmd_finetune(args) -> None:
         with atomic_dir(out) as tmp:
             save_finetuned(src, tmp, net, hist, fc, config=loaded.config if projected else None)
             if projected:
-                from rdjax.config import to_dict
-                from rdjax.io import atomic_write_json
+                from rdjax.train import write_model_config
 
-                atomic_write_json(tmp / "config.json", {
-                    "model": loaded.kind.value, "loss": loaded.loss.value,
-                    "config": to_dict(loaded.config)})
+                write_model_config(tmp, loaded.kind, loaded.loss, loaded.config)
             elif (src / "config.json").is_file():
                 shutil.copy2(src / "config.json", tmp / "config.json")
 

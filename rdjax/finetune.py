@@ -110,6 +110,8 @@ def decay_step_scale(net, factor: float):
     """optax transform multiplying the updates of the filter bank's log decay rates
     (``bank.log_decay``, the DeepONet-LTI's) by ``factor``; the identity for other networks
     or factor 1."""
+    if factor == 1.0:
+        return optax.identity()
 
     def is_decay(path):
         keys = [getattr(k, "key", getattr(k, "name", None)) for k in path]

@@ -188,6 +188,14 @@ class Sequences(NamedTuple):
     U: np.ndarray  # (N, T)
 
 
+def write_model_config(model_dir, kind: ModelKind, loss: LossKind, cfg: Config) -> None:
+    """A model directory's ``config.json`` (model kind, loss, resolved config), atomically."""
+    from rdjax.io import atomic_write_json
+
+    atomic_write_json(Path(model_dir) / "config.json",
+                      {"model": kind.value, "loss": loss.value, "config": to_dict(cfg)})
+
+
 def target_options(t) -> dict:
     """The ``subsample`` keywords that define a model's targets, from its TrainConfig: every
     caller that builds training sequences for a model passes these, so a new target option
@@ -1030,12 +1038,8 @@ def train_model(
             tr_bs.lam, tr_bs.p, tr_bs.U, n_sensors=cfg.model.n_sensors, dt=dt,
             floor=t_cfg.norm_floor
         )
-    from rdjax.io import atomic_write_json
-
     mdir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(
-        mdir / "config.json", {"model": kind.value, "loss": loss.value, "config": to_dict(cfg)}
-    )
+    write_model_config(mdir, kind, loss, cfg)
     _write_history(hist_path, history)
 
     ntr, nva = normalise(nrm, tr), normalise(nrm, va)
