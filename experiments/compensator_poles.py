@@ -24,11 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.grid import Chebyshev, lagrange_matrix
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam
-from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_jit
-from rdjax.train import apply_operator, observer_operator
+from rdjax.numerics.compensator import apply_operator, observer_operator
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.grid import Chebyshev, lagrange_matrix
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_jit
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--nus", type=float, nargs="+", default=[4.3, 6.5, 8.8])

@@ -30,9 +30,10 @@ import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
 from rdjax.errors import UserError
-from rdjax.evaluate import _norm_IT, table1_cases
-from rdjax.kernels import gains
-from rdjax.simulate import BACKSTEPPING, Feedback, SimConfig, simulate_with_gains
+from rdjax.eval.cases import table1_cases
+from rdjax.eval.metrics import _norm_IT
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import BACKSTEPPING, Feedback, SimConfig, simulate_with_gains
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--nus", type=float, nargs="+", default=[4.3, 6.5, 8.8])
@@ -52,7 +53,7 @@ try:
         raise UserError(f"--v must be a finite non-zero number, got {args.v}")
     loaded = None
     if args.checkpoint:
-        from rdjax.neural import load_neural_controller
+        from rdjax.models.controller import load_neural_controller
 
         loaded = load_neural_controller(args.checkpoint)
         if args.period is not None and abs(args.period - loaded.dt_sample) > 1e-12:

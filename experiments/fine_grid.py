@@ -17,10 +17,11 @@ import jax.numpy as jnp
 
 import rdjax  # noqa: F401  (float64 for the numerics)
 from rdjax.errors import UserError
-from rdjax.evaluate import compare, table1_cases
-from rdjax.kernels import gains
-from rdjax.neural import load_neural_controller
-from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
+from rdjax.eval.cases import table1_cases
+from rdjax.eval.metrics import compare
+from rdjax.models.controller import load_neural_controller
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
 ap = argparse.ArgumentParser()
 ap.add_argument("models", nargs="+", help="DeepONet-LSTM or DeepONet-LTI model directories")

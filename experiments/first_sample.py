@@ -24,11 +24,11 @@ from typing import Any
 import jax.numpy as jnp
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.data import validate
+from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
-from rdjax.evaluate import evaluate_cases, table1_cases
-from rdjax.neural import load_neural_controller
-from rdjax.simulate import Feedback
+from rdjax.eval.cases import evaluate_cases, table1_cases
+from rdjax.models.controller import load_neural_controller
+from rdjax.numerics.simulate import Feedback
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +57,7 @@ try:
 except UserError as e:
     sys.exit(f"error: {e}")
 cfg = ld.config
-sim = validate(cfg.data)
+sim = sim_config(cfg.data)
 lams, u0s = table1_cases(sim.x, cfg.eval.nus)
 ctrls = {f"c={c:g}": (FirstScaled(ld.controller, float(c)), ld.control_every(sim.dt_sample))
          for c in args.c}

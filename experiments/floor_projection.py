@@ -21,13 +21,12 @@ import sys
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.cli_train import min_decay_of_rate
-from rdjax.data import validate
+from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
-from rdjax.evaluate import evaluate_cases, table1_cases
-from rdjax.finetune import project_decay_floor
-from rdjax.model import merge
-from rdjax.neural import load_neural_controller
+from rdjax.eval.cases import evaluate_cases, table1_cases
+from rdjax.learn.finetune import project_decay_floor
+from rdjax.models.controller import load_neural_controller
+from rdjax.models.registry import merge, min_decay_of_rate
 
 ap = argparse.ArgumentParser()
 ap.add_argument("checkpoint", help="a DeepONet-LTI model directory")
@@ -40,7 +39,7 @@ try:
 except UserError as e:
     sys.exit(f"error: {e}")
 cfg = ld.config
-sim = validate(cfg.data)
+sim = sim_config(cfg.data)
 lams, u0s = table1_cases(sim.x, cfg.eval.nus)
 every = ld.control_every(sim.dt_sample)
 

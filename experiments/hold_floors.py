@@ -27,9 +27,9 @@ import argparse
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.digital import DigitalBackstepping
-from rdjax.evaluate import evaluate_cases, table1_cases
-from rdjax.simulate import SAMPLED_BACKSTEPPING, SimConfig
+from rdjax.eval.cases import evaluate_cases, table1_cases
+from rdjax.numerics.digital import DigitalBackstepping
+from rdjax.numerics.simulate import SAMPLED_BACKSTEPPING, SimConfig
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--periods", type=float, nargs="+", default=[1e-3, 5e-4, 2.5e-4],

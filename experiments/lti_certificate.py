@@ -26,13 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.certify import closed_loop_matrix, decay_rate, plant_rate
-from rdjax.data import load_split, sim_config
+from rdjax.data.sampling import sim_config
+from rdjax.data.store import load_split
 from rdjax.errors import UserError
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam
-from rdjax.neural import load_neural_controller
-from rdjax.simulate import Feedback, build_propagator
+from rdjax.eval.certify import closed_loop_matrix, decay_rate, plant_rate
+from rdjax.models.controller import load_neural_controller
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import Feedback, build_propagator
 
 ap = argparse.ArgumentParser()
 ap.add_argument("model", help="a deeponet-lti model directory")

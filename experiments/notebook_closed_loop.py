@@ -19,11 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import rdjax  # noqa: F401  (enables float64 for the numerics)
-from rdjax.evaluate import compare
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam
-from rdjax.neural import load_neural_controller
-from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
+from rdjax.eval.metrics import compare
+from rdjax.models.controller import load_neural_controller
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
 ap = argparse.ArgumentParser()
 ap.add_argument("model", nargs="?", default="runs/quick/models/deeponet-lstm-mod")

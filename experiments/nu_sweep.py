@@ -22,10 +22,10 @@ import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
 from rdjax.config import get_config
-from rdjax.data import sim_config
+from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
-from rdjax.evaluate import evaluate_cases, table1_cases
-from rdjax.neural import load_neural_controller
+from rdjax.eval.cases import evaluate_cases, table1_cases
+from rdjax.models.controller import load_neural_controller
 
 ap = argparse.ArgumentParser()
 ap.add_argument("models", nargs="+", help="DeepONet-LSTM or DeepONet-LTI model directories")
@@ -73,7 +73,7 @@ for m in args.models:
 
 # %%
 if args.plot:
-    from rdjax.plots import plt, save
+    from rdjax.eval.plots import plt, save
 
     fig, axes = plt.subplots(1, len(args.centres), figsize=(4 * len(args.centres), 3.2),
                              sharey=True)

@@ -1,16 +1,24 @@
-"""Frozen, typed configuration trees with named presets (``quick``, ``paper``).
+"""Frozen, typed configuration trees with named presets (``quick``, ``paper``, ...).
 
 The resolved config is written beside every artefact (data set, checkpoint, metrics) as JSON
-and checked by whatever reads the artefact back (see ``check_matches``).
+and checked by whatever reads the artefact back (see ``check_matches``).  Every stage's options
+live here: data, model, train, eval, finetune, dagger and the kernel operator.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 from rdjax.errors import UserError
+
+
+def _positive_int(name: str, v) -> None:
+    if isinstance(v, bool) or not (isinstance(v, int) and v >= 1):
+        raise UserError(f"{name} must be an integer >= 1, got {v!r}")
+
 
 
 @dataclass(frozen=True)
@@ -33,6 +41,28 @@ class DataConfig:
     split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train / val / test, by lam
     chunk_lam: int = 100  # lam per simulation chunk (bounds memory)
 
+    def __post_init__(self):
+        # the grid, resolution, horizon and period are checked by the simulator config they
+        # make (rdjax.data.sampling.sim_config -> rdjax.numerics.simulate.SimConfig)
+        for name in ("n_lam", "n_ic", "chunk_lam"):
+            _positive_int(f"data.{name}", getattr(self, name))
+        if not (isinstance(self.ic_modes, int) and 1 <= self.ic_modes < self.nx - 1):
+            raise UserError(f"data.ic_modes must be an integer in [1, nx-2], got "
+                            f"{self.ic_modes!r}")
+        for name in ("nu_min", "nu_max", "amplitude", "ic_decay", "ic_norm_min", "ic_norm_max"):
+            if not math.isfinite(getattr(self, name)):
+                raise UserError(f"data.{name} must be finite, got {getattr(self, name)!r}")
+        if self.nu_min > self.nu_max:
+            raise UserError(f"data.nu_min={self.nu_min} exceeds data.nu_max={self.nu_max}")
+        if not (0 < self.ic_norm_min <= self.ic_norm_max):
+            raise UserError(f"need 0 < ic_norm_min <= ic_norm_max, got {self.ic_norm_min}, "
+                            f"{self.ic_norm_max}")
+        fr = tuple(self.split)
+        if len(fr) != 3 or not all(math.isfinite(f) and f >= 0 for f in fr) or fr[0] <= 0:
+            raise UserError(f"data.split must be 3 fractions >= 0 (train > 0), got {fr!r}")
+        if abs(sum(fr) - 1.0) > 1e-9:
+            raise UserError(f"data.split fractions must sum to 1, got {fr!r} (sum {sum(fr)})")
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -47,14 +77,30 @@ class ModelConfig:
     lstm_hidden: int = 64  # LSTM hidden units; DeepONet-LTI: the number of complex modes
     q_width: int = 128  # output net Q hidden width
     q_depth: int = 1  # hidden layers of Q
-    zero_preserving: bool = True  # p = 0 -> U = 0 exactly (rdjax.model.LSTMCell); False: the
-    #                               paper's unconstrained LSTM
+    zero_preserving: bool = True  # p = 0 -> U = 0 exactly (rdjax.models.layers.LSTMCell);
+    #                               False: the paper's unconstrained LSTM
     lti_min_decay: float = 1e-4  # DeepONet-LTI: every mode decays at least this much per
     #                              sample (|mu_k| <= exp(-lti_min_decay)); `rdjax train
     #                              --lti-min-rate` sets it in s^-1
     lti_first_weight: float = 1.0  # DeepONet-LTI: the weight of the first sample p_0 in its
     #                                convolution; 0.5 is the trapezoid rule's for a history
-    #                                that starts at t = 0 (rdjax.model.DeepONetLTI)
+    #                                that starts at t = 0 (rdjax.models.networks.DeepONetLTI)
+
+    def __post_init__(self):
+        for name in ("n_sensors", "width", "m", "d_lam", "lstm_hidden", "q_width"):
+            _positive_int(f"model.{name}", getattr(self, name))
+        for name in ("depth", "embed_depth", "q_depth"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise UserError(f"model.{name} must be a non-negative integer, got {v!r}")
+        if not (isinstance(self.lti_min_decay, float) and 0.0 < self.lti_min_decay < 1.0):
+            raise UserError(f"model.lti_min_decay must be a number in (0, 1) (per sample), got "
+                            f"{self.lti_min_decay!r}")
+        if not (isinstance(self.lti_first_weight, float) and 0.0 <= self.lti_first_weight <= 1.0):
+            raise UserError(f"model.lti_first_weight must be a number in [0, 1], got "
+                            f"{self.lti_first_weight!r}")
+        if self.n_sensors < 2:
+            raise UserError(f"model.n_sensors must be >= 2, got {self.n_sensors}")
 
 
 @dataclass(frozen=True)
@@ -69,16 +115,16 @@ class TrainConfig:
     alpha: float = 5e-3  # modified loss weights (used when loss == "mod")
     beta: float = 1e-7
     stride: int = 2  # controller sample period = stride * data dt_sample
-    norm_floor: float = 1.0  # time weight of the normaliser (rdjax.train); 1 = paper's plain
+    norm_floor: float = 1.0  # time weight (rdjax.models.normaliser); 1 = the paper's plain
     hold_mean: bool = True  # targets: mean of U over each hold interval (False: U(t_j))
     lead: float = 0.0  # > 0: targets U(t_j + lead * dt) (linear interpolation of the data),
     #                    in place of hold_mean; 0.5 compensates the zero-order hold's half-sample
-    #                    lag (rdjax.train.subsample)
+    #                    lag (rdjax.data.sequences.subsample)
     mix_prob: float = 0.0  # probability a training sequence is replaced by a random
     #                        combination of the sequences sharing its lam (exact: p -> U is linear)
     scale_max: float = 1.0  # > 1: each training sequence (p, U) times c, log c ~ U[-log s, log s]
     #                         (exact for the linear operator; teaches amplitude equivariance)
-    excite_per_lam: int = 0  # extra disturbed closed loops per training lam (rdjax.train)
+    excite_per_lam: int = 0  # extra disturbed closed loops per training lam (rdjax.data.excitation)
     excite_sigma: tuple[float, float] = (0.1, 3.0)  # disturbance amplitude range (units of U)
     excite_decay_max: float = 8.0  # disturbance envelope e^{-r t}, r ~ U[0, this]
     early_weight: float = 0.0  # L_U sample weights 1 + early_weight exp(-t / early_tau)
@@ -90,15 +136,129 @@ class TrainConfig:
     full_every: int = 4  # every n-th optimiser step uses whole sequences, the others ...
     prefix_frac: float = 0.125  # ... their first prefix_frac of the horizon (from t = 0)
     cl_val_every: int = 5  # > 0: every this many epochs run val cases in closed loop and keep
-    cl_val_cases: int = 16  # the best on that score (rdjax.train.closed_loop_score)
+    cl_val_cases: int = 16  # the best on that score (rdjax.eval.metrics.closed_loop_score)
     ckpt_seconds: float = 30.0  # write checkpoints at most this often (and at the end / on exit)
     seed: int = 0
+
+    def __post_init__(self):
+        for name in ("epochs", "batch_size", "stride", "full_every"):
+            _positive_int(f"train.{name}", getattr(self, name))
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise UserError(f"train.lr must be a positive number, got {self.lr!r}")
+        if not (math.isfinite(self.lead) and 0.0 <= self.lead <= 1.0):
+            raise UserError(f"train.lead must be in [0, 1] (a fraction of the sample period), "
+                            f"got {self.lead!r}")
+        if not (math.isfinite(self.late_rate) and self.late_rate >= 0):
+            raise UserError(f"train.late_rate must be a rate >= 0 in s^-1, got {self.late_rate!r}")
+        if not (math.isfinite(self.scale_max) and self.scale_max >= 1.0):
+            raise UserError(f"train.scale_max must be a number >= 1, got {self.scale_max!r}")
+        if not (0 < self.norm_floor <= 1):
+            raise UserError(f"train.norm_floor must be in (0, 1], got {self.norm_floor}")
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     nus: tuple[float, ...] = (4.3, 6.5, 8.8)
     max_test: int = 1000  # cap on held-out test trajectories evaluated in closed loop
+
+
+IMIT = ("sq", "abs", "log")  # the imitation terms I(E_U) (rdjax.learn.finetune_objective)
+TAIL_REF = ("total", "bs")  # what the late state energy is measured against
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Closed-loop fine-tuning through the differentiable simulator (rdjax.learn.finetune)."""
+
+    steps: int = 300
+    batch: int = 16
+    lr: float = 3e-5  # 2e-4 destabilised the quick model within 20 steps (val x170)
+    clip_norm: float = 1.0
+    w_imit: float = 1.0
+    imit: str = "sq"  # I(E_U): "sq" E_U^2, "abs" E_U, "log" log10 E_U^2
+    w_track: float = 0.0
+    w_tail: float = 2e-3
+    w_effort: float = 0.0
+    w_sup: float = 0.0  # supervised (teacher-forced) term on the data stage's sequences
+    detach_plant: bool = False  # the network sees stop_gradient(p): no gradient through the
+    #                             plant (DAgger: teacher-forced on its own closed loop's p)
+    tail_ref: str = "total"  # "total": late energy / all of backstepping's (log, unbounded
+    #                          below); "bs": / backstepping's own late energy, log10(r + 1)
+    tail_eps: float = 1e-14
+    tail_from: float = 0.5  # the late window is [tail_from T, T]: at 0.5 its energy is that
+    #                         near T/2; 0.85 (T = 2) sees the slowest closed-loop modes, which
+    #                         set norm u(T) (pretrained/paper-05ms-lti-floor-finetuned)
+    lr_decay_scale: float = 1.0  # the DeepONet-LTI's bank.log_decay steps at lr x this: a
+    #                              log-rate, moved by ~lr per Adam step, changes a pole's decay
+    #                              by the fraction lr (1500 steps at 3e-5: 4.5 % at most)
+    val_every: int = 25
+    n_val: int = 48
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("steps", "batch", "val_every", "n_val"):
+            _positive_int(f"finetune.{name}", getattr(self, name))
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise UserError(f"finetune.lr must be a positive number, got {self.lr!r}")
+        for name in ("w_imit", "w_track", "w_tail", "w_effort", "w_sup"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise UserError(f"finetune.{name} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise UserError(f"finetune.seed must be an integer >= 0, got {self.seed!r}")
+        if self.imit not in IMIT:
+            raise UserError(f"imit must be one of {', '.join(IMIT)}, got {self.imit!r}")
+        if not (math.isfinite(self.lr_decay_scale) and self.lr_decay_scale > 0):
+            raise UserError(f"lr_decay_scale must be a positive number, got "
+                            f"{self.lr_decay_scale}")
+        if not 0.0 <= self.tail_from < 1.0:
+            raise UserError(f"tail_from must be in [0, 1), got {self.tail_from}")
+        if self.tail_ref not in TAIL_REF:
+            raise UserError(f"tail_ref must be one of {', '.join(TAIL_REF)}, got "
+                            f"{self.tail_ref!r}")
+
+
+@dataclass(frozen=True)
+class KernelOperatorConfig:
+    """The kernel-operator baseline lam -> (k1, g1) (rdjax.models.kernel_operator)."""
+
+    nx: int = 101
+    n_sensors: int = 101
+    width: int = 128
+    depth: int = 3
+    m: int = 64
+    epochs: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-3
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("nx", "n_sensors", "width", "depth", "m", "epochs", "batch_size"):
+            _positive_int(f"kernel_op.{name}", getattr(self, name))
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise UserError(f"kernel_op.lr must be a positive number, got {self.lr!r}")
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """Dataset aggregation on the network's own closed loops (rdjax.learn.dagger)."""
+
+    rounds: int = 2
+    epochs: int = 4  # training epochs per round
+    lr: float = 3e-5  # peak learning rate of each round (1e-4 gave no gain on the paper model)
+    cl_cases: int = 64  # validation closed loops for the selection score
+    max_growth: float = 5.0  # drop rollouts with max|p| (or max|label|) beyond this x
+    #                          backstepping's on the same case
+    chunk: int = 250  # closed loops per jitted batch
+
+    def __post_init__(self):
+        for name in ("rounds", "epochs", "cl_cases", "chunk"):
+            _positive_int(f"dagger.{name}", getattr(self, name))
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise UserError(f"dagger.lr must be a positive number, got {self.lr!r}")
+        if not (math.isfinite(self.max_growth) and self.max_growth > 0):
+            raise UserError(f"dagger.max_growth must be a positive number, got "
+                            f"{self.max_growth!r}")
 
 
 @dataclass(frozen=True)
@@ -109,6 +269,9 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
+    kernel_op: KernelOperatorConfig = field(default_factory=KernelOperatorConfig)
 
 
 PRESETS: dict[str, Config] = {
@@ -141,19 +304,6 @@ PRESETS: dict[str, Config] = {
 }
 
 
-def config_help() -> str:
-    """The --config help text of every command."""
-    return "config preset: " + ", ".join(
-        f"{n} (default)" if n == "quick" else n for n in sorted(PRESETS))
-
-
-def add_run_args(parser, *, workdir: bool = True) -> None:
-    """The --config (and --workdir) options every stage command shares."""
-    parser.add_argument("--config", default="quick", help=config_help())
-    if workdir:
-        parser.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
-
-
 def get_config(name: str) -> Config:
     try:
         return PRESETS[name]
@@ -165,20 +315,13 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def _from(cls, d: dict):
-    kw = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in d:
-            continue
-        v = d[f.name]
-        if dataclasses.is_dataclass(f.type if isinstance(f.type, type) else None):
-            v = _from(f.type, v)
-        kw[f.name] = v
-    return cls(**kw)
+SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig,
+            "finetune": FinetuneConfig, "dagger": DaggerConfig, "kernel_op": KernelOperatorConfig}
 
 
 def from_dict(d: dict) -> Config:
-    sub = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
+    """The Config of a stored dict (a section or field missing there takes its default)."""
+    sub = SECTIONS
     kw = {k: v for k, v in d.items() if k not in sub}
     for k, cls in sub.items():
         if k in d:

@@ -6,15 +6,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rdjax.certify import closed_loop_matrix, decay_rate, iterate
 from rdjax.config import get_config, replace
 from rdjax.errors import UserError
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam
-from rdjax.model import ModelKind, init_params
-from rdjax.neural import LoadedController, neural_controller
-from rdjax.simulate import SimConfig, simulate_with_gains
-from rdjax.train import fit_normaliser
+from rdjax.eval.certify import closed_loop_matrix, decay_rate, iterate
+from rdjax.models.controller import LoadedController, neural_controller
+from rdjax.models.normaliser import fit_normaliser
+from rdjax.models.registry import ModelKind, init_params
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import SimConfig, simulate_with_gains
 
 CFG = get_config("tiny")
 DT = CFG.train.stride * CFG.data.dt_sample
@@ -84,8 +84,8 @@ def test_a_silent_controller_leaves_the_plant_and_filter_spectra(nu):
     plant's."""
     from flax import nnx
 
-    from rdjax.certify import plant_rate
-    from rdjax.grid import Chebyshev, lagrange_matrix
+    from rdjax.eval.certify import plant_rate
+    from rdjax.numerics.grid import Chebyshev, lagrange_matrix
 
     ld = _loaded()
     last = _last_layer(ld)

@@ -6,11 +6,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from rdjax.config import get_config, replace
-from rdjax.dagger import DaggerConfig, make_labeller, on_policy_sequences
-from rdjax.data import load_split, make_dataset
-from rdjax.simulate import BACKSTEPPING, OPEN_LOOP
-from rdjax.train import map_chunks, subsample
+from rdjax.config import DaggerConfig, get_config, replace
+from rdjax.data.generate import make_dataset
+from rdjax.data.sequences import map_chunks, subsample
+from rdjax.data.store import load_split
+from rdjax.learn.dagger import make_labeller, on_policy_sequences
+from rdjax.numerics.simulate import BACKSTEPPING, OPEN_LOOP
 
 CFG = get_config("tiny")
 
@@ -60,10 +61,10 @@ def test_digital_backstepping_converges_to_backstepping_at_first_order():
     measurement noise reaches it, unlike backstepping's continuous observer."""
     import jax.numpy as jnp
 
-    from rdjax.digital import DigitalBackstepping
-    from rdjax.lam import chebyshev_lam
-    from rdjax.robustness import NoisyController
-    from rdjax.simulate import SimConfig, simulate_jit
+    from rdjax.eval.robustness import NoisyController
+    from rdjax.numerics.digital import DigitalBackstepping
+    from rdjax.numerics.families import chebyshev_lam
+    from rdjax.numerics.simulate import SimConfig, simulate_jit
 
     x = np.linspace(0, 1, 101)
     lam = chebyshev_lam(6.5, x)
@@ -96,7 +97,7 @@ def test_a_dagger_model_can_seed_another_round_but_not_a_resume():
     """DAgger stores cl_val_every=1: how checkpoints were selected, not what was trained."""
     from rdjax.config import to_dict
     from rdjax.errors import UserError
-    from rdjax.train import check_config
+    from rdjax.models.checkpoint import check_config
 
     stored = to_dict(replace(CFG, train=replace(CFG.train, cl_val_every=1, lr=3e-5)))
     check_config(stored, CFG, what="m", resume=False)

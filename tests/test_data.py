@@ -15,17 +15,12 @@ import pytest
 
 from rdjax.cli import main
 from rdjax.config import get_config, replace
-from rdjax.data import (
-    SPLITS,
-    initial_condition,
-    load_meta,
-    load_split,
-    make_dataset,
-    sample_inputs,
-)
+from rdjax.data.generate import make_dataset
+from rdjax.data.sampling import initial_condition, sample_inputs
+from rdjax.data.store import SPLITS, load_meta, load_split
 from rdjax.errors import UserError
-from rdjax.lam import chebyshev_lam
-from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_jit
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_jit
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = get_config("tiny")

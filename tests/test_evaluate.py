@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from rdjax.cli_eval import bands_markdown
-from rdjax.evaluate import Metrics, band_edges, band_stats, summary_stats
+from rdjax.eval.metrics import Metrics, band_edges, band_stats, summary_stats
+from rdjax.eval.report import bands_markdown
 
 
 def _metrics(E_U, l2T):
@@ -60,7 +60,7 @@ def test_bands_markdown_has_a_row_per_band_and_a_column_per_controller():
 
 
 def test_eval_outputs_are_staged_stale_ones_removed_and_a_failure_changes_nothing(tmp_path):
-    from rdjax.cli_eval import EVAL_FILES, _staged
+    from rdjax.eval.report import EVAL_FILES, _staged
 
     final = tmp_path / "eval"
     final.mkdir()
@@ -82,8 +82,8 @@ def test_eval_outputs_are_staged_stale_ones_removed_and_a_failure_changes_nothin
 
 
 def test_checkpoint_roles_from_names_and_a_repeated_role_is_refused(tmp_path):
-    from rdjax.cli_eval import _role_of, load_controllers
     from rdjax.errors import UserError
+    from rdjax.eval.controllers import _role_of, load_controllers
 
     assert _role_of("runs/quick/models/deeponet-lstm-mse")[0] == "mse"
     assert _role_of("runs/quick/models/deeponet-mse")[0] == "deeponet"  # the ablation, mse

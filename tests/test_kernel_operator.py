@@ -6,17 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rdjax.cli_kernel_op import load_checked, relative_errors
+from rdjax.config import KernelOperatorConfig
 from rdjax.errors import UserError
-from rdjax.kernel_operator import (
-    KernelOperatorConfig,
-    load_kernel_operator,
-    save_kernel_operator,
-    train_kernel_operator,
-)
-from rdjax.kernels import gains_batch
-from rdjax.lam import chebyshev_lam
-from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
+from rdjax.learn.kernel_operator import relative_errors, train_kernel_operator
+from rdjax.models.kernel_operator import load_checked, load_kernel_operator, save_kernel_operator
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.kernels import gains_batch
+from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
 X = np.linspace(0.0, 1.0, 101)
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.special import i1, jv
 
-from rdjax.kernels import (
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.kernels import (
     KernelConfig,
     control_gain,
     control_kernel,
@@ -15,7 +16,6 @@ from rdjax.kernels import (
     observer_gain,
     observer_kernel,
 )
-from rdjax.lam import chebyshev_lam
 
 X = np.linspace(0.0, 1.0, 101)
 

@@ -12,14 +12,8 @@ from flax import nnx
 from rdjax.cli import main
 from rdjax.config import ModelConfig, get_config
 from rdjax.errors import UserError
-from rdjax.model import (
-    ModelKind,
-    build_model,
-    model_kind,
-    param_counts,
-    sensor_matrix,
-    split,
-)
+from rdjax.models.layers import sensor_matrix
+from rdjax.models.registry import ModelKind, build_model, model_kind, param_counts, split
 
 SMALL = ModelConfig(n_sensors=11, width=12, depth=2, m=6, embed_depth=1, d_lam=5,
                     lstm_hidden=7, q_width=9, q_depth=1, zero_preserving=False)

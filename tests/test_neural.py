@@ -5,17 +5,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import rdjax.train as T
 from flax import nnx
 
-import rdjax.train as T
 from rdjax.cli import main
 from rdjax.config import get_config, replace
 from rdjax.errors import UserError
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam
-from rdjax.model import ModelKind, init_params
-from rdjax.neural import NeuralController, load_neural_controller, neural_controller
-from rdjax.simulate import SimConfig, simulate_with_gains
+from rdjax.models.controller import NeuralController, load_neural_controller, neural_controller
+from rdjax.models.registry import ModelKind, init_params
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import SimConfig, simulate_with_gains
 
 CFG = get_config("tiny")
 X = np.linspace(0, 1, CFG.data.nx)
@@ -194,7 +194,7 @@ def test_params_are_a_pure_pytree():
 
 def _backstepping_sequences(lams, u0s, T=0.2):
     """(lam, p, U) of backstepping runs sampled at the controller's period DT."""
-    from rdjax.simulate import BACKSTEPPING
+    from rdjax.numerics.simulate import BACKSTEPPING
 
     sim = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=T, dt_sample=DT)
     out = [simulate_with_gains(lam, *gains(lam), u0, cfg=sim, controller=BACKSTEPPING)
@@ -206,7 +206,7 @@ def _backstepping_sequences(lams, u0s, T=0.2):
 def _loaded(ctrl, params):
     from pathlib import Path
 
-    from rdjax.neural import LoadedController
+    from rdjax.models.controller import LoadedController
 
     return LoadedController(ctrl, params, DT, CFG.data.nx, CFG, ctrl.kind, None,
                             CFG.train.stride, 0, Path("."))
@@ -216,7 +216,8 @@ def _finetune_untrained(sup=False, kind=ModelKind.DEEPONET_LSTM, **objective):
     """30 fine-tuning steps of an untrained tiny network on nu near 8.8 (open-loop stable);
     returns the validation history.  ``sup``: the recorded backstepping sequences of the same
     cases feed the supervised term."""
-    from rdjax.finetune import FinetuneConfig, finetune
+    from rdjax.config import FinetuneConfig
+    from rdjax.learn.finetune import finetune
 
     ld = _loaded(*_controller(kind))
     sim = SimConfig(nx=CFG.data.nx, n_cheb=CFG.data.n_cheb, T=0.2, dt_sample=CFG.data.dt_sample)
@@ -240,7 +241,8 @@ def test_finetune_stops_on_a_non_finite_objective_and_hands_back_the_best_networ
     the starting one) and the history up to the stop, for the caller to keep."""
     import optax
 
-    from rdjax.finetune import FinetuneConfig, NonFiniteObjective, finetune
+    from rdjax.config import FinetuneConfig
+    from rdjax.learn.finetune import NonFiniteObjective, finetune
 
     ctrl, params = _controller()
     ld = _loaded(ctrl, params)
@@ -264,8 +266,8 @@ def test_decay_floor_projection_keeps_faster_poles_and_lifts_slower_ones():
     """project_decay_floor: the modes already faster than the new floor keep their poles, the
     slower ones sit on it, the config carries it, and lowering the floor changes no pole; an
     LSTM network is refused."""
-    from rdjax.finetune import FLOOR_EPS, project_decay_floor
-    from rdjax.model import merge
+    from rdjax.learn.finetune import FLOOR_EPS, project_decay_floor
+    from rdjax.models.registry import merge
 
     ld = _loaded(*_controller(ModelKind.DEEPONET_LTI))
     poles = lambda l: np.asarray(merge(l.controller.graphdef, l.params["net"]).bank.poles()[0])
@@ -299,7 +301,8 @@ def test_decay_scale_multiplies_only_the_bank_log_decay_steps():
     """With lr_decay_scale = 10 the optimiser's updates of bank.log_decay are exactly 10 x
     those with 1 (same gradients, every step), and every other weight's are the same; an LSTM
     network (no bank) is untouched; a scale <= 0 is refused."""
-    from rdjax.finetune import FinetuneConfig, make_optimizer
+    from rdjax.config import FinetuneConfig
+    from rdjax.learn.finetune import make_optimizer
 
     net = _controller(ModelKind.DEEPONET_LTI)[1]["net"]
     grads = [jax.tree.map(lambda a, i=i: jnp.sin(jnp.arange(a.size, dtype=a.dtype) + i)
@@ -361,7 +364,9 @@ def test_on_policy_tracking_finetune_lowers_its_objective():
 def test_supervised_term_is_the_teacher_forced_relative_error():
     """w_sup I(E_tf) with E_tf = ||predict(lam, p) - U|| / ||U|| per recorded sequence, the
     network's sequence path in physical units; refused without sequences."""
-    from rdjax.finetune import FinetuneConfig, finetune, make_supervised_loss
+    from rdjax.config import FinetuneConfig
+    from rdjax.learn.finetune import finetune
+    from rdjax.learn.finetune_objective import make_supervised_loss
 
     ctrl, params = _controller()
     lams = np.asarray(chebyshev_lam(jnp.asarray([4.5, 6.5, 8.8]), X))
@@ -384,8 +389,8 @@ def test_supervised_term_is_the_teacher_forced_relative_error():
 def test_single_mode_cases_keep_the_norm_on_one_mode():
     """--single-mode F adds round(F N) cases: a training lam, u0 one sine mode carrying its
     case's L2 norm, mode 1 the most frequent (P(k) ~ k^-decay); F < 0 is refused."""
-    from rdjax.data import initial_condition
-    from rdjax.finetune import single_mode_cases
+    from rdjax.data.sampling import initial_condition
+    from rdjax.learn.finetune import single_mode_cases
 
     rng = np.random.default_rng(1)
     lams = rng.normal(size=(40, 11))
@@ -409,7 +414,7 @@ def test_single_mode_cases_keep_the_norm_on_one_mode():
 def test_blend_interpolates_every_weight_and_refuses_other_networks():
     """blend(a, b, alpha) = (1 - alpha) a + alpha b leaf by leaf, in the leaves' dtype; a
     network of another structure is refused."""
-    from rdjax.finetune import blend
+    from rdjax.learn.finetune import blend
 
     (_, pa), (_, pb) = _controller(seed=0), _controller(seed=1)
     a, b = pa["net"], pb["net"]
@@ -435,8 +440,9 @@ def test_supervised_finetune_lowers_the_teacher_forced_error():
 def test_finetune_imitation_terms_are_the_stated_functions_of_E_U():
     """I(E_U) is E_U^2, E_U or log10 E_U^2 of the same trapezoid E_U, and the tail term is
     added unchanged; an unknown choice is refused."""
+    from rdjax.config import FinetuneConfig
     from rdjax.errors import UserError
-    from rdjax.finetune import FinetuneConfig, _objective
+    from rdjax.learn.finetune_objective import _objective
 
     t = np.linspace(0.0, 1.0, 101)
     U_bs = jnp.asarray(np.exp(-5 * t) * 3.0)
@@ -478,7 +484,7 @@ def test_finetune_imitation_terms_are_the_stated_functions_of_E_U():
 def test_eval_roles_take_only_their_kind_of_model(trained, tmp_path):
     """An LSTM given the role lti (or an LTI given mod) would be labelled as the other model in
     every table and figure: refused with the role to use instead."""
-    from rdjax.cli_eval import load_controllers
+    from rdjax.eval.controllers import load_controllers
 
     with pytest.raises(UserError, match="holds a deeponet-lstm model, not a deeponet-lti one"):
         load_controllers(tmp_path, [f"lti={trained['deeponet-lstm']}"])

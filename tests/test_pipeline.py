@@ -62,7 +62,7 @@ def test_eval_writes_table_stats_figures_report(run_dir):
     assert stats["backstepping"]["E_U_max"] == 0.0
     # T = 0.5 s: whether backstepping is below 1e-2 yet is the data set's own record
     from rdjax.config import get_config
-    from rdjax.data import load_split
+    from rdjax.data.store import load_split
 
     ts = load_split(wd, get_config("tiny"), "test")
     n = stats["backstepping"]["n"]
@@ -101,8 +101,8 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     hist = [json.loads(line) for line in (out / "finetune_history.jsonl").read_text().splitlines()]
     assert hist[0]["step"] == 0 and hist[-1]["step"] == 2
     assert all(np.isfinite(h["val"]) and 0 < h["val_E_tf_median"] for h in hist)
-    from rdjax.neural import load_neural_controller
-    from rdjax.train import find_checkpoint_root, read_meta
+    from rdjax.models.checkpoint import find_checkpoint_root, read_meta
+    from rdjax.models.controller import load_neural_controller
 
     # the validation set: the first --n-val val cases plus as many single-mode ones
     meta, _ = read_meta(find_checkpoint_root(out), "best")
@@ -162,10 +162,10 @@ def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
     model of the other kind or of another network config."""
     import jax
 
-    from rdjax.cli_train import init_from
     from rdjax.config import get_config
     from rdjax.errors import UserError
-    from rdjax.train import load_trained
+    from rdjax.learn.supervised import init_from
+    from rdjax.models.checkpoint import load_trained
 
     wd, _ = run_dir
     (tmp_path / "data").symlink_to(wd / "data")
@@ -196,8 +196,8 @@ def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
     """--lti-min-rate becomes model.lti_min_decay (rate x period) and bounds every mode (and
     in rdjax finetune projects a trained bank onto a higher floor);
     --lti-first-weight is stored; both are refused for another model or out of range."""
-    from rdjax.model import merge
-    from rdjax.train import find_checkpoint_root, load_trained, read_meta
+    from rdjax.models.checkpoint import find_checkpoint_root, load_trained, read_meta
+    from rdjax.models.registry import merge
 
     wd, _ = run_dir
     (tmp_path / "data").symlink_to(wd / "data")
@@ -255,7 +255,7 @@ def test_dagger_writes_the_best_of_source_and_rounds(run_dir, tmp_path):
     # the aggregate grows by the kept rollouts of each round
     assert rounds[2]["n_train"] == rounds[1]["n_train"] + rounds[2]["rollouts_kept"]
     assert "DAgger: 2 rounds" in r.stdout and not (out / "rounds").exists()
-    from rdjax.neural import load_neural_controller
+    from rdjax.models.controller import load_neural_controller
 
     ld = load_neural_controller(out, kind="neural")
     src = load_neural_controller(wd / "models" / "deeponet-lstm-mod", kind="neural")
@@ -279,7 +279,7 @@ def test_closed_loop_selection_cases_include_the_amplitude_range(run_dir):
     from dataclasses import replace
 
     from rdjax.config import get_config
-    from rdjax.train import load_closed_loop_cases
+    from rdjax.data.sequences import load_closed_loop_cases
 
     wd, _ = run_dir
     cfg = get_config("tiny")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from rdjax.config import get_config
-from rdjax.data import validate
-from rdjax.evaluate import evaluate_cases, table1_cases
-from rdjax.neural import load_neural_controller
+from rdjax.data.sampling import sim_config
+from rdjax.eval.cases import evaluate_cases, table1_cases
+from rdjax.models.controller import load_neural_controller
 
 PRE = Path(__file__).resolve().parents[1] / "pretrained"
 
@@ -104,7 +104,7 @@ def test_pretrained_reproduces_table1(config, table, role, dirname, kind):
     rows = [r for r in json.loads((PRE / table).read_text()) if r["controller"] == role]
     assert len(rows) == 3, f"{table} should hold the three Table 1 cases of {role}"
     cfg = get_config(config)
-    sim = validate(cfg.data)
+    sim = sim_config(cfg.data)
     ld = load_neural_controller(PRE / dirname, kind=kind)
     every = ld.control_every(sim.dt_sample)
     nus = [r["nu"] for r in rows]
@@ -253,9 +253,9 @@ def test_lti_certificate_agrees_with_the_simulated_closed_loop():
     the certified rate (the slowest mode dominates the second half of the 2 s horizon)."""
     import jax.numpy as jnp
 
-    from rdjax.data import sim_config
-    from rdjax.lam import chebyshev_lam
-    from rdjax.simulate import simulate_jit
+    from rdjax.data.sampling import sim_config
+    from rdjax.numerics.families import chebyshev_lam
+    from rdjax.numerics.simulate import simulate_jit
 
     d = PRE / "paper-05ms-lti"
     if not d.exists():

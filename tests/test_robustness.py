@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam
-from rdjax.robustness import NoisyController, Row, breaks, markdown
-from rdjax.simulate import Feedback, SimConfig, simulate_with_gains
+from rdjax.eval.robustness import NoisyController, Row, breaks, markdown
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import Feedback, SimConfig, simulate_with_gains
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam, sine_series
-from rdjax.simulate import (
+from rdjax.numerics.families import chebyshev_lam, sine_series
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import (
     BACKSTEPPING,
     OPEN_LOOP,
     STATE_FEEDBACK,
@@ -95,9 +95,9 @@ def test_time_propagation_is_exact_against_stiff_ode_solver():
     # continuous generator from the propagator's building blocks: log of Phi is awkward, so
     # rebuild A_cl with a tiny dt and differentiate: A = (Phi(dt) - I)/dt is first order...
     # instead integrate the ODE whose exact flow the propagator claims to be.
-    from rdjax.simulate import _ops
+    from rdjax.numerics.simulate import operators
 
-    o = _ops(cfg)
+    o = operators(cfg)
     m = cfg.n_cheb - 1
     to_c = jnp.asarray(o.to_cheb)
     lam_c, k1_c, g1_c = to_c @ lam, to_c @ k1, to_c @ g1
@@ -269,7 +269,7 @@ def test_sampled_controller_zero_order_hold_and_control_every():
 def test_sampled_backstepping_converges_to_continuous_at_first_order():
     """Sample-and-hold of the exact law: E_U vs the continuous law is O(dt) (1.4e-2 at
     dt = 1 ms, nu = 6.5: the floor any controller held at 1 ms starts from)."""
-    from rdjax.simulate import SAMPLED_BACKSTEPPING
+    from rdjax.numerics.simulate import SAMPLED_BACKSTEPPING
 
     lam = chebyshev_lam(6.5, X)
     u0 = jnp.asarray(np.sin(np.pi * X))
@@ -291,7 +291,7 @@ def test_U_obs_is_the_backstepping_law_on_the_observer_state():
     """Trajectory.U_obs = int k1 uhat: equal to U under backstepping at every sample, equal to
     the held value at the control instants of sampled backstepping, and the observer's law
     (not zero) under open loop, where U = 0."""
-    from rdjax.simulate import SAMPLED_BACKSTEPPING
+    from rdjax.numerics.simulate import SAMPLED_BACKSTEPPING
 
     lam = chebyshev_lam(6.5, X)
     u0 = jnp.asarray(np.sin(np.pi * X))
@@ -310,9 +310,9 @@ def test_U_obs_is_the_backstepping_law_on_the_observer_state():
 
 _TWO_SCANS = """
 import rdjax, jax, jax.numpy as jnp, numpy as np
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam
-from rdjax.simulate import BACKSTEPPING, OPEN_LOOP, SimConfig, simulate_with_gains
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.simulate import BACKSTEPPING, OPEN_LOOP, SimConfig, simulate_with_gains
 cfg = SimConfig(T=0.05)
 lams = chebyshev_lam(jnp.asarray([4.3, 6.5]), cfg.x)
 u0 = jnp.asarray(np.repeat(np.sin(np.pi * cfg.x)[None], 2, 0)).at[:, -1].set(0.0)

@@ -13,15 +13,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 import rdjax.train as T
+
 from rdjax.cli import main
 from rdjax.config import get_config, replace
 from rdjax.errors import UserError
-from rdjax.kernels import gains
-from rdjax.lam import chebyshev_lam, sine_series
-from rdjax.model import init_params
-from rdjax.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_with_gains
+from rdjax.models.registry import init_params
+from rdjax.numerics.families import chebyshev_lam, sine_series
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_with_gains
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -411,7 +411,7 @@ def test_closed_loop_validation_selects_the_best_checkpoint(tmp_path, tiny_data)
     best = T.restore_checkpoint(res.model_dir / "checkpoints", "best")
     assert best.meta["epoch"] == res.best_epoch
     # the score is the evaluation stage's E_U: check one case by hand
-    from rdjax.neural import load_neural_controller
+    from rdjax.models.controller import load_neural_controller
 
     ld = load_neural_controller(res.model_dir, which="latest")
     c = data["closed_loop"]

@@ -1,0 +1,3 @@
+from rdjax.bench import main
+
+raise SystemExit(main())

@@ -1,0 +1,54 @@
+"""Command-line interface: ``rdjax <command> ...`` (also ``python -m rdjax``).
+
+Every command validates its input first; a problem is reported as one line on stderr with
+exit code 2 and no output file.  Output files are written atomically.  Each command lives in
+its own module with ``register(subparsers)``; the library call it makes is one function of
+the layer below (``rdjax.data``, ``rdjax.learn``, ``rdjax.eval``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+
+from rdjax.errors import UserError
+
+# each exposes ``register(subparsers)``, in the order of the pipeline
+_STAGE_MODULES = ("rdjax.cli.simulate", "rdjax.cli.data", "rdjax.cli.train", "rdjax.cli.eval",
+                  "rdjax.cli.finetune", "rdjax.cli.kernel_op", "rdjax.cli.robust",
+                  "rdjax.cli.dagger")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="rdjax", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    for mod in _STAGE_MODULES:
+        importlib.import_module(mod).register(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    out = getattr(args, "out", None)
+    try:
+        if args.command in ("kernels", "simulate") and out is not None and Path(out).is_dir():
+            raise UserError(f"--out {out} is a directory")
+        args.func(args)
+    except UserError as e:
+        sys.stderr.write(f"rdjax {args.command}: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("rdjax: interrupted\n")
+        return 130
+    return 0
+

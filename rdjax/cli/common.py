@@ -1,0 +1,102 @@
+"""What every command shares: argument types, the lam and u0 options, the run options
+(--config, --workdir), the default workdir, the overwrite guard and the progress bar.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+from rdjax.config import PRESETS
+from rdjax.errors import UserError
+from rdjax.io import load_npy
+from rdjax.numerics.families import chebyshev_lam, sine_series
+from rdjax.numerics.grid import lagrange_matrix
+
+
+def config_help() -> str:
+    """The --config help text of every command."""
+    return "config preset: " + ", ".join(
+        f"{n} (default)" if n == "quick" else n for n in sorted(PRESETS))
+
+
+def add_run_args(parser, *, workdir: bool = True) -> None:
+    """The --config (and --workdir) options every stage command shares."""
+    parser.add_argument("--config", default="quick", help=config_help())
+    if workdir:
+        parser.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+
+
+def finite_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"not a finite number: {s!r}")
+    return v
+
+
+def float_list(s: str) -> list[float]:
+    try:
+        vals = [float(t) for t in s.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {s!r}") from None
+    if not vals or not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"expected finite comma-separated numbers, got {s!r}")
+    return vals
+
+
+def read_profile(path: str, what: str, nx: int) -> np.ndarray:
+    """A .npy of values at n >= 5 equispaced points on [0,1] (ends included), on the nx grid."""
+    a = load_npy(path)
+    if a.dtype.kind not in "fiu":
+        raise UserError(f"{what} file {path} holds {a.dtype} values, expected real numbers")
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 1 or a.shape[0] < 5:
+        raise UserError(
+            f"{what} file {path} must hold a 1-D array of >= 5 values on an equispaced grid "
+            f"of [0,1], got shape {a.shape}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise UserError(f"{what} file {path} contains NaN or inf")
+    if a.shape[0] == nx:
+        return a
+    xq = np.linspace(0.0, 1.0, nx)
+    return lagrange_matrix(a.shape[0], xq, min(7, a.shape[0] - 1)) @ a
+
+
+def lam_from_args(args, nx: int) -> np.ndarray:
+    if args.lam is not None:
+        return read_profile(args.lam, "lam", nx)
+    return np.asarray(chebyshev_lam(args.nu, np.linspace(0.0, 1.0, nx)))
+
+
+def u0_from_args(args, nx: int) -> np.ndarray:
+    x = np.linspace(0.0, 1.0, nx)
+    if args.u0 is not None:
+        u0 = read_profile(args.u0, "u0", nx)
+        scale = max(1.0, float(np.max(np.abs(u0))))
+        if abs(u0[0]) > 1e-6 * scale or abs(u0[-1]) > 1e-6 * scale:
+            raise UserError(
+                f"u0 must vanish at both ends (u(0)=0 and u(1)=U(0)=0); "
+                f"got u0(0)={u0[0]:.3g}, u0(1)={u0[-1]:.3g}"
+            )
+        u0 = u0.copy()
+        u0[0] = u0[-1] = 0.0
+        return u0
+    return np.asarray(sine_series(np.asarray(args.u0_sine), x))
+
+
+def add_lam_args(p):
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument(
+        "--nu", type=finite_float, help="lam(x) = 50 cos(nu arccos x) (paper: nu in [4, 9])"
+    )
+    g.add_argument(
+        "--lam",
+        metavar="FILE.npy",
+        help="lam at n >= 5 equispaced points of [0,1], ends included (interpolated to --nx)",
+    )

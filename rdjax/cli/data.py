@@ -1,0 +1,108 @@
+"""CLI of the data stage: ``rdjax data --config {quick,paper,tiny} [--seed S] [--workdir DIR]``."""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+from rdjax.config import PRESETS, get_config, replace
+from rdjax.data.generate import cpu_pool_env, make_dataset, summary_lines
+from rdjax.errors import UserError
+
+
+def _seed(s: str) -> int:
+    import argparse
+
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _forced_cpu_devices() -> int:
+    """CPU devices requested through the environment (before jax starts its backend)."""
+    n = 1
+    m = re.search(r"--xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    if m:
+        n = max(n, int(m.group(1)))
+    v = os.environ.get("JAX_NUM_CPU_DEVICES", "")
+    if v.strip().isdigit():
+        n = max(n, int(v))
+    return n
+
+
+def cmd_data(args) -> None:
+    # must happen before jax creates its CPU client (see rdjax.data.cpu_pool_env)
+    os.environ.update(cpu_pool_env(_forced_cpu_devices()))
+
+
+    if args.distributed:
+        import jax
+
+        try:
+            jax.distributed.initialize()
+        except Exception as e:  # any failure to join the cluster is reported as one line
+            raise UserError(f"jax.distributed.initialize() failed: {e}".splitlines()[0]) from None
+    cfg = get_config(args.config)
+    if args.chunk_lam is not None:
+        if args.chunk_lam < 1:
+            raise UserError(f"--chunk-lam must be >= 1, got {args.chunk_lam}")
+        cfg = replace(cfg, data=replace(cfg.data, chunk_lam=args.chunk_lam))
+    seed = cfg.seed if args.seed is None else args.seed
+    workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
+    if (workdir / "data").exists() and not (workdir / "data").is_dir():
+        raise UserError(f"{workdir / 'data'} exists and is not a directory")
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.data.n_lam * cfg.data.n_ic, unit="traj", desc="rdjax data",
+                   file=sys.stderr, dynamic_ncols=True)
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+    try:
+        summary = make_dataset(cfg, seed=seed, workdir=workdir, progress=progress,
+                               force=args.force)
+    finally:
+        if bar is not None:
+            bar.close()
+    for line in summary_lines(summary):
+        print(line)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "data",
+        help="closed-loop data set under backstepping output feedback",
+        description=(
+            "Sample lam = 50 cos(nu arccos x) and sine-series initial conditions, simulate the "
+            "backstepping output-feedback closed loop for every pair, split by lam into "
+            "train/val/test and write <workdir>/data (train/val/test.npz, meta.json). "
+            "Resumes an interrupted run; a complete, matching data set is kept."
+        ),
+    )
+    p.add_argument("--config", required=True, metavar="NAME",
+                   help=f"preset: {', '.join(sorted(PRESETS))}")
+    p.add_argument("--seed", type=_seed, default=None,
+                   help="generating seed (default: the config's seed)")
+    p.add_argument("--workdir", default=None, metavar="DIR",
+                   help="run directory (default runs/<config>); data go to DIR/data")
+    p.add_argument("--chunk-lam", type=int, default=None, metavar="N",
+                   help="lam per chunk = per device per step (default: the config's); sets "
+                   "memory per device, and the stored bytes (at the 1e-13 level) with it")
+    p.add_argument("--distributed", action="store_true",
+                   help="multi-host: call jax.distributed.initialize() first (every host runs "
+                   "the same command on a shared --workdir)")
+    p.add_argument("--force", action="store_true",
+                   help="regenerate even if a complete matching data set exists")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_data)

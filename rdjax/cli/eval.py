@@ -1,0 +1,44 @@
+"""`rdjax eval`: Table 1, test-split statistics, figures and report.md.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from rdjax.cli.common import add_run_args
+from rdjax.config import get_config
+from rdjax.eval.report import run_eval, stats_markdown, table_markdown
+
+
+def cmd_eval(args) -> None:
+    cfg = get_config(args.config)
+    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    res = run_eval(cfg, workdir, args.checkpoint, test_split=not args.no_test_split,
+                   log=lambda s: print(s, file=sys.stderr))
+    print(table_markdown(res["rows"]))
+    if res["stats"] is not None:
+        print(stats_markdown(res["stats"]))
+    print(f"report: {workdir / 'report.md'}")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "eval",
+        help="closed-loop evaluation: Table 1, test-split statistics, figures, report.md",
+        description=(
+            "Run the trained controllers in closed loop against backstepping (same plant, grid "
+            "and solver) and write <workdir>/eval/table1.{md,json}, test_stats.{md,json}, "
+            "test_bands.{md,json} (the test split per band of nu), figures and <workdir>/report.md."
+        ),
+    )
+    add_run_args(p)
+    p.add_argument(
+        "--checkpoint", action="append", metavar="[ROLE=]DIR",
+        help="model directory to evaluate instead of <workdir>/models/*; ROLE is mse, mod, "
+        "deeponet, dagger, finetuned, lti, lti-finetuned or kernel-operator (guessed from the "
+        "folder name if left out); repeatable",
+    )
+    p.add_argument("--no-test-split", action="store_true",
+                   help="skip the held-out test-split statistics")
+    p.set_defaults(func=cmd_eval)

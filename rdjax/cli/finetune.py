@@ -1,0 +1,326 @@
+"""`rdjax finetune`: closed-loop fine-tuning through the differentiable simulator."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+
+from rdjax.cli.common import add_run_args, float_list
+from rdjax.config import IMIT, TAIL_REF, FinetuneConfig, get_config
+from rdjax.data.sampling import initial_condition, sim_config
+from rdjax.data.sequences import subsample, target_options
+from rdjax.data.store import load_split
+from rdjax.errors import UserError
+from rdjax.io import atomic_dir
+from rdjax.learn.finetune import (
+    NonFiniteObjective,
+    blend,
+    finetune,
+    project_decay_floor,
+    save_finetuned,
+    single_mode_cases,
+)
+from rdjax.learn.finetune_objective import make_validator, validation_summary
+from rdjax.models.checkpoint import write_model_config
+from rdjax.models.controller import load_neural_controller
+from rdjax.models.registry import min_decay_of_rate
+
+VAL_SEED = 1_000_003  # the single-mode validation cases' seed, independent of --seed
+
+
+def cmd_finetune(args) -> None:
+    from dataclasses import replace
+
+    import numpy as np
+
+
+    cfg = get_config(args.config)
+    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    if args.source:
+        src = Path(args.source)
+    else:  # the DAgger model where `rdjax dagger` made one, else the supervised one
+        src = workdir / "models" / "deeponet-lstm-dagger"
+        if not src.is_dir():
+            src = workdir / "models" / "deeponet-lstm-mod"
+    if args.steps < 1 or args.batch < 1:
+        raise UserError("--steps and --batch must be >= 1")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise UserError(f"--lr must be a positive number, got {args.lr}")
+    if args.seed < 0:
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
+    T = min(1.0, cfg.data.T) if args.T is None else args.T
+    if not (0 < T <= cfg.data.T):
+        raise UserError(f"--T must be in (0, {cfg.data.T}], got {T}")
+    loaded = load_neural_controller(src, kind="neural")
+    out = Path(args.out or workdir / "models" / f"{loaded.kind.value}-finetuned")
+    if out.exists() and not args.overwrite:
+        raise UserError(f"{out} exists; pass --overwrite to replace it")
+    d = cfg.data
+    every = loaded.control_every(d.dt_sample)  # UserError unless the data step divides it
+    sim = sim_config(d, T=T)
+    if sim.n_samples % every:
+        raise UserError(f"--T {T} is not a whole number of control periods "
+                        f"({loaded.dt_sample:g} s)")
+    tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
+    x = sim.x
+    lam_t, u0_t = tr.lam, tr.u0_coeffs
+    keep = np.ones(lam_t.shape[0], bool)
+    if args.nu_range is not None:
+        lo, hi = args.nu_range
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise UserError(f"--nu-range needs LO < HI, got {lo} {hi}")
+        keep = (tr.nu >= lo) & (tr.nu <= hi)
+        if keep.sum() < args.batch:
+            raise UserError(f"--nu-range {lo:g} {hi:g} leaves {int(keep.sum())} training "
+                            f"cases, fewer than --batch {args.batch}")
+        lam_t, u0_t = lam_t[keep], u0_t[keep]
+    if args.single_mode:
+        lam_1, u0_1 = single_mode_cases(lam_t, u0_t, args.single_mode,
+                                        decay=d.ic_decay, seed=args.seed)
+        lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
+    if lam_t.shape[0] < args.batch or (args.w_sup > 0 and int(keep.sum()) < args.batch):
+        raise UserError(f"--batch {args.batch} exceeds the {int(keep.sum())} training cases")
+    lam_v, u0_v, n_val = _validation_cases(args, d, va)
+    if loaded.kind.value != "deeponet-lti" and (args.lr_decay_scale != 1.0
+                                                  or args.lti_min_rate is not None):
+        raise UserError("--lr-decay-scale and --lti-min-rate apply to a deeponet-lti model "
+                        f"(its filter bank), not {loaded.kind.value}")
+    projected = args.lti_min_rate is not None
+    if projected:
+        loaded = project_decay_floor(loaded, min_decay_of_rate(args.lti_min_rate,
+                                                               loaded.dt_sample))
+    fc = _objective_config(args, n_val=lam_v.shape[0], steps=args.steps, batch=args.batch,
+                           lr=args.lr, seed=args.seed, detach_plant=args.detach_plant,
+                           lr_decay_scale=args.lr_decay_scale)
+    sup_data = None
+    if fc.w_sup > 0:
+        sup_data = (_sequences(loaded, d, tr, keep), _sequences(loaded, d, va, n_val))
+    fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
+
+    def log(rec, _net):
+        print(json.dumps(rec), file=sys.stderr, flush=True)
+
+    def write(net, hist):
+        with atomic_dir(out) as tmp:
+            save_finetuned(src, tmp, net, hist, fc, config=loaded.config if projected else None)
+            if projected:
+                write_model_config(tmp, loaded.kind, loaded.loss, loaded.config)
+            elif (src / "config.json").is_file():
+                shutil.copy2(src / "config.json", tmp / "config.json")
+
+    try:
+        net, hist, sec = finetune(
+            loaded,
+            (lam_t, np.asarray(initial_condition(u0_t, x))),
+            (lam_v, np.asarray(initial_condition(u0_v, x))),
+            sim=sim, fc=fc, on_eval=log, sup_data=sup_data,
+        )
+    except NonFiniteObjective as e:
+        write(e.best_net, e.history)
+        k = min(e.history, key=lambda h: h["val"])["step"]
+        raise UserError(f"{e}; stopped, and wrote the best network so far (validation at step "
+                        f"{k}) to {out}") from None
+    write(net, hist)
+    print(f"fine-tuned {args.steps} steps in {sec:.0f} s; best validation objective "
+          f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
+
+
+def _objective_config(args, **kw):
+    """The FinetuneConfig of the objective options (weights checked), plus ``kw``."""
+    import numpy as np
+
+
+    for name in ("w_imit", "w_track", "w_tail", "w_effort", "w_sup"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    return FinetuneConfig(w_imit=args.w_imit, imit=args.imit, w_track=args.w_track,
+                          w_tail=args.w_tail, w_effort=args.w_effort, w_sup=args.w_sup,
+                          tail_ref=args.tail_ref, tail_from=args.tail_from, **kw)
+
+
+def _validation_cases(args, d, va):
+    """(lams, sine coefficients, n_val): the first n_val val cases (--n-val; by default 32, or
+    the whole split where it is smaller), plus --val-single-mode x as many single-mode ones (a
+    fixed seed: every run selects on the same cases)."""
+    import numpy as np
+
+    n = va.lam.shape[0]
+    n_val = min(32, n) if args.n_val is None else args.n_val
+    if not 1 <= n_val <= n:
+        raise UserError(f"--n-val must be in [1, {n}] (the validation split), got {n_val}")
+    lam_v, u0_v = va.lam[:n_val], va.u0_coeffs[:n_val]
+    if args.val_single_mode:
+        lam_1, u0_1 = single_mode_cases(lam_v, u0_v, args.val_single_mode,
+                                        decay=d.ic_decay, seed=VAL_SEED)
+        lam_v, u0_v = np.concatenate([lam_v, lam_1]), np.concatenate([u0_v, u0_1])
+    return lam_v, u0_v, n_val
+
+
+def _sequences(loaded, d, split, rows):
+    """(lam, p, U) of a split's recorded sequences (``rows``: a mask or a count) at the
+    controller's period, as in training: the supervised term's data."""
+    m = slice(0, rows) if isinstance(rows, int) else rows
+    return subsample(split.lam[m], split.p[m], split.U[m], stride=loaded.control_every(
+        d.dt_sample), **target_options(loaded.config.train))
+
+
+def cmd_blend(args) -> None:
+    import numpy as np
+
+
+    cfg = get_config(args.config)
+    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise UserError(f"{out} exists; pass --overwrite to replace it")
+    if not all(0.0 <= a <= 1.0 for a in args.alphas):
+        raise UserError(f"--alphas must lie in [0, 1], got {args.alphas}")
+    a = load_neural_controller(args.a, kind="neural")
+    b = load_neural_controller(args.b, kind="neural")
+    if (a.config.model, a.stride) != (b.config.model, b.stride):
+        raise UserError(f"{args.a} and {args.b} differ in network or control period")
+    import jax
+
+    same_norm = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+                    zip(jax.tree.leaves(a.params["norm"]), jax.tree.leaves(b.params["norm"]),
+                        strict=True))
+    if not same_norm:
+        raise UserError(f"{args.a} and {args.b} have different input normalisers")
+    d = cfg.data
+    sim = sim_config(d)
+    va = load_split(workdir, cfg, "val")
+    lam_v, u0_v, n_val = _validation_cases(args, d, va)
+    fc = _objective_config(args, n_val=lam_v.shape[0])
+    validate = make_validator(a, (lam_v, np.asarray(initial_condition(u0_v, sim.x))), sim=sim,
+                              fc=fc, sup_val=_sequences(a, d, va, n_val)
+                              if fc.w_sup > 0 else None)
+    hist, best = [], None
+    for alpha in args.alphas:
+        net = blend(a.params["net"], b.params["net"], alpha)
+        v, aux = validate(net)
+        rec = {"alpha": alpha, **validation_summary(v, aux)}
+        hist.append(rec)
+        print(json.dumps(rec), file=sys.stderr, flush=True)
+        if np.isfinite(v) and (best is None or v < best[0]):
+            best = (v, alpha, net)
+    if best is None:
+        raise UserError("no blend has a finite validation objective")
+    with atomic_dir(out) as tmp:
+        save_finetuned(args.a, tmp, best[2], hist, fc,
+                       blend_info={"a": str(args.a), "b": str(args.b), "alpha": best[1]})
+        if (Path(args.a) / "config.json").is_file():
+            shutil.copy2(Path(args.a) / "config.json", tmp / "config.json")
+    scores = ", ".join(f"{r['alpha']:g}: {r['val']:.4g}" for r in hist)
+    print(f"blend alpha = {best[1]:g} (validation objective {best[0]:.4g}; by alpha "
+          f"{scores}); wrote {out}")
+
+
+def _add_objective_args(p) -> None:
+    """The objective's options, shared by finetune and blend."""
+    p.add_argument("--n-val", type=int, default=None,
+                   help="validation closed loops (default 32, or the whole validation split "
+                   "where it is smaller)")
+    p.add_argument("--val-single-mode", type=float, default=0.0, metavar="F",
+                   help="add F x --n-val single-mode cases (as --single-mode, from the val "
+                   "split's lams, a fixed seed) to the validation set that picks the best "
+                   "checkpoint (default 0)")
+    p.add_argument("--w-imit", type=float, default=FinetuneConfig.w_imit,
+                   help=f"weight of the closed-loop imitation term I(E_U) against the backstepping "
+                   f"run (default {FinetuneConfig.w_imit})")
+    p.add_argument("--imit", choices=IMIT, default=FinetuneConfig.imit,
+                   help="imitation term per closed loop: sq = E_U^2 (default; led by the worst "
+                   "cases), abs = E_U, log = log10 E_U^2 (led by the typical case)")
+    p.add_argument("--w-track", type=float, default=FinetuneConfig.w_track,
+                   help=f"weight of the on-policy expert term, U against the backstepping law "
+                   f"on the network's own observer state (default {FinetuneConfig.w_track})")
+    p.add_argument("--w-tail", type=float, default=FinetuneConfig.w_tail,
+                   help=f"weight of the log late-state penalty (default {FinetuneConfig.w_tail}; "
+                   "0: closed-loop imitation only)")
+    p.add_argument("--tail-ref", choices=TAIL_REF, default=FinetuneConfig.tail_ref,
+                   help="late state energy against: total = all of backstepping's energy "
+                   "(log, pushes without end), bs = backstepping's own late energy, "
+                   "log10(ratio + 1) (no push below backstepping's final state)")
+    p.add_argument("--tail-from", type=float, default=FinetuneConfig.tail_from, metavar="F",
+                   help="the late window is [F T, T] (default 0.5; its energy is mostly that "
+                   "at F T, so a larger F weighs the slowest closed-loop modes, which set "
+                   "norm u(T))")
+    p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
+                   help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
+    p.add_argument("--w-sup", type=float, default=FinetuneConfig.w_sup,
+                   help="weight of the supervised term I(E_tf): the network fed the recorded "
+                   "p of --batch training sequences (teacher-forced) against their U; keeps "
+                   f"the supervised fit (default {FinetuneConfig.w_sup})")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "finetune",
+        help="fine-tune a trained DeepONet-LSTM in closed loop (gradients through the scan)",
+        description=(
+            "Optimise the network weights through the differentiable closed loop (plant + "
+            "observer + neural controller) on training-split (lam, u0) pairs: closed-loop E_U "
+            "plus a log penalty on the late state energy, and optionally the supervised "
+            "(teacher-forced) error on the recorded sequences. Writes an rdjax model directory."
+        ),
+    )
+    add_run_args(p)
+    p.add_argument("--from", dest="source", default=None,
+                   help="model to start from (default <workdir>/models/deeponet-lstm-dagger if "
+                   "present, else <workdir>/models/deeponet-lstm-mod)")
+    p.add_argument("--out", default=None,
+                   help="output model (default <workdir>/models/<kind>-finetuned, kind the "
+                   "source's: deeponet-lstm or deeponet-lti)")
+    p.add_argument("--steps", type=int, default=200, help="optimiser steps (default 200)")
+    p.add_argument("--batch", type=int, default=8, help="closed loops per step (default 8)")
+    p.add_argument("--lr", type=float, default=3e-5,
+                   help="peak learning rate (default 3e-5; 2e-4 destabilised the quick model)")
+    p.add_argument("--lr-decay-scale", type=float, default=1.0, metavar="S",
+                   help="deeponet-lti: the filter bank's log decay rates step at S x --lr "
+                   "(default 1; a log-rate moves a pole's decay by the fraction lr per step, "
+                   "too little for fine-tuning to move the slow closed-loop modes)")
+    p.add_argument("--lti-min-rate", type=float, default=None, metavar="RATE",
+                   help="deeponet-lti: before fine-tuning, project the filter bank onto the "
+                   "decay floor RATE s^-1 (modes already faster keep their poles, slower ones "
+                   "go to the floor; stored as the model's lti_min_decay)")
+    p.add_argument("--T", type=float, default=None,
+                   help="horizon of the training closed loops in s (default 1, or the data "
+                   "horizon where that is shorter; truncation bounds cost and memory)")
+    _add_objective_args(p)
+    p.add_argument("--detach-plant", action="store_true",
+                   help="no gradient through the plant: the network sees stop_gradient(p) "
+                   "(with --w-imit 0 --w-track 1: DAgger on the network's own closed loop)")
+    p.add_argument("--single-mode", type=float, default=0.0, metavar="F",
+                   help="add F x N training cases whose u0 is a single sine mode of the same "
+                   "norm (a random training lam; mode k with probability ~ k^-ic_decay): the "
+                   "mixtures of the data alone let mode errors cancel (default 0)")
+    p.add_argument("--nu-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="train on the training-split cases with nu in [LO, HI] only "
+                   "(validation keeps the whole split)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=cmd_finetune)
+
+    p = subparsers.add_parser(
+        "blend",
+        help="the weight blend (1 - alpha) A + alpha B of two models, alpha picked on validation",
+        description=(
+            "Two networks of one lineage (same architecture, normaliser and control period, "
+            "e.g. a supervised model and a fine-tuned one): evaluate the fine-tuning objective "
+            "(the same options as rdjax finetune) on the validation cases for each alpha over "
+            "the data horizon, and write the blend with the lowest as an rdjax model "
+            "directory (blend_history.jsonl: every alpha's validation record)."
+        ),
+    )
+    add_run_args(p)
+    p.add_argument("--a", required=True, help="model A (alpha = 0)")
+    p.add_argument("--b", required=True, help="model B (alpha = 1)")
+    p.add_argument("--alphas", type=float_list, default=[i / 10 for i in range(11)],
+                   help="comma-separated weights of B in [0, 1] (default 0, 0.1, ..., 1)")
+    p.add_argument("--out", required=True, help="output model directory")
+    _add_objective_args(p)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=cmd_blend)

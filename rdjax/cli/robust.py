@@ -1,0 +1,72 @@
+"""`rdjax robustness`: the controllers of `rdjax eval` under noise, unseen nu and initial
+conditions, a doubled sample period and a longer horizon (rdjax.eval.robustness)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from rdjax.cli.common import add_run_args
+from rdjax.config import get_config
+from rdjax.data.sampling import sim_config
+from rdjax.errors import UserError
+from rdjax.eval import plots
+from rdjax.eval.controllers import build_controllers
+from rdjax.eval.robustness import markdown, run_study
+from rdjax.io import atomic_write_json, atomic_write_text
+
+MARK = "<!-- robustness -->"
+
+
+def cmd_robustness(args) -> None:
+    cfg = get_config(args.config)
+    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    if not args.T > 0:
+        raise UserError(f"--T must be > 0, got {args.T}")
+    d = cfg.data
+    sim = sim_config(d)  # the simulator the data config implies
+    log = lambda s: print(s, file=sys.stderr, flush=True)
+    controllers, params, sources = build_controllers(cfg, sim, workdir, args.checkpoint, log)
+    t0 = time.perf_counter()
+    rows, figs = run_study(sim, controllers, params, log=log, horizon=args.T)
+    out = workdir / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "robustness.json", [r._asdict() for r in rows])
+    md = markdown(rows)
+    atomic_write_text(out / "robustness.md", md)
+    nus, l2T = figs["nu"]
+    plots.l2T_vs_nu(nus, {k: v for k, v in l2T.items() if k != "open-loop"},
+                    out / "robustness_nu.png", lo=d.nu_min, hi=d.nu_max)
+    t, l2 = figs["T5"]
+    plots.l2_norms(t, {k: v for k, v in l2.items() if k != "open-loop"},
+                   out / "robustness_T.png", title=f"nu = 6.5 over T = {args.T:g} s")
+    section = (f"{MARK}\n## Robustness\n\nModels: "
+               + ", ".join(f"{k} = `{v}`" for k, v in sources.items())
+               + f"\n\n{md}\n![robustness across nu](eval/robustness_nu.png)\n\n"
+               f"![long horizon](eval/robustness_T.png)\n")
+    report = workdir / "report.md"
+    text = report.read_text() if report.is_file() else ""
+    text = (text.split(MARK)[0].rstrip() + "\n\n" if text else "") + section
+    atomic_write_text(report, text)
+    print(md)
+    print(f"robustness: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; "
+          f"{out / 'robustness.md'}")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "robustness",
+        help="robustness study: noise on p, nu outside the training range, unseen u0, "
+        "a doubled sample period, a longer horizon",
+        description=(
+            "Run the controllers `rdjax eval` finds (or --checkpoint ones) in the scenarios of "
+            "rdjax.eval.robustness and write <workdir>/eval/robustness.{md,json}, two figures "
+            "and a section of <workdir>/report.md."
+        ),
+    )
+    add_run_args(p)
+    p.add_argument("--checkpoint", action="append", metavar="[ROLE=]DIR",
+                   help="model directory (as for rdjax eval); repeatable")
+    p.add_argument("--T", type=float, default=5.0, help="the long horizon in s (default 5)")
+    p.set_defaults(func=cmd_robustness)

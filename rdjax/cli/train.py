@@ -1,0 +1,163 @@
+"""CLI commands of the train stage: ``rdjax train`` and ``rdjax model-info``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+from rdjax.cli.common import add_run_args
+from rdjax.config import get_config, replace
+from rdjax.errors import UserError
+from rdjax.eval.plots import plot_history
+from rdjax.learn.supervised import init_from, train_model
+from rdjax.models.registry import min_decay_of_rate, model_kind, param_counts
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train the DeepONet-LSTM (or the DeepONet-LTI, or the memoryless DeepONet) on the "
+        "data stage's output",
+        description=(
+            "Train one model on <workdir>/data and write <workdir>/models/<model>-<loss>/ "
+            "(orbax checkpoints best/ and latest/, history.jsonl, loss.png). Rerunning resumes "
+            "from the latest checkpoint."
+        ),
+    )
+    add_run_args(p)
+    p.add_argument("--loss", choices=["mse", "mod"], default="mse",
+                   help="mse (L_U) or mod (L_U + alpha L_dU + beta L_amp)")
+    p.add_argument("--model", choices=["deeponet-lstm", "deeponet-lti", "deeponet"],
+                   default="deeponet-lstm",
+                   help="deeponet-lstm (default), deeponet-lti (lam-conditioned linear "
+                   "time-invariant memory, rdjax.models.networks.DeepONetLTI) or deeponet "
+                   "(memoryless ablation)")
+    p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
+    p.add_argument("--lr", type=float, default=None, help="override train.lr (peak)")
+    p.add_argument("--init-from", default=None, metavar="DIR",
+                   help="start from the weights and normaliser scales of a trained model with "
+                   "the same network config (e.g. a 1 ms model for the 0.5 ms config) instead "
+                   "of a fresh initialisation")
+    p.add_argument("--lead", type=float, default=None, metavar="FRAC",
+                   help="override train.lead: targets U(t_j + FRAC * dt) instead of U(t_j) "
+                   "(0.5 compensates the zero-order hold's half-sample lag)")
+    p.add_argument("--lti-min-rate", type=float, default=None, metavar="RATE",
+                   help="DeepONet-LTI: every filter mode decays at least at RATE s^-1 (sets "
+                   "model.lti_min_decay = RATE * the controller period; default 0.2 s^-1 at "
+                   "0.5 ms); an --init-from source with another floor is moved to this one")
+    p.add_argument("--late-rate", type=float, default=None, metavar="RATE",
+                   help="override train.late_rate: L_U weights min(exp(2 RATE t), "
+                   "train.late_cap) that make the fit after the first 0.2 s count")
+    p.add_argument("--lti-first-weight", type=float, default=None, metavar="W",
+                   help="DeepONet-LTI: weigh the first sample p_0 by W in the convolution "
+                   "(model.lti_first_weight; 0.5: the trapezoid rule for a history that "
+                   "starts at t = 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = subparsers.add_parser(
+        "model-info",
+        help="trainable parameter counts of a model as JSON",
+        description='Print {"total": N, "parts": {name: count}} for a config preset.',
+    )
+    add_run_args(p, workdir=False)
+    p.add_argument("--model", choices=["deeponet-lstm", "deeponet-lti", "deeponet"],
+                   default="deeponet-lstm")
+    p.set_defaults(func=cmd_model_info)
+
+
+def cmd_model_info(args) -> None:
+    cfg = get_config(args.config)
+    print(json.dumps(param_counts(cfg.model, model_kind(args.model))))
+
+
+def cmd_train(args) -> None:
+    cfg = get_config(args.config)
+    if args.epochs is not None and args.epochs < 1:
+        raise UserError(f"--epochs must be >= 1, got {args.epochs}")
+    if args.lr is not None:
+        if not (math.isfinite(args.lr) and args.lr > 0):
+            raise UserError(f"--lr must be a positive number, got {args.lr}")
+        cfg = replace(cfg, train=replace(cfg.train, lr=args.lr))
+    if args.lead is not None:
+        if not (math.isfinite(args.lead) and 0.0 <= args.lead <= 1.0):
+            raise UserError(f"--lead must be in [0, 1] (a fraction of the sample period), "
+                            f"got {args.lead}")
+        cfg = replace(cfg, train=replace(cfg.train, lead=args.lead))
+    if args.late_rate is not None:
+        if not (math.isfinite(args.late_rate) and args.late_rate >= 0):
+            raise UserError(f"--late-rate must be a rate >= 0 in s^-1, got {args.late_rate}")
+        cfg = replace(cfg, train=replace(cfg.train, late_rate=args.late_rate))
+    if args.lti_min_rate is not None:
+        dt = cfg.train.stride * cfg.data.dt_sample
+        if args.model != "deeponet-lti":
+            raise UserError("--lti-min-rate applies to --model deeponet-lti only")
+        cfg = replace(cfg, model=replace(cfg.model,
+                                         lti_min_decay=min_decay_of_rate(args.lti_min_rate, dt)))
+    if args.lti_first_weight is not None:
+        if args.model != "deeponet-lti":
+            raise UserError("--lti-first-weight applies to --model deeponet-lti only")
+        if not (math.isfinite(args.lti_first_weight) and 0.0 <= args.lti_first_weight <= 1.0):
+            raise UserError(f"--lti-first-weight must be in [0, 1], got {args.lti_first_weight}")
+        cfg = replace(cfg, model=replace(cfg.model, lti_first_weight=args.lti_first_weight))
+    workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
+    if not (workdir / "data").is_dir():
+        raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "
+                        f"{args.config} --workdir {workdir}` first")
+    init = None
+    if args.init_from is not None:
+        init = init_from(args.init_from, cfg, kind=args.model)
+    bar = _ProgressBar(enabled=not args.no_progress)
+    try:
+        res = train_model(
+            cfg, workdir=workdir, kind=args.model, loss=args.loss, epochs=args.epochs,
+            callback=bar, init=init,
+        )
+    finally:
+        bar.close()
+        mdir = workdir / "models" / f"{args.model}-{args.loss}"
+        if (mdir / "history.jsonl").is_file():
+            plot_history(mdir / "history.jsonl", mdir / "loss.png",
+                         title=f"{args.model}, {args.loss} loss ({cfg.name})")
+    if res.resumed_from >= res.epochs_done:
+        msg = f"already trained to epoch {res.epochs_done}"
+    else:
+        msg = f"epochs {res.resumed_from + 1}-{res.epochs_done} in {res.seconds:.0f} s"
+    what = ("closed-loop validation score" if get_config(args.config).train.cl_val_every > 0
+            else "validation loss")
+    print(f"{res.model_dir}: {msg}; best {what} {res.best_val:.4g} at epoch "
+          f"{res.best_epoch} ({res.n_params} parameters)")
+
+
+class _ProgressBar:
+    """tqdm over all optimiser steps, with epoch, losses and time left."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+
+    def __call__(self, event: str, info: dict) -> None:
+        if not self.enabled:
+            return
+        if event == "start":
+            from tqdm import tqdm
+
+            total = info["epochs"] * info["steps_per_epoch"]
+            done = info["start_epoch"] * info["steps_per_epoch"]
+            desc = f"epoch {info['start_epoch']}/{info['epochs']}"
+            self.bar = tqdm(total=total, initial=done, unit="step", file=sys.stderr,
+                            dynamic_ncols=True, desc=desc)
+        elif event == "step" and self.bar is not None:
+            self.bar.update(1)
+        elif event == "epoch" and self.bar is not None:
+            self.bar.set_description(f"epoch {info['epoch']}/{info['epochs']}")
+            self.bar.set_postfix(train=f"{info['train_loss']:.3e}", val=f"{info['val_loss']:.3e}",
+                                 best=f"{info['best_val']:.3e}", refresh=False)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None

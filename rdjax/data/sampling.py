@@ -1,0 +1,89 @@
+"""The random inputs of a data set: nu, the initial conditions and the split.
+
+Sampling (all from ``jax.random.key(seed)``, split into one key per purpose)::
+
+    nu_l  ~ U[nu_min, nu_max],            lam_l(x) = amplitude cos(nu_l arccos x)
+    a_lik ~ N(0, 1) / k**ic_decay,        u0_li(x) = sum_{k=1..ic_modes} a_lik sin(k pi x)
+    a_li  <- a_li * r_li / ||u0_li||,     r_li ~ U[ic_norm_min, ic_norm_max]
+    split:  a random permutation of the lam ids, cut at the fractions ``split``
+
+with ||u0|| = sqrt(int_0^1 u0^2) = sqrt(sum_k a_k^2 / 2) (exact for the sine series;
+``rdjax.numerics.families.sample_sine_coeffs``).  Everything is drawn up front for all lam, so
+the data do not depend on how the work is chunked or sharded.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rdjax.config import DataConfig
+from rdjax.errors import UserError
+from rdjax.numerics.families import sine_series
+from rdjax.numerics.simulate import SimConfig
+
+
+class Samples(NamedTuple):
+    """The random inputs of a data set (numpy, float64)."""
+
+    nu: np.ndarray  # (n_lam,)
+    u0_coeffs: np.ndarray  # (n_lam, n_ic, ic_modes)
+    split: dict[str, np.ndarray]  # split name -> ascending lam ids
+
+
+def sim_config(dc: DataConfig, *, T: float | None = None, control_every: int = 1) -> SimConfig:
+    """The simulator config of a data config: its grid, resolution and sample period, over
+    its horizon or ``T``, with the sampled controller stepping every ``control_every``
+    samples (UserError if the combination is invalid)."""
+    try:
+        return SimConfig(nx=dc.nx, n_cheb=dc.n_cheb, T=dc.T if T is None else T,
+                         dt_sample=dc.dt_sample, control_every=control_every)
+    except ValueError as e:  # name the data config only where it alone is at fault
+        raise UserError(str(e) if (T, control_every) != (None, 1) else f"data config: {e}") \
+            from None
+
+
+def split_counts(n_lam: int, fractions) -> tuple[int, int, int]:
+    """(n_train, n_val, n_test): val and test rounded, at least 1 each when their fraction is
+    positive and n_lam allows it; train gets the rest."""
+    _, fv, ft = fractions
+    n_val = int(round(fv * n_lam))
+    n_test = int(round(ft * n_lam))
+    if fv > 0 and n_val == 0 and n_lam - n_test >= 2:
+        n_val = 1
+    if ft > 0 and n_test == 0 and n_lam - n_val >= 2:
+        n_test = 1
+    n_train = n_lam - n_val - n_test
+    if n_train < 1:
+        raise UserError(f"data.n_lam={n_lam} is too small for the split {tuple(fractions)}")
+    return n_train, n_val, n_test
+
+
+def sample_inputs(dc: DataConfig, *, key: jax.Array) -> Samples:
+    """Draw nu, the initial-condition coefficients and the split from ``key`` (module doc)."""
+    k_nu, k_dir, k_norm, k_split = jax.random.split(key, 4)
+    f64 = jnp.float64
+    # on the CPU backend whatever the default device, so the inputs are the same everywhere
+    with jax.default_device(jax.devices("cpu")[0]):
+        nu = jax.random.uniform(k_nu, (dc.n_lam,), f64, dc.nu_min, dc.nu_max)
+        k = jnp.arange(1, dc.ic_modes + 1, dtype=f64)
+        a = jax.random.normal(k_dir, (dc.n_lam, dc.n_ic, dc.ic_modes), f64) / k**dc.ic_decay
+        r = jax.random.uniform(k_norm, (dc.n_lam, dc.n_ic), f64, dc.ic_norm_min, dc.ic_norm_max)
+        a = a * (r / jnp.sqrt(0.5 * jnp.sum(a * a, axis=-1)))[..., None]
+        perm = np.asarray(jax.random.permutation(k_split, dc.n_lam))
+    n_tr, n_va, _ = split_counts(dc.n_lam, dc.split)
+    cuts = {"train": perm[:n_tr], "val": perm[n_tr : n_tr + n_va], "test": perm[n_tr + n_va :]}
+    split = {s: np.sort(v).astype(np.int64) for s, v in cuts.items()}
+    return Samples(nu=np.asarray(nu), u0_coeffs=np.asarray(a), split=split)
+
+
+def initial_condition(u0_coeffs, x) -> np.ndarray:
+    """u0 on the grid x from stored coefficients (..., K), ends set to exactly 0: the initial
+    state the data set was simulated from."""
+    u0 = np.array(sine_series(np.asarray(u0_coeffs), np.asarray(x)))
+    u0[..., 0] = 0.0
+    u0[..., -1] = 0.0
+    return u0

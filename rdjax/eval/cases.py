@@ -1,0 +1,132 @@
+"""Closed-loop runs of many (lam, u0) cases against the backstepping reference, chunked and
+jitted: the engine of Table 1, the test split and the robustness study.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rdjax.eval.metrics import compare
+from rdjax.numerics.families import chebyshev_lam
+from rdjax.numerics.kernels import gains
+from rdjax.numerics.simulate import BACKSTEPPING, Controller, SimConfig, simulate_with_gains
+
+ORDER = (
+    "backstepping", "sampled-backstepping", "digital-backstepping", "mse", "mod", "dagger",
+    "finetuned", "lti", "lti-finetuned", "deeponet", "kernel-operator", "open-loop",
+)
+
+
+def table1_cases(x, nus) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's Table 1 cases on the grid x: lam = 50 cos(nu arccos x) for each nu and
+    u0 = sin(pi x), set to 0 at both ends (float64 arrays (len(nus), len(x)))."""
+    lams = np.asarray(chebyshev_lam(jnp.asarray(nus, jnp.float64), jnp.asarray(x)))
+    u0s = np.repeat(np.sin(np.pi * np.asarray(x, np.float64))[None], len(nus), 0)
+    u0s[:, [0, -1]] = 0.0
+    return lams, u0s
+
+
+CHUNK = 50  # closed loops per compiled batch (evaluate_cases)
+
+
+def _no_fields(tr):
+    return tr._replace(u_xt=None, uhat_xt=None)
+
+
+def make_evaluator(cfg: SimConfig, controllers: dict[str, tuple[Controller, int]], *,
+                   keep_fields: bool = True):
+    """Jitted, vmapped functions for a batch of cases (leading axis):
+
+        reference(lams, u0s) -> (k1, g1, backstepping Trajectory with fields)
+        run[name](lams, k1, g1, u0s, params, ref) -> (Metrics, Trajectory, with fields only
+                                                      if keep_fields)
+
+    ``controllers`` maps a name to (controller, control_every) or (controller, control_every,
+    gains_fn): gains_fn(params, lam) -> (k1, g1) replaces the solved gains (the kernel-operator
+    baseline runs the exact law on learned gains).  Backstepping is always the reference.  Each
+    controller is its own program, called one after another: jaxlib 0.10.2 on the CPU can
+    deadlock when one program runs two closed-loop scans side by side."""
+
+    def ref_one(lam, u0):
+        k1, g1 = gains(lam, cfg.kernel)
+        return k1, g1, simulate_with_gains(lam, k1, g1, u0, cfg=cfg, controller=BACKSTEPPING,
+                                           save_fields=True)
+
+    def run_one(ctrl, every, gains_fn=None):
+        c = replace(cfg, control_every=every)
+
+        def one(lam, k1, g1, u0, params, ref):
+            if gains_fn is not None:  # e.g. the kernel operator: learned gains, exact law
+                k1, g1 = gains_fn(params, lam)
+                params = None
+            tr = simulate_with_gains(lam, k1, g1, u0, cfg=c, controller=ctrl, params=params,
+                                     save_fields=True)
+            return compare(tr, ref, cfg), tr if keep_fields else _no_fields(tr)
+
+        return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0)))
+
+    runs = {name: run_one(*controllers[name]) for name in controllers}
+    return jax.jit(jax.vmap(ref_one)), runs
+
+
+def evaluate_cases(
+    lams: np.ndarray,
+    u0s: np.ndarray,
+    *,
+    cfg: SimConfig,
+    controllers: dict[str, tuple[Controller, int]],
+    params: dict[str, Any],
+    chunk: int = CHUNK,
+    keep_fields: bool = False,
+    fields_for: int | None = None,
+    progress=None,
+):
+    """Metrics for many (lam, u0) cases (arrays (N, nx)), chunked to bound memory.
+
+    Returns ({name: Metrics of arrays (N,)}, trajectories) where trajectories (fields included
+    only with keep_fields) are numpy arrays with leading axis N; "backstepping" is included.
+
+    fields_for=K keeps the fields of the first K cases only, and returns the trajectories of
+    those K: one compiled program serves a batch that mixes a few cases to plot with many to
+    score (rdjax eval runs Table 1 and the test split so, compiling each controller once)."""
+    if fields_for is not None:
+        if not 0 <= fields_for <= lams.shape[0]:
+            raise ValueError(f"fields_for={fields_for} is outside 0..{lams.shape[0]}")
+        keep_fields = True
+    reference, runs = make_evaluator(cfg, controllers, keep_fields=keep_fields)
+    self_compare = jax.jit(jax.vmap(lambda r: compare(r, r, cfg)))
+
+    n = lams.shape[0]
+    out_m, out_t = [], []
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
+        lb, ub = jnp.asarray(lams[s:e]), jnp.asarray(u0s[s:e])
+        pad = chunk - (e - s) if n > chunk else 0
+        if pad:
+            lb = jnp.concatenate([lb, jnp.repeat(lb[-1:], pad, 0)])
+            ub = jnp.concatenate([ub, jnp.repeat(ub[-1:], pad, 0)])
+        cut = lambda a, k=e - s: np.asarray(a)[:k]
+        # the cases of this chunk whose trajectories are returned
+        k_tr = e - s if fields_for is None else max(0, min(e, fields_for) - s)
+        cut_tr = lambda a, k=k_tr: np.asarray(a)[:k]
+        k1, g1, ref = reference(lb, ub)
+        ms, ts = {}, {}
+        for name, run in runs.items():
+            m, tr = run(lb, k1, g1, ub, params.get(name), ref)
+            ms[name] = jax.tree.map(cut, m)
+            if k_tr:
+                ts[name] = jax.tree.map(cut_tr, tr)
+        ms["backstepping"] = jax.tree.map(cut, self_compare(ref))
+        out_m.append(ms)
+        if k_tr:
+            ts["backstepping"] = jax.tree.map(cut_tr, ref if keep_fields else _no_fields(ref))
+            out_t.append(ts)
+        if progress is not None:
+            progress(e - s)
+    cat = lambda *xs: np.concatenate(xs, axis=0)
+    return jax.tree.map(cat, *out_m), (jax.tree.map(cat, *out_t) if out_t else {})

@@ -1,0 +1,135 @@
+"""Closed-loop eigenvalues of a DeepONet-LTI controller: a stability certificate per lam.
+
+For a fixed lam the DeepONet-LTI (``rdjax.models.networks.DeepONetLTI``) is a linear time-invariant
+system from the samples p_j to the held inputs U_j, and the plant under a held input is
+propagated exactly over a sample period (``rdjax.numerics.simulate``).  The sampled-data closed loop
+is therefore one matrix M(lam),
+
+    X_{j+1} = M X_j,    X_j = [u_j (interior collocation nodes), U_{j-1}, Re h_{j-1}, Im h_{j-1}]
+
+with, at the control instant t_j,
+
+    p_j = c u_j + c_N U_{j-1}                 (boundary value held from the previous period)
+    h_j = Lam h_{j-1} + g p~_j,   p~ = p / p_scale
+    U_j = U_scale (Re(r . h_j) + d p~_j)
+    u_{j+1} = Phi u_j + Gamma U_j             (exact propagator, Feedback.NONE)
+
+built in float64 from the network's float32 weights.  The spectral radius rho(M) < 1 is
+exponential stability of the closed loop; log(rho) / dt is its decay rate (s^-1), a bound
+for the whole state, the controller's filter states included.  ``plant_rate`` is the rate of
+the slowest mode in which the plant takes part (modal participation), which can be faster
+when a filter mode the loop barely drives sets rho.  No such
+statement is available for the DeepONet-LSTM, whose memory is nonlinear.  The same matrix
+iterated from X_0 = [u0, 0, 0] reproduces ``simulate_with_gains`` with the neural controller
+(tested), so the certificate is about the very loop the evaluation runs.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rdjax.errors import UserError
+from rdjax.models.registry import ModelKind
+from rdjax.numerics.simulate import Feedback, SimConfig, build_propagator, operators
+
+_propagator = jax.jit(build_propagator, static_argnames=("cfg", "feedback"))
+
+
+def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig, first: bool = False) -> np.ndarray:
+    """M(lam) (float64, (m + 1 + 2K) square) of a loaded DeepONet-LTI controller
+    (``rdjax.models.controller.LoadedController``) on the simulator ``sim``, whose sample
+    period must be the controller's (control_every = 1).  ``first=True`` gives the matrix of
+    the first step instead, where the controller weighs p_0 by ``model.lti_first_weight``
+    (equal to M when that is 1); the spectrum of M alone decides stability."""
+    if loaded.kind is not ModelKind.DEEPONET_LTI:
+        raise UserError(f"{loaded.path}: closed-loop eigenvalues need a deeponet-lti model, "
+                        f"not {loaded.kind.value}")
+    if sim.control_every != 1 or abs(sim.dt_sample - loaded.dt_sample) > 1e-12:
+        raise UserError(f"the simulator must sample at the controller's period "
+                        f"{loaded.dt_sample:g} s with control_every = 1")
+    if np.shape(lam)[-1] != sim.nx or sim.nx != loaded.nx:
+        raise UserError(f"lam on {np.shape(lam)[-1]} points, the simulator grid has {sim.nx} "
+                        f"and the controller expects {loaded.nx}")
+    nrm = loaded.params["norm"]
+    if bool(jnp.any(nrm.log_w != 0)):
+        raise UserError("closed-loop eigenvalues need the plain scalar normalisation "
+                        "(train.norm_floor = 1): a time weight makes the loop time varying")
+    lam = jnp.asarray(lam, jnp.float64)
+    model = nnx.merge(loaded.controller.graphdef, loaded.params["net"])
+    r, d = model.residues(nrm.lam(lam))
+    log_l, gain = model.bank.poles()
+    r = np.asarray(r, np.complex128)
+    d = float(d)
+    lam_k = np.exp(np.asarray(log_l, np.complex128))
+    gain = np.asarray(gain, np.float64)
+    p_scale, U_scale = float(nrm.p_scale), float(nrm.U_scale)
+
+    prop = _propagator(lam, jnp.asarray(k1), jnp.asarray(g1), cfg=sim, feedback=Feedback.NONE)
+    m = sim.n_cheb - 1
+    Phi = np.asarray(prop.Phi)[:m, :m]  # the plant block (its input does not see uhat)
+    Gam = np.asarray(prop.Gamma)[:m]
+    o = operators(sim)  # the simulator's own measurement row p = c u + c_N U
+    c, c_N = np.asarray(o.cp_int), o.cp_N
+
+    K = lam_k.shape[0]
+    n = m + 1 + 2 * K
+    # p_j and h_j as rows over X_j = [u, U_prev, hr, hi]
+    P = np.zeros(n)
+    P[:m], P[m] = c, c_N
+    if first:
+        P *= model.first_weight  # the controller's input p_0, weighted
+    Lr, Li = np.diag(lam_k.real), np.diag(lam_k.imag)
+    Hc = np.zeros((K, n), complex)  # h_j = Lam h_{j-1} + g p_j / p_scale, over X_j
+    Hc[:, m + 1:m + 1 + K] = Lr + 1j * Li
+    Hc[:, m + 1 + K:] = 1j * (Lr + 1j * Li)
+    Hc += np.outer(gain / p_scale, P)
+    H = np.concatenate([Hc.real, Hc.imag])  # rows of [Re h_j, Im h_j]
+    Urow = U_scale * ((r.real @ H[:K] - r.imag @ H[K:]) + d * P / p_scale)  # U_j
+    M = np.zeros((n, n))
+    M[:m, :m] = Phi
+    M[:m] += np.outer(Gam, Urow)  # u_{j+1} = Phi u_j + Gamma U_j
+    M[m] = Urow
+    M[m + 1:] = H
+    return M
+
+
+def decay_rate(M: np.ndarray, dt: float) -> float:
+    """log(spectral radius) / dt in s^-1: negative is exponentially stable."""
+    rho = float(np.max(np.abs(np.linalg.eigvals(M))))
+    return float(np.log(rho) / dt) if rho > 0 else -np.inf
+
+
+def plant_rate(M: np.ndarray, n_plant: int, dt: float, *, share: float = 0.01) -> float:
+    """The decay rate (s^-1) of the slowest closed-loop mode in which the plant states take
+    part: modal participation factors |v_ik w_ik| / |w_i . v_i| (right and left eigenvectors;
+    invariant to the scaling of each state) summed over the first ``n_plant`` states, modes
+    with a plant share >= ``share`` only.  ``decay_rate`` bounds the whole state, controller
+    memory included; a filter mode that the loop barely drives or sees can set it while the
+    plant decays faster, which this rate shows."""
+    ev, V = np.linalg.eig(M)
+    W = np.linalg.inv(V).T  # left eigenvectors as columns, normalised so that W^T V = I
+    part = np.abs(V * W)  # (state, mode): participation of state k in mode i
+    plant = part[:n_plant].sum(axis=0) / part.sum(axis=0)
+    keep = plant >= share
+    return float(np.max(np.log(np.abs(ev[keep]))) / dt)
+
+
+def iterate(M: np.ndarray, u0_grid, *, sim: SimConfig, n_steps: int,
+            M_first: np.ndarray | None = None) -> np.ndarray:
+    """U_j for j = 0..n_steps-1 from u(., 0) = u0 (equispaced grid), zero controller memory:
+    the closed loop run by the matrix (the first step by ``M_first`` when given), for
+    comparison with the simulator."""
+    m = sim.n_cheb - 1
+    to = operators(sim).to_cheb  # the simulator's equispaced -> Chebyshev interpolation
+    X = np.zeros(M.shape[0])
+    X[:m] = (to @ np.asarray(u0_grid, np.float64))[1:-1]
+    out = []
+    for j in range(n_steps):
+        X = (M if j or M_first is None else M_first) @ X
+        out.append(X[m])
+    return np.asarray(out)
+
+

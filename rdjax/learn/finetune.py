@@ -1,0 +1,274 @@
+"""Closed-loop fine-tuning of a trained DeepONet-LSTM (or DeepONet-LTI) through the
+differentiable simulator.
+
+Starting from a supervised model, the network weights are optimised by backpropagating
+through the whole closed loop (plant + observer + neural controller, ``lax.scan`` with the
+network stepped inside) over (lam, u0) pairs sampled from the training split:
+
+    L = mean over cases of   w_imit I(E_U)                          (imitation, in closed loop)
+                           + w_track int (U - sg(U_obs))^2 dt / int U_bs^2 dt
+                                                                    (on-policy expert)
+                           + w_tail * log10( int_{T/2}^T ||u||^2 dt / int_0^T ||u_bs||^2 dt
+                                             + eps )                (drive the late state to 0;
+                                                     the window starts at tail_from T, 1/2 here)
+          (or, with tail_ref="bs", w_tail * log10( int_{T/2}^T ||u||^2 / int_{T/2}^T ||u_bs||^2
+                                                    + 1 ): no push below backstepping's own
+                                                    late state, where E_U would pay for it)
+                           + w_effort * int U^2 dt / int U_bs^2 dt  (control effort)
+        + mean over training sequences of  w_sup I(E_tf)           (supervised, teacher-forced)
+
+I(E) is E^2 (``imit="sq"``, the default: the mean is led by the worst cases), E
+(``"abs"``) or log10 E^2 (``"log"``: the mean of logs is led by the typical case, as a median
+is; its gradient is that of E^2 divided by E^2 ln 10, so a w_tail that balances it is about
+1 / (E_U^2 ln 10) times the one used with "sq").
+
+E_tf = ||U_nn[p] - U|| / ||U|| is the supervised term: the network fed a recorded backstepping
+run's p (the data stage's sequences, as in training), against that run's U.  The closed-loop
+terms alone can trade the network's own fit for the loop's behaviour on the cases they
+sample; the supervised term keeps that fit (its gradient is a separate program, added to the
+closed-loop one before the update).
+
+U_obs = int k1 uhat is what backstepping would apply on the network's own closed loop (its
+observer runs driven by the applied U); sg is stop-gradient.  The tracking term is DAgger's
+on-policy imitation done through the differentiable scan: it vanishes exactly when the
+network applies the backstepping law along its own trajectory (the loop is then the
+backstepping loop), and unlike E_U it never compares with a trajectory the network has left.
+
+E_U = ||U_nn - U_bs|| / ||U_bs|| is measured on the network's *own* closed-loop trajectory
+(not teacher-forced), so the optimiser sees what the evaluation sees.  The backstepping
+reference of each case is computed inside the same jitted step (no gradient).  Memory is
+bounded by rematerialising each control period (``simulate_with_gains(..., remat=True)``).
+
+The output uses the training stage's orbax checkpoint format, the network with the best
+validation objective written as both its best and its latest checkpoint (the weights of the
+last step are not kept), so a fine-tuned model loads like any other:
+``rdjax simulate --controller neural --checkpoint runs/paper/models/deeponet-lstm-finetuned``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from rdjax.config import FinetuneConfig, to_dict
+from rdjax.data.sequences import map_chunks
+from rdjax.errors import UserError
+from rdjax.io import atomic_write_text
+from rdjax.learn.finetune_objective import (
+    make_loss,
+    make_reference,
+    make_supervised_loss,
+    make_validator,
+    validation_summary,
+)
+from rdjax.learn.optim import decay_step_scale
+from rdjax.models.checkpoint import _manager, find_checkpoint_root, read_meta, save_checkpoint
+from rdjax.models.registry import ModelKind, abstract_split
+from rdjax.numerics.simulate import SimConfig
+
+FLOOR_EPS = 1e-7  # per sample: what a mode slower than a raised floor keeps above it
+
+
+def project_decay_floor(loaded, min_decay: float):
+    """``loaded`` (a DeepONet-LTI) with its filter bank's decay floor moved to ``min_decay`` per
+    sample (model.lti_min_decay): every mode that already decays faster keeps its pole exactly
+    (exp(a_k) is lowered by the change of floor), and every slower one is put on the new floor
+    (FLOOR_EPS above it).  The projection of the network onto the constraint "no mode slower
+    than the floor"; it changes nothing else."""
+    if loaded.kind is not ModelKind.DEEPONET_LTI:
+        raise UserError(f"a decay floor applies to a deeponet-lti model, not {loaded.kind.value}")
+    mc = replace(loaded.config.model, lti_min_decay=float(min_decay))
+    m_old = loaded.config.model.lti_min_decay
+    net = jax.tree.map(lambda a: a, loaded.params["net"])  # a new State, the leaves shared
+    a = net["bank"]["log_decay"][...]
+    rate = jnp.maximum(jnp.exp(a.astype(jnp.float64)) + m_old - mc.lti_min_decay, FLOOR_EPS)
+    net["bank"]["log_decay"][...] = jnp.log(rate).astype(a.dtype)
+    graphdef = abstract_split(mc, loaded.kind).graphdef
+    return replace(loaded, controller=replace(loaded.controller, graphdef=graphdef),
+                   params={**loaded.params, "net": net},
+                   config=replace(loaded.config, model=mc))
+
+
+def make_optimizer(net, fc: FinetuneConfig):
+    """Clipped Adam on a linear warm-up then cosine decay to 5 % of fc.lr, the bank's log decay
+    rates stepping at fc.lr_decay_scale x the rest."""
+    # a linear warm-up: a fresh Adam moves every weight by ~lr from the first step, which
+    # destabilised an already fine-tuned paper model within 25 steps (val norm u(T) 7e-5 -> 6e13)
+    warm = max(1, min(50, fc.steps // 10))
+    sched = optax.warmup_cosine_decay_schedule(0.0, fc.lr, warm, max(fc.steps, warm + 1),
+                                               end_value=0.05 * fc.lr)
+    return optax.chain(optax.clip_by_global_norm(fc.clip_norm), optax.adam(sched),
+                       decay_step_scale(net, fc.lr_decay_scale))
+
+
+def single_mode_cases(lams, coeffs, frac: float, *, decay: float, seed: int = 0):
+    """round(frac * N) extra cases (lam, sine coefficients): a random training lam with the
+    whole norm of its case's u0 on one mode k, P(k) proportional to k**-decay.
+
+    The loop is linear in u0, so a mixture's error is the sum of its modes' errors, and a mean
+    over mixtures can lower it by letting them cancel; single-mode cases (the paper's test
+    initial condition sin(pi x) is one) make the objective see each mode on its own."""
+    lams, coeffs = np.asarray(lams), np.asarray(coeffs)
+    if not (np.isfinite(frac) and frac >= 0):
+        raise UserError(f"the single-mode fraction must be a number >= 0, got {frac}")
+    n = int(round(frac * lams.shape[0]))
+    rng = np.random.default_rng(seed)
+    K = coeffs.shape[-1]
+    pk = np.arange(1, K + 1, dtype=float) ** -decay
+    i = rng.integers(0, lams.shape[0], n)
+    k = rng.choice(K, n, p=pk / pk.sum())
+    c = np.zeros((n, K))
+    sign = rng.choice([-1.0, 1.0], n)
+    c[np.arange(n), k] = sign * np.sqrt(np.sum(coeffs[i] ** 2, -1))  # same L2 norm
+    return lams[i], c
+
+
+class NonFiniteObjective(UserError):
+    """The training objective became NaN or infinite: the run stops.  Carries the best network
+    so far (on the validation objective) and the validation history up to the stop, so that
+    the caller can keep them (``rdjax finetune`` writes them, as ``rdjax train`` keeps its last
+    good checkpoint)."""
+
+    def __init__(self, msg: str, *, best_net, history: list[dict]):
+        super().__init__(msg)
+        self.best_net, self.history = best_net, history
+
+
+def blend(net_a, net_b, alpha: float):
+    """(1 - alpha) * a + alpha * b, leaf by leaf (two networks of one structure)."""
+    la, lb = jax.tree.structure(net_a), jax.tree.structure(net_b)
+    if la != lb or any(x.shape != y.shape for x, y in
+                       zip(jax.tree.leaves(net_a), jax.tree.leaves(net_b), strict=True)):
+        raise UserError("the two networks differ in structure or shape; they cannot be blended")
+    return jax.tree.map(lambda x, y: ((1 - alpha) * x + alpha * y).astype(x.dtype), net_a, net_b)
+
+
+def finetune(
+    loaded,
+    train_cases: tuple[np.ndarray, np.ndarray],
+    val_cases: tuple[np.ndarray, np.ndarray],
+    *,
+    sim: SimConfig,
+    fc: FinetuneConfig,
+    on_eval=None,
+    sup_data=None,
+):
+    """Fine-tune ``loaded`` (rdjax.models.controller.LoadedController) on cases (lams (N,nx),
+    u0s (N,nx)).
+
+    ``sup_data = (train, val)``, each (lam (N, nx), p (N, n), U (N, n)) recorded backstepping
+    sequences at the controller's period, feeds the supervised term (needed when fc.w_sup > 0;
+    ``fc.batch`` training sequences per step, the first ``fc.n_val`` (or all) val sequences in
+    the validation objective).
+
+    Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
+    validation (record: step, train objective, val objective, val median E_U, val max l2T,
+    and with the supervised term its val median E_tf)."""
+    controller, params = loaded.controller, loaded.params
+    every = loaded.control_every(sim.dt_sample)
+    loss = make_loss(controller, sim, every, fc)
+    net, norm = params["net"], params["norm"]
+    tx = make_optimizer(net, fc)
+    opt = tx.init(net)
+
+    if fc.w_sup > 0 and sup_data is None:
+        raise UserError("w_sup > 0 needs the recorded sequences (sup_data)")
+    use_sup = fc.w_sup > 0
+    # the two gradients are separate programs (see make_reference), summed before the update
+    grad_cl = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    sup = make_supervised_loss(controller.graphdef, fc) if use_sup else None
+    grad_sup = jax.jit(jax.value_and_grad(sup, has_aux=True)) if use_sup else None
+
+    @jax.jit
+    def update(net, opt, g):
+        upd, opt = tx.update(g, opt, net)
+        return optax.apply_updates(net, upd), opt
+
+    def step(net, opt, lams, u0s, refs, seqs):
+        (val, aux), g = grad_cl(net, norm, lams, u0s, refs)
+        if use_sup:
+            (v_s, _), g_s = grad_sup(net, norm, *seqs)
+            val, g = val + v_s, jax.tree.map(jnp.add, g, g_s)
+        net, opt = update(net, opt, g)
+        return net, opt, val, aux
+
+    lt, ut = (np.asarray(a) for a in train_cases)
+    key = jax.random.PRNGKey(fc.seed)
+
+    ref_t = map_chunks(make_reference(sim), (lt, ut), 200)
+    if use_sup:
+        st = [np.asarray(a) for a in sup_data[0]]
+    validate = make_validator(loaded, val_cases, sim=sim, fc=fc,
+                              sup_val=sup_data[1] if use_sup else None)
+
+    v0, aux0 = validate(net)
+    best = (v0, net)
+    history = [{"step": 0, **validation_summary(v0, aux0)}]
+    if on_eval:
+        on_eval(history[-1], net)
+    t0 = time.perf_counter()
+    for s in range(1, fc.steps + 1):
+        key, sub = jax.random.split(key)
+        idx = np.asarray(jax.random.choice(sub, lt.shape[0], (fc.batch,), replace=False))
+        seqs = None
+        if use_sup:
+            key, sub = jax.random.split(key)
+            i_s = np.asarray(jax.random.choice(sub, st[0].shape[0], (fc.batch,), replace=False))
+            seqs = tuple(jnp.asarray(a[i_s]) for a in st)
+        net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]),
+                                jax.tree.map(lambda a, i=idx: jnp.asarray(a[i]), ref_t), seqs)
+        if not np.isfinite(float(val)):
+            raise NonFiniteObjective(f"fine-tuning objective is {float(val)} at step {s}",
+                                     best_net=best[1], history=history)
+        if s % fc.val_every == 0 or s == fc.steps:
+            v, aux = validate(net)
+            rec = {"step": s, "train": float(val), **validation_summary(v, aux),
+                   "seconds": time.perf_counter() - t0}
+            history.append(rec)
+            if v < best[0]:
+                best = (v, net)
+            if on_eval:
+                on_eval(rec, net)
+    return best[1], history, time.perf_counter() - t0
+
+
+def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig, *,
+                   blend_info: dict | None = None, config=None) -> Path:
+    """Write ``net`` as an rdjax checkpoint (best and latest) under out_dir/checkpoints,
+    carrying the source model's metadata (config, normaliser) plus the fine-tuning record
+    (``finetune_history.jsonl``), or with ``blend_info`` the blend's (``blend_history.jsonl``).
+    ``config``: the network's own Config where it is not the source's (a projected decay
+    floor), stored in its place (and the source's recorded as ``source_model``)."""
+    src_root = find_checkpoint_root(src_dir)
+    got = read_meta(src_root, "best") or read_meta(src_root, "latest")
+    if got is None:
+        raise UserError(f"no checkpoint in {src_root}")
+    meta, step = got
+    meta = dict(meta)
+    rec = {"from": str(src_dir), "config": dataclasses.asdict(fc),
+           "final": history[-1] if history else None}
+    if config is not None:
+        rec["source_model"] = meta["config"]["model"]
+        meta["config"] = to_dict(config)
+    if blend_info is None:
+        meta["finetune"] = rec
+    else:
+        meta["blend"] = {**rec, **blend_info}
+    out = Path(out_dir)
+    root = out / "checkpoints"
+    for which in ("best", "latest"):
+        mngr = _manager(root / which, create=True)
+        save_checkpoint(mngr, step, net, np.zeros(1), meta)
+    import json
+
+    name = "finetune_history.jsonl" if blend_info is None else "blend_history.jsonl"
+    atomic_write_text(out / name,
+                      "".join(json.dumps(r) + "\n" for r in history))
+    return out

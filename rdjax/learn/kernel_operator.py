@@ -1,0 +1,92 @@
+"""Training of the kernel-operator baseline (``rdjax.models.kernel_operator``) on the per-lam
+gains of the data set (train split), validated on the val split.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from rdjax.config import KernelOperatorConfig
+from rdjax.errors import UserError
+from rdjax.models.kernel_operator import (
+    KernelDeepONet,
+    KernelNormaliser,
+    TrainedKernelOperator,
+    _sensors,
+)
+
+
+def train_kernel_operator(
+    lam_tr, k1_tr, g1_tr, lam_va, k1_va, g1_va, *, cfg: KernelOperatorConfig, progress=None
+) -> TrainedKernelOperator:
+    """Fit on per-lam gains (arrays (L, nx), float64).  Relative L2 losses on both gains."""
+    lam_tr, lam_va = np.asarray(lam_tr), np.asarray(lam_va)
+    s_tr = _sensors(lam_tr, cfg)
+    nrm = KernelNormaliser(
+        lam_mean=s_tr.mean(0), lam_std=s_tr.std(0) + 1e-6,
+        k_scale=float(np.std(k1_tr)) + 1e-12, g_scale=float(np.std(g1_tr)) + 1e-12,
+    )
+    key = jax.random.PRNGKey(cfg.seed)
+    k_init, k_shuf = jax.random.split(key)
+    model = KernelDeepONet(cfg, rngs=nnx.Rngs(params=k_init))
+    graphdef, params = nnx.split(model, nnx.Param)
+
+    def prep(lam, k1, g1):
+        ln = ((_sensors(lam, cfg) - nrm.lam_mean) / nrm.lam_std).astype(np.float32)
+        return ln, (k1 / nrm.k_scale).astype(np.float32), (g1 / nrm.g_scale).astype(np.float32)
+
+    tr = tuple(map(jnp.asarray, prep(lam_tr, np.asarray(k1_tr), np.asarray(g1_tr))))
+    va = tuple(map(jnp.asarray, prep(lam_va, np.asarray(k1_va), np.asarray(g1_va))))
+    n = tr[0].shape[0]
+    bs = min(cfg.batch_size, n)
+    steps_per_epoch = max(1, n // bs)
+    sched = optax.cosine_decay_schedule(cfg.lr, cfg.epochs * steps_per_epoch, alpha=0.01)
+    tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(sched))
+    opt = tx.init(params)
+
+    def loss_fn(params, ln, kn, gn):
+        pk, pg = nnx.merge(graphdef, params)(ln)
+        return jnp.mean((pk - kn) ** 2) + jnp.mean((pg - gn) ** 2)
+
+    @jax.jit
+    def epoch(params, opt, key):
+        perm = jax.random.permutation(key, n)[: steps_per_epoch * bs].reshape(steps_per_epoch, bs)
+
+        def step(carry, idx):
+            params, opt = carry
+            loss, g = jax.value_and_grad(loss_fn)(params, tr[0][idx], tr[1][idx], tr[2][idx])
+            upd, opt = tx.update(g, opt, params)
+            return (optax.apply_updates(params, upd), opt), loss
+
+        (params, opt), losses = jax.lax.scan(step, (params, opt), perm)
+        return params, opt, jnp.mean(losses), loss_fn(params, *va)
+
+    history = []
+    t0 = time.perf_counter()
+    for ep in range(cfg.epochs):
+        params, opt, ltr, lva = epoch(params, opt, jax.random.fold_in(k_shuf, ep))
+        if ep % 50 == 0 or ep == cfg.epochs - 1:
+            rec = {"epoch": ep, "train_loss": float(ltr), "val_loss": float(lva)}
+            history.append(rec)
+            if not np.isfinite(rec["train_loss"]):
+                raise UserError(f"kernel operator training diverged at epoch {ep} (loss {ltr})")
+            if progress is not None:
+                progress(rec)
+    return TrainedKernelOperator(cfg, graphdef, params, nrm, history, time.perf_counter() - t0)
+
+
+def unique_lams(ts):
+    """(lam, k1, g1) once per distinct lam of a split (arrays (L, nx))."""
+    _, first = np.unique(np.asarray(ts.lam_id), return_index=True)
+    return ts.lam[first], ts.k1[first], ts.g1[first]
+
+
+def relative_errors(pred, ref) -> np.ndarray:
+    """max_x |pred - ref| / max_x |ref| per row."""
+    return np.max(np.abs(pred - ref), -1) / np.max(np.abs(ref), -1)

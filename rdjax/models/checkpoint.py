@@ -1,0 +1,257 @@
+"""The one checkpoint format of rdjax's networks (orbax ``CheckpointManager``).
+
+In ``<model_dir>/checkpoints/``::
+
+    latest/<step>/{params, opt_state, meta}        every epoch; resume point
+    best/<step>/{params, opt_state, meta}          whenever the validation score improves
+
+``params`` and ``opt_state`` are StandardSave pytrees; ``meta`` is JSON with the format tag,
+the model kind, loss, epoch, step, losses, the resolved config and the normaliser.  Beside
+them: ``history.jsonl`` (one line per epoch) and ``config.json`` (``write_model_config``).
+A checkpoint is checked against the config that reads it (``check_config``); a damaged one is
+a one-line ``UserError``, never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rdjax.config import Config, check_matches, from_dict, to_dict
+from rdjax.errors import UserError
+from rdjax.io import atomic_write_json
+from rdjax.models.normaliser import Normaliser
+from rdjax.models.registry import LossKind, ModelKind, abstract_split, loss_kind, model_kind
+
+CHECKPOINT_FORMAT = "rdjax-checkpoint-1"
+
+
+def write_model_config(model_dir, kind: ModelKind, loss: LossKind, cfg: Config) -> None:
+    """A model directory's ``config.json`` (model kind, loss, resolved config), atomically."""
+    atomic_write_json(Path(model_dir) / "config.json",
+                      {"model": kind.value, "loss": loss.value, "config": to_dict(cfg)})
+
+
+def model_name(kind: ModelKind, loss: LossKind) -> str:
+    return f"{kind.value}-{loss.value}"
+
+
+def model_dir(workdir, kind, loss) -> Path:
+    return Path(workdir) / "models" / model_name(model_kind(kind), loss_kind(loss))
+
+
+_MATCH_KEYS = {
+    "model": None,  # every model field
+    "train": ("stride", "norm_floor", "hold_mean", "lead", "cl_val_every"),
+    "data": ("nx", "dt_sample", "T"),
+}
+
+
+def check_config(stored: dict, cfg: Config, *, what: str, resume: bool = True) -> None:
+    """UserError naming the first field where a checkpoint's config differs from cfg.
+    ``resume=False`` checks only what defines the trained function (not how the best
+    checkpoint was selected), for stages that start a new model from it (rdjax.learn.dagger)."""
+    cur = to_dict(cfg)
+    defaults = to_dict(Config())
+    for section, keys in _MATCH_KEYS.items():
+        if not resume and keys is not None:
+            keys = tuple(k for k in keys if k != "cl_val_every")
+        if section not in stored:
+            raise UserError(f"{what} has no {section!r} section in its stored config")
+        # a field added after the checkpoint was written has its default's meaning there
+        have = {**defaults[section], **stored[section]}
+        if keys is None:
+            keys = tuple(sorted(set(have) | set(cur[section])))
+        check_matches(have, cur[section], what=what, keys=keys)
+
+
+def _ocp():
+    import orbax.checkpoint as ocp
+
+    return ocp
+
+
+def _manager(path: Path, *, create: bool):
+    ocp = _ocp()
+    opts = ocp.CheckpointManagerOptions(
+        max_to_keep=1, create=create, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager(path.absolute(), options=opts)
+
+
+def _pure(state) -> dict:
+    """Parameters (nnx.State) -> nested dict of host arrays with string keys."""
+
+    def strkeys(d):
+        return {str(k): strkeys(v) for k, v in d.items()} if isinstance(d, dict) else np.asarray(d)
+
+    return strkeys(nnx.to_pure_dict(state))
+
+
+def _leaves(tree) -> dict:
+    """Any pytree (the optimiser state) -> {"000": leaf, ...} of host arrays."""
+    return {f"{i:04d}": np.asarray(a) for i, a in enumerate(jax.tree.leaves(tree))}
+
+
+def save_checkpoint(mngr, step: int, params, opt_state, meta: dict) -> None:
+    ocp = _ocp()
+    mngr.save(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.StandardSave(_pure(params)),
+            opt_state=ocp.args.StandardSave(_leaves(opt_state)),
+            meta=ocp.args.JsonSave(meta),
+        ),
+        force=True,
+    )
+    mngr.wait_until_finished()
+
+
+class Restored(NamedTuple):
+    params: nnx.State
+    opt_state: Any  # None unless an optimiser template was given
+    meta: dict
+    step: int
+    path: Path
+
+
+def find_checkpoint_root(path) -> Path:
+    """Accept a model directory (holding checkpoints/) or its checkpoints/ folder."""
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f"checkpoint directory not found: {p}")
+    if (p / "checkpoints").is_dir():
+        return p / "checkpoints"
+    if (p / "best").is_dir() or (p / "latest").is_dir():
+        return p
+    if p.name in ("best", "latest") and p.is_dir():
+        return p.parent
+    raise UserError(
+        f"{p} holds no rdjax checkpoints (expected checkpoints/best or checkpoints/latest)"
+    )
+
+
+def read_meta(root: Path, which: str) -> tuple[dict, int] | None:
+    """The JSON metadata of the newest checkpoint in root/which, or None where there is none."""
+    d = root / which
+    if not d.is_dir():
+        return None
+    ocp = _ocp()
+    try:
+        mngr = _manager(d, create=False)
+        step = mngr.latest_step()
+        if step is None:
+            return None
+        r = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        meta = dict(r["meta"])
+    except UserError:
+        raise
+    except Exception as e:  # orbax raises many types for a damaged directory
+        raise UserError(f"checkpoint {d} is corrupt or unreadable: {_one_line(e)}") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        fmt = meta.get("format")
+        raise UserError(f"checkpoint {d} is not an rdjax checkpoint (format {fmt!r})")
+    return meta, int(step)
+
+
+def stored_config(meta: dict) -> Config:
+    """The resolved config of a checkpoint.  Fields added since it was written take the value
+    that reproduces the model it holds (zero_preserving did not exist: the paper's LSTM)."""
+    d = json.loads(json.dumps(meta["config"]))
+    d.setdefault("model", {}).setdefault("zero_preserving", False)
+    return from_dict(d)
+
+
+def restore_checkpoint(root: Path, which: str, *, opt_template=None) -> Restored:
+    """Restore params (and the optimiser state if a template is given) of root/which."""
+    got = read_meta(root, which)
+    if got is None:
+        raise UserError(f"no checkpoint in {root / which}")
+    meta, step = got
+    try:
+        cfg = stored_config(meta)
+        kind = model_kind(meta["model"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"checkpoint {root / which} has an invalid config record: {e}") from None
+    template = abstract_split(cfg.model, kind).params
+    sds = lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype)
+    abstract_params = jax.tree.map(sds, _pure_abstract(template))
+    ocp = _ocp()
+    items = {"params": ocp.args.StandardRestore(abstract_params)}
+    if opt_template is not None:
+        abstract_opt = {
+            f"{i:04d}": sds(a) for i, a in enumerate(jax.tree.leaves(opt_template))
+        }
+        items["opt_state"] = ocp.args.StandardRestore(abstract_opt)
+    bad = f"checkpoint {root / which} does not match its model or is corrupt"
+    try:
+        r = _manager(root / which, create=False).restore(step, args=ocp.args.Composite(**items))
+    except Exception as e:
+        raise UserError(f"{bad}: {_one_line(e)}") from None
+    params = _state_from_pure(template, r["params"], bad)
+    if not all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(params)):
+        raise UserError(f"checkpoint {root / which} holds non-finite parameters")
+    opt_state = None
+    if opt_template is not None:
+        leaves = [r["opt_state"][k] for k in sorted(r["opt_state"])]
+        want = jax.tree.leaves(opt_template)
+        if len(leaves) != len(want) or any(
+            np.shape(a) != np.shape(b) for a, b in zip(leaves, want, strict=True)
+        ):
+            raise UserError(f"{bad}: optimiser state differs from the config's optimiser")
+        opt_state = jax.tree.unflatten(
+            jax.tree.structure(opt_template), [jnp.asarray(a) for a in leaves]
+        )
+    return Restored(params, opt_state, meta, step, root / which)
+
+
+def _state_from_pure(template: nnx.State, pure: dict, bad: str) -> nnx.State:
+    """Rebuild an nnx.State shaped like ``template`` from a string-keyed nested dict."""
+
+    def walk(t, d, path):
+        if isinstance(t, dict):
+            if not isinstance(d, dict) or set(map(str, t)) != set(d):
+                raise UserError(f"{bad}: parameter tree differs at {'/'.join(path) or 'root'}")
+            return {k: walk(v, d[str(k)], path + [str(k)]) for k, v in t.items()}
+        if np.shape(d) != tuple(t.shape):
+            raise UserError(
+                f"{bad}: parameter {'/'.join(path)} has shape {np.shape(d)}, expected {t.shape}"
+            )
+        return jnp.asarray(d, t.dtype)
+
+    vals = walk(nnx.to_pure_dict(template), pure, [])
+    state = jax.tree.map(lambda a: a, template)
+    nnx.replace_by_pure_dict(state, vals)
+    return state
+
+
+def _pure_abstract(state) -> dict:
+    """Like ``_pure`` for an abstract state (ShapeDtypeStruct leaves), keys as strings, in the
+    same leaf order as ``jax.tree.leaves(state)``."""
+
+    def strkeys(d):
+        return {str(k): strkeys(v) for k, v in d.items()} if isinstance(d, dict) else d
+
+    return strkeys(nnx.to_pure_dict(state))
+
+
+def _one_line(e: BaseException) -> str:
+    s = f"{type(e).__name__}: {e}"
+    return s.splitlines()[0][:300]
+
+
+def load_trained(path, *, which: str = "best"):
+    """(cfg, kind, loss, graphdef, params, normaliser, meta) of a trained model directory."""
+    root = find_checkpoint_root(path)
+    r = restore_checkpoint(root, which)
+    cfg = stored_config(r.meta)
+    kind = model_kind(r.meta["model"])
+    graphdef = abstract_split(cfg.model, kind).graphdef
+    nrm = Normaliser.from_json(r.meta["normaliser"])
+    return cfg, kind, loss_kind(r.meta["loss"]), graphdef, r.params, nrm, r.meta

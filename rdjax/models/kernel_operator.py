@@ -1,0 +1,141 @@
+"""The kernel-operator baseline (Krstic, Bhan & Shi, Automatica 2024): a DeepONet
+lam -> (k1, g1), used inside the *exact* observer and control law.
+
+    k1_hat(x_i) = sum_k B^k_k(lam) T_k(x_i) + c_k,   g1_hat(x_i) = sum_k B^g_k(lam) T_k(x_i) + c_g
+
+Branch MLP on lam at the sensor points (standardised with training statistics), one trunk MLP
+on x shared by both outputs, targets scaled by their training standard deviation.  In closed
+loop the learned gains replace the solved ones in ``simulate_with_gains`` with the backstepping
+controller; nothing else changes.  Training: ``rdjax.learn.kernel_operator``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rdjax.config import KernelOperatorConfig
+from rdjax.errors import UserError
+from rdjax.io import atomic_save_npz, atomic_write_json, load_json, load_npz
+from rdjax.models.layers import MLP
+
+F32 = jnp.float32
+
+
+class KernelDeepONet(nnx.Module):
+    def __init__(self, cfg: KernelOperatorConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.branch = MLP(cfg.n_sensors, cfg.width, cfg.depth, 2 * cfg.m, rngs=rngs)
+        self.trunk = MLP(1, cfg.width, cfg.depth, cfg.m, rngs=rngs)
+        self.bias = nnx.Param(jnp.zeros((2,), F32))
+
+    def __call__(self, lam_n):
+        """lam_n (..., n_sensors) normalised -> (k1_n, g1_n) each (..., nx), normalised."""
+        x = jnp.linspace(0.0, 1.0, self.cfg.nx, dtype=F32)[:, None]
+        t = nnx.silu(self.trunk(x))  # (nx, m)
+        b = self.branch(lam_n)  # (..., 2m)
+        bk, bg = b[..., : self.cfg.m], b[..., self.cfg.m :]
+        return bk @ t.T + self.bias[0], bg @ t.T + self.bias[1]
+
+
+class KernelNormaliser(NamedTuple):
+    lam_mean: np.ndarray  # (n_sensors,)
+    lam_std: np.ndarray
+    k_scale: float
+    g_scale: float
+
+
+def _sensors(lam, cfg: KernelOperatorConfig):
+    idx = np.round(np.linspace(0, cfg.nx - 1, cfg.n_sensors)).astype(int)
+    return lam[..., idx]
+
+
+def predict_gains(graphdef, params, nrm: KernelNormaliser, lam, cfg: KernelOperatorConfig):
+    """lam (..., nx) float64 -> (k1_hat, g1_hat) float64 on the nx grid (jittable)."""
+    model = nnx.merge(graphdef, params)
+    ln = (_sensors(jnp.asarray(lam), cfg) - nrm.lam_mean) / nrm.lam_std
+    kn, gn = model(ln.astype(F32))
+    return kn.astype(jnp.float64) * nrm.k_scale, gn.astype(jnp.float64) * nrm.g_scale
+
+
+class TrainedKernelOperator(NamedTuple):
+    cfg: KernelOperatorConfig
+    graphdef: nnx.GraphDef
+    params: nnx.State
+    nrm: KernelNormaliser
+    history: list
+    train_seconds: float
+
+    def gains(self, lam):
+        return predict_gains(self.graphdef, self.params, self.nrm, lam, self.cfg)
+
+    @property
+    def n_params(self) -> int:
+        return int(sum(np.prod(v.shape) for v in jax.tree.leaves(self.params)))
+
+
+def _value(v):
+    return v.get_value() if hasattr(v, "get_value") else v
+
+
+def save_kernel_operator(path, op: TrainedKernelOperator) -> None:
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    flat = {"/".join(map(str, k)): np.asarray(_value(v))
+            for k, v in nnx.to_flat_state(op.params)}
+    atomic_save_npz(path / "params.npz", **flat)
+    atomic_write_json(path / "kernel_operator.json", {
+        "config": asdict(op.cfg),
+        "normaliser": {k: np.asarray(v).tolist() for k, v in op.nrm._asdict().items()},
+        "history": op.history,
+        "train_seconds": op.train_seconds,
+    })
+
+
+def load_kernel_operator(path) -> TrainedKernelOperator:
+    path = Path(path)
+    meta = load_json(path / "kernel_operator.json")
+    try:
+        cfg = KernelOperatorConfig(**meta["config"])
+        nrm = KernelNormaliser(**{k: np.asarray(v) if isinstance(v, list) else float(v)
+                                  for k, v in meta["normaliser"].items()})
+    except (KeyError, TypeError) as e:
+        raise UserError(f"{path}: malformed kernel_operator.json ({e})") from None
+    model = nnx.eval_shape(lambda: KernelDeepONet(cfg, rngs=nnx.Rngs(params=0)))
+    graphdef, abstract = nnx.split(model, nnx.Param)
+    flat = load_npz(path / "params.npz")
+    leaves = []
+    for k, v in nnx.to_flat_state(abstract):
+        name = "/".join(map(str, k))
+        shape = _value(v).shape
+        if name not in flat or flat[name].shape != shape:
+            raise UserError(f"{path}: parameter {name} missing or of the wrong shape")
+        leaves.append((k, jnp.asarray(flat[name], F32)))
+    params = nnx.from_flat_state(leaves)
+    return TrainedKernelOperator(cfg, graphdef, params, nrm, meta.get("history", []),
+                                 float(meta.get("train_seconds", 0.0)))
+
+
+def describe(op: TrainedKernelOperator) -> str:
+    return json.dumps({"params": op.n_params, "train_seconds": round(op.train_seconds, 1)})
+
+
+DIRNAME = "kernel-operator"
+
+
+def load_checked(path, nx: int):
+    """Load a kernel operator and check it fits a grid of nx points (UserError otherwise)."""
+    path = Path(path)
+    if not (path / "kernel_operator.json").is_file():
+        raise UserError(f"{path}: no kernel_operator.json (train one with `rdjax kernel-operator`)")
+    op = load_kernel_operator(path)
+    if op.cfg.nx != nx:
+        raise UserError(f"kernel operator {path} has nx={op.cfg.nx}; the config needs nx={nx}")
+    return op

@@ -1,0 +1,395 @@
+"""Closed-loop simulation of u_t = u_xx + lam(x) u, u(0)=0, u(1)=U(t), p = u_x(0).
+
+Space: Chebyshev-Gauss-Lobatto collocation with ``n_cheb`` intervals on [0,1] (spectral
+second derivative, spectral p = u_x(0), Clenshaw-Curtis weights for the L2 norms and the
+control integral).  The state is z = [u, uhat] at the interior nodes; the boundary value
+u(1) = uhat(1) = U is eliminated.
+
+Time: for a fixed lam the plant, the observer and every linear continuous-time feedback law
+are linear and time invariant, and so is the plant under an input held over a sample period.
+The stepper therefore propagates *exactly* over one sample period dt_s,
+
+    z_{k+1} = Phi z_k + Gamma v_k,     [Phi Gamma; 0 1] = expm([A_cl B; 0 0] dt_s),
+
+where A_cl folds in the controller's continuous law (none, U = K u, or U = K uhat) and v_k is
+the controller's sampled output, held over [t_k, t_{k+1}) (zero-order hold).  There is no
+time-step error and no stability limit: the only discretisation is in space.
+
+Controllers share one protocol (see ``Controller``): a static ``feedback`` (which continuous
+law is folded into the propagator) plus ``init(params, lam) -> state`` and
+``step(params, state, p_k) -> (state, v_k)`` for the sampled part.  The scan never branches
+on which controller it runs; a neural controller implements ``step`` with its network and is
+differentiated through the whole scan like any other JAX function.
+
+The observer (uhat(.,0) = 0, injection g1 (p - uhat_x(0))) runs for every controller, driven
+by the applied U, so ||uhat - u|| is meaningful even where the control law ignores it.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rdjax.numerics.grid import Chebyshev, barycentric_matrix, lagrange_matrix
+from rdjax.numerics.kernels import DEFAULT_KERNEL, KernelConfig, gains
+
+
+class Feedback(enum.Enum):
+    """Continuous-time linear law folded exactly into the propagator."""
+
+    NONE = "none"  # U = v (sampled part only)
+    STATE = "state"  # U = int k1 u + v
+    OBSERVER = "observer"  # U = int k1 uhat + v
+    OBSERVER_SAMPLED = "observer-sampled"  # U = int k1 uhat(t_k) + v_k, held (sample and hold)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Static simulator settings.  ``nx`` is the equispaced grid on which lam and u0 are
+    given and fields are returned; ``n_cheb`` the collocation resolution."""
+
+    nx: int = 101
+    n_cheb: int = 32
+    T: float = 2.0
+    dt_sample: float = 1e-3
+    kernel: KernelConfig = field(default_factory=lambda: DEFAULT_KERNEL)
+    interp_order: int = 7
+    control_every: int = 1  # the sampled controller steps every this many output samples
+
+    def __post_init__(self):
+        if not (isinstance(self.nx, int) and self.nx >= 5):
+            raise ValueError(f"nx must be an integer >= 5, got {self.nx!r}")
+        if not (isinstance(self.n_cheb, int) and 16 <= self.n_cheb <= 160):
+            raise ValueError(
+                f"n_cheb must be an integer in [16, 160] (fewer nodes do not resolve "
+                f"|lam| <= 50 stably), got {self.n_cheb!r}"
+            )
+        if not (math.isfinite(self.T) and self.T > 0):
+            raise ValueError(f"horizon T must be a positive number, got {self.T!r}")
+        if not (math.isfinite(self.dt_sample) and self.dt_sample > 0):
+            raise ValueError(f"sample period must be positive, got {self.dt_sample!r}")
+        if self.dt_sample > self.T:
+            raise ValueError(f"sample period {self.dt_sample} exceeds the horizon T={self.T}")
+        ratio = self.T / self.dt_sample
+        if abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
+            raise ValueError(
+                f"horizon T={self.T} must be a whole number of sample periods dt={self.dt_sample}"
+            )
+        if not (isinstance(self.control_every, int) and self.control_every >= 1):
+            raise ValueError(f"control_every must be an integer >= 1, got {self.control_every!r}")
+        if self.n_samples % self.control_every:
+            raise ValueError(
+                f"the horizon ({self.n_samples} samples) must be a whole number of control "
+                f"periods ({self.control_every} samples)"
+            )
+
+    @property
+    def n_samples(self) -> int:
+        """Number of sample intervals; outputs are at t_k = k dt_s, k = 0..n_samples."""
+        return int(round(self.T / self.dt_sample))
+
+    @property
+    def dt_control(self) -> float:
+        return self.dt_sample * self.control_every
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.arange(self.n_samples + 1) * self.dt_sample
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.linspace(0.0, 1.0, self.nx)
+
+
+class Controller(Protocol):
+    """What the closed-loop scan needs of a controller."""
+
+    feedback: Feedback
+
+    def init(self, params: Any, lam: jax.Array) -> Any: ...
+
+    def step(self, params: Any, state: Any, p: jax.Array) -> tuple[Any, jax.Array]: ...
+
+
+@dataclass(frozen=True)
+class _Linear:
+    """Continuous linear law only (the sampled part outputs 0)."""
+
+    feedback: Feedback
+
+    def init(self, params, lam):
+        return ()
+
+    def step(self, params, state, p):
+        return state, jnp.zeros((), p.dtype)
+
+
+OPEN_LOOP = _Linear(Feedback.NONE)
+STATE_FEEDBACK = _Linear(Feedback.STATE)
+BACKSTEPPING = _Linear(Feedback.OBSERVER)
+# the same law sampled and held at the control period: the floor of any sampled controller
+SAMPLED_BACKSTEPPING = _Linear(Feedback.OBSERVER_SAMPLED)
+
+BUILTIN_CONTROLLERS = {
+    "open-loop": OPEN_LOOP,
+    "state-feedback": STATE_FEEDBACK,
+    "backstepping": BACKSTEPPING,
+    "sampled-backstepping": SAMPLED_BACKSTEPPING,
+}
+
+
+class Trajectory(NamedTuple):
+    """Closed-loop outputs at the sample times t_k = k dt_s (k = 0..n_samples)."""
+
+    t: jax.Array  # (n+1,)
+    U: jax.Array  # (n+1,) control applied over [t_k, t_{k+1})
+    p: jax.Array  # (n+1,) u_x(0, t_k)
+    l2: jax.Array  # (n+1,) ||u(., t_k)||
+    l2hat: jax.Array  # (n+1,) ||uhat(., t_k)||
+    l2err: jax.Array  # (n+1,) ||uhat - u||
+    uT: jax.Array  # (nx,) u(x, T) on the equispaced grid
+    u_xt: jax.Array | None = None  # (n+1, nx) with save_fields
+    uhat_xt: jax.Array | None = None
+    # (n+1,) the backstepping law on the current observer state, int k1 uhat(., t_k) with
+    # uhat(1) = the value it would set: what backstepping would apply now.  Equal to U under
+    # backstepping; under any other controller the on-policy expert label (rdjax.learn.finetune)
+    U_obs: jax.Array | None = None
+
+
+class _Ops(NamedTuple):
+    """Numpy constants of the discretisation (closed over as constants by jit)."""
+
+    D2ii: np.ndarray
+    D2iN: np.ndarray
+    cp_int: np.ndarray
+    cp_N: float
+    w_int: np.ndarray
+    w_N: float
+    to_cheb: np.ndarray  # (n+1, nx) equispaced -> Chebyshev nodes
+    to_grid: np.ndarray  # (nx, n+1) Chebyshev -> equispaced
+
+
+def operators(cfg: SimConfig) -> _Ops:
+    ch = Chebyshev(cfg.n_cheb)
+    D, D2, w = ch.D, ch.D2, ch.weights
+    n = cfg.n_cheb
+    return _Ops(
+        D2ii=D2[1:n, 1:n],
+        D2iN=D2[1:n, n],
+        cp_int=D[0, 1:n],
+        cp_N=float(D[0, n]),
+        w_int=w[1:n],
+        w_N=float(w[n]),
+        to_cheb=lagrange_matrix(cfg.nx, ch.x, cfg.interp_order),
+        to_grid=barycentric_matrix(ch.x, cfg.x, cheb=True),
+    )
+
+
+class Propagator(NamedTuple):
+    """Exact one-sample-period propagator of the closed loop for one lam."""
+
+    Phi: jax.Array  # (2m, 2m)
+    Gamma: jax.Array  # (2m,)
+    Kc: jax.Array  # (2m,)  U = Kc z + Kv * (Ks z_k + v_k), the bracket held over a period
+    Kv: jax.Array  # ()     coefficient of the held part (1 unless the law contains U itself)
+    Ks: jax.Array  # (2m,)  sampled (held) linear law
+    Kobs: jax.Array  # (2m,)  the backstepping law on the observer state (Trajectory.U_obs)
+
+
+def build_propagator(
+    lam: jax.Array,
+    k1: jax.Array,
+    g1: jax.Array,
+    *,
+    cfg: SimConfig,
+    feedback: Feedback,
+) -> Propagator:
+    """Propagator for lam, k1, g1 given on the equispaced grid (nx,)."""
+    o = operators(cfg)
+    dt = cfg.dt_sample
+    m = cfg.n_cheb - 1
+    f = lambda a: jnp.asarray(a, lam.dtype)
+    lam_c = f(o.to_cheb) @ lam
+    k1_c = f(o.to_cheb) @ k1
+    g1_c = f(o.to_cheb) @ g1
+    Ap = f(o.D2ii) + jnp.diag(lam_c[1:-1])
+    inj = jnp.outer(g1_c[1:-1], f(o.cp_int))
+    Z = jnp.zeros((m, m), lam.dtype)
+    A = jnp.block([[Ap, Z], [inj, Ap - inj]])
+    B = jnp.concatenate([f(o.D2iN), f(o.D2iN)])
+    # U = int_0^1 k1 w dy over [0, w_int, U]  =>  U (1 - w_N k1(1)) = sum w_int k1 w_int
+    denom = 1.0 - o.w_N * k1_c[-1]
+    row = f(o.w_int) * k1_c[1:-1] / denom
+    zero = jnp.zeros((m,), lam.dtype)
+    none = jnp.zeros((2 * m,), lam.dtype)
+    Kc, Kv, Ks = none, jnp.ones((), lam.dtype), none
+    if feedback is Feedback.STATE:
+        Kc, Kv = jnp.concatenate([row, zero]), 1.0 / denom
+    elif feedback is Feedback.OBSERVER:
+        Kc, Kv = jnp.concatenate([zero, row]), 1.0 / denom
+    elif feedback is Feedback.OBSERVER_SAMPLED:
+        Ks = jnp.concatenate([zero, row])
+    elif feedback is not Feedback.NONE:  # pragma: no cover - enum is closed
+        raise ValueError(f"unknown feedback {feedback}")
+    Acl = A + jnp.outer(B, Kc)
+    Bv = B * Kv
+    aug = jnp.zeros((2 * m + 1, 2 * m + 1), lam.dtype)
+    aug = aug.at[: 2 * m, : 2 * m].set(Acl * dt).at[: 2 * m, 2 * m].set(Bv * dt)
+    E = jax.scipy.linalg.expm(aug)
+    return Propagator(Phi=E[: 2 * m, : 2 * m], Gamma=E[: 2 * m, 2 * m], Kc=Kc, Kv=Kv, Ks=Ks,
+                      Kobs=jnp.concatenate([zero, row]))
+
+
+def _l2(w_int, w_N, v_int, v_N):
+    return jnp.sqrt(jnp.maximum(jnp.sum(w_int * v_int**2) + w_N * v_N**2, 0.0))
+
+
+def simulate_with_gains(
+    lam: jax.Array,
+    k1: jax.Array,
+    g1: jax.Array,
+    u0: jax.Array,
+    *,
+    cfg: SimConfig,
+    controller: Controller,
+    params: Any = None,
+    save_fields: bool = False,
+    remat: bool = False,
+) -> Trajectory:
+    """Closed loop from u(.,0) = u0 (equispaced grid, u0[0] = u0[-1] = 0), uhat(.,0) = 0.
+
+    ``remat=True`` rematerialises each control period in the backward pass (jax.checkpoint):
+    reverse-mode memory then grows with the number of control periods only."""
+    o = operators(cfg)
+    m = cfg.n_cheb - 1
+    dtype = lam.dtype
+    f = lambda a: jnp.asarray(a, dtype)
+    prop = build_propagator(lam, k1, g1, cfg=cfg, feedback=controller.feedback)
+    u0_c = f(o.to_cheb) @ u0
+    z0 = jnp.concatenate([u0_c[1:-1], jnp.zeros((m,), dtype)])
+    cstate0 = controller.init(params, lam)
+    cp_int, w_int, to_grid = f(o.cp_int), f(o.w_int), f(o.to_grid)
+
+    def full(v_int, U):
+        return to_grid @ jnp.concatenate([jnp.zeros((1,), dtype), v_int, U[None]])
+
+    def outputs(z, U, p):
+        u, uh = z[:m], z[m:]
+        out = dict(
+            U=U,
+            p=p,
+            l2=_l2(w_int, o.w_N, u, U),
+            l2hat=_l2(w_int, o.w_N, uh, U),
+            l2err=_l2(w_int, o.w_N, uh - u, jnp.zeros((), dtype)),
+            U_obs=prop.Kobs @ z,
+        )
+        if save_fields:
+            out["u_xt"] = full(u, U)
+            out["uhat_xt"] = full(uh, U)
+        return out
+
+    def substep(v, z):
+        # one output sample with the sampled input v held; U is continuous within the hold
+        U = prop.Kc @ z + prop.Kv * v
+        p = cp_int @ z[:m] + o.cp_N * U
+        return outputs(z, U, p), prop.Phi @ z + prop.Gamma * v
+
+    def control_step(carry, _):
+        z, cstate, v_prev = carry
+        Ucont = prop.Kc @ z
+        # measurement at the control instant, boundary value held from the previous period
+        p = cp_int @ z[:m] + o.cp_N * (Ucont + prop.Kv * v_prev)
+        cstate, v = controller.step(params, cstate, p)
+        v = prop.Ks @ z + jnp.asarray(v, dtype)
+        out0, z = substep(v, z)
+        out0["p"] = p
+        if every > 1:
+            z, rest = jax.lax.scan(lambda zz, _: substep(v, zz)[::-1], z, None, length=every - 1)
+            outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), out0, rest)
+        else:
+            outs = jax.tree.map(lambda a: a[None], out0)
+        return (z, cstate, v), outs
+
+    every = cfg.control_every
+    n_ctrl = cfg.n_samples // every
+    carry0 = (z0, cstate0, jnp.zeros((), dtype))
+    body = jax.checkpoint(control_step) if remat else control_step
+    carry, outs = jax.lax.scan(body, carry0, None, length=n_ctrl)
+    # the final sample t = T: measure and let the controller act once more
+    _, last = control_step(carry, None)
+    last = jax.tree.map(lambda a: a[:1], last)
+    outs = jax.tree.map(
+        lambda a, b: jnp.concatenate([a.reshape((-1,) + a.shape[2:]), b]), outs, last
+    )
+    zT = carry[0]
+    uT = full(zT[:m], outs["U"][-1])
+    return Trajectory(
+        t=f(cfg.t),
+        U=outs["U"],
+        p=outs["p"],
+        l2=outs["l2"],
+        l2hat=outs["l2hat"],
+        l2err=outs["l2err"],
+        uT=uT,
+        u_xt=outs.get("u_xt"),
+        uhat_xt=outs.get("uhat_xt"),
+        U_obs=outs["U_obs"],
+    )
+
+
+def simulate(
+    lam: jax.Array,
+    u0: jax.Array,
+    *,
+    cfg: SimConfig = SimConfig(),
+    controller: Controller = BACKSTEPPING,
+    params: Any = None,
+    save_fields: bool = False,
+) -> Trajectory:
+    """Kernels + closed loop for one (lam, u0) pair on the equispaced grid of ``cfg``.
+
+    Jit with ``jax.jit(simulate, static_argnames=("cfg", "controller", "save_fields"))`` and
+    vmap over lam and u0 freely; a new lam does not recompile."""
+    _check_shapes(lam, u0, cfg)
+    k1, g1 = gains(lam, cfg.kernel)
+    return simulate_with_gains(
+        lam, k1, g1, u0, cfg=cfg, controller=controller, params=params, save_fields=save_fields
+    )
+
+
+def _check_shapes(lam, u0, cfg):
+    if lam.shape[-1] != cfg.nx or u0.shape[-1] != cfg.nx:
+        raise ValueError(
+            f"lam and u0 must be given on the nx={cfg.nx} grid, got {lam.shape} and {u0.shape}"
+        )
+
+
+def simulate_batch(
+    lams: jax.Array,
+    u0s: jax.Array,
+    *,
+    cfg: SimConfig = SimConfig(),
+    controller: Controller = BACKSTEPPING,
+    params: Any = None,
+    save_fields: bool = False,
+) -> tuple[Trajectory, jax.Array, jax.Array]:
+    """lams (L, nx), u0s (L, M, nx): M initial conditions per lam.  Kernels and the
+    propagator are computed once per lam.  Returns (trajectories with leading (L, M),
+    k1 (L, nx), g1 (L, nx))."""
+    k1, g1 = jax.vmap(gains, in_axes=(0, None))(lams, cfg.kernel)
+    sim = lambda lam, k, g, u0: simulate_with_gains(
+        lam, k, g, u0, cfg=cfg, controller=controller, params=params, save_fields=save_fields
+    )
+    inner = jax.vmap(sim, in_axes=(None, None, None, 0))
+    traj = jax.vmap(inner, in_axes=(0, 0, 0, 0))(lams, k1, g1, u0s)
+    return traj, k1, g1
+
+
+simulate_jit = jax.jit(simulate, static_argnames=("cfg", "controller", "save_fields"))
+simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("cfg", "controller", "save_fields"))
