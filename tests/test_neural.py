@@ -5,13 +5,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import rdjax.train as T
 from flax import nnx
 
 from rdjax.cli import main
 from rdjax.config import get_config, replace
+from rdjax.data.sequences import subsample
 from rdjax.errors import UserError
-from rdjax.models.controller import NeuralController, load_neural_controller, neural_controller
+from rdjax.learn.supervised import train_model
+from rdjax.models.controller import (
+    NeuralController,
+    load_neural_controller,
+    neural_controller,
+    predict,
+)
+from rdjax.models.normaliser import Normaliser, fit_normaliser
 from rdjax.models.registry import ModelKind, init_params
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains
@@ -29,7 +36,7 @@ def _normaliser(floor=1e-2):
     p = rng.normal(size=(8, 1)) * np.exp(-10 * t) * 3
     U = rng.normal(size=(8, 1)) * np.exp(-10 * t) * 5
     lam = np.asarray(chebyshev_lam(rng.uniform(4, 9, 8), X))
-    return T.fit_normaliser(lam, p, U, n_sensors=CFG.model.n_sensors, dt=DT, floor=floor)
+    return fit_normaliser(lam, p, U, n_sensors=CFG.model.n_sensors, dt=DT, floor=floor)
 
 
 def _controller(kind=ModelKind.DEEPONET_LSTM, seed=0):
@@ -71,7 +78,7 @@ def test_closed_loop_matches_sequence_model_on_its_own_p(case, kind):
     tr = run(ctrl, params, case)
     assert tr.U.dtype == jnp.float64 and np.all(np.isfinite(np.asarray(tr.U)))
     g = ctrl.graphdef
-    U_seq = T.predict(g, params["net"], params["norm"], case[0], tr.p)
+    U_seq = predict(g, params["net"], params["norm"], case[0], tr.p)
     np.testing.assert_allclose(np.asarray(tr.U), np.asarray(U_seq), rtol=2e-5, atol=1e-6)
     # the same controller on the 1e-3 output grid, stepping every `stride` samples (ZOH)
     fine = SimConfig(nx=SIM.nx, n_cheb=SIM.n_cheb, T=SIM.T, dt_sample=CFG.data.dt_sample,
@@ -128,11 +135,11 @@ def trained(tmp_path_factory):
     # the same data and shapes as test_train's tiny model: its compiled steps are reused
     lam, p, U = make_sequences(CFG, n_lam=8, n_ic=2)
     s, h = CFG.train.stride, CFG.train.hold_mean
-    data = {"train": T.subsample(lam[:12], p[:12], U[:12], stride=s, hold_mean=h),
-            "val": T.subsample(lam[12:], p[12:], U[12:], stride=s, hold_mean=h)}
+    data = {"train": subsample(lam[:12], p[:12], U[:12], stride=s, hold_mean=h),
+            "val": subsample(lam[12:], p[12:], U[12:], stride=s, hold_mean=h)}
     wd = tmp_path_factory.mktemp("neural")
     cfg = replace(CFG, train=replace(CFG.train, epochs=2))
-    return {k: T.train_model(cfg, workdir=wd, kind=k, data=data).model_dir
+    return {k: train_model(cfg, workdir=wd, kind=k, data=data).model_dir
             for k in ("deeponet-lstm", "deeponet-lti", "deeponet")}
 
 
@@ -188,7 +195,7 @@ def test_params_are_a_pure_pytree():
     ctrl, params = _controller()
     leaves, tree = jax.tree.flatten(params)
     rebuilt = jax.tree.unflatten(tree, leaves)
-    assert isinstance(rebuilt["norm"], T.Normaliser)
+    assert isinstance(rebuilt["norm"], Normaliser)
     assert isinstance(rebuilt["net"], nnx.State)
 
 
@@ -372,7 +379,7 @@ def test_supervised_term_is_the_teacher_forced_relative_error():
     lams = np.asarray(chebyshev_lam(jnp.asarray([4.5, 6.5, 8.8]), X))
     u0s = np.repeat(np.sin(np.pi * X)[None], 3, 0)
     lam, p, U = _backstepping_sequences(lams, u0s)
-    pred = np.asarray(T.predict(ctrl.graphdef, params["net"], params["norm"], lam, p))
+    pred = np.asarray(predict(ctrl.graphdef, params["net"], params["norm"], lam, p))
     E = np.sqrt(np.sum((pred - U) ** 2, -1) / np.sum(U**2, -1))
     for imit, f in (("sq", E**2), ("log", np.log10(E**2))):
         fc = FinetuneConfig(w_sup=2.5, imit=imit)

@@ -13,12 +13,34 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import rdjax.train as T
 
+import rdjax.learn.supervised as supervised
 from rdjax.cli import main
-from rdjax.config import get_config, replace
+from rdjax.config import get_config, replace, to_dict
+from rdjax.data.excitation import excitation_sequences
+from rdjax.data.sequences import ClosedLoopCases, lam_groups, subsample
 from rdjax.errors import UserError
-from rdjax.models.registry import init_params
+from rdjax.eval.validation import make_closed_loop_eval
+from rdjax.learn.augment import mix_batch, scale_batch
+from rdjax.learn.losses import early_weight, late_weight, loss_terms, loss_weights, seq_weights
+from rdjax.learn.optim import make_optimizer
+from rdjax.learn.sharding import data_mesh
+from rdjax.learn.steps import make_steps
+from rdjax.learn.supervised import train_model
+from rdjax.models.checkpoint import (
+    CHECKPOINT_FORMAT,
+    _manager,
+    check_config,
+    find_checkpoint_root,
+    model_dir,
+    read_meta,
+    restore_checkpoint,
+    save_checkpoint,
+    stored_config,
+)
+from rdjax.models.normaliser import Normaliser, NormSeq, fit_normaliser, normalise, time_weight
+from rdjax.models.registry import LossKind, ModelKind, init_params, loss_kind
+from rdjax.numerics.compensator import apply_operator, observer_operator
 from rdjax.numerics.families import chebyshev_lam, sine_series
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_with_gains
@@ -55,7 +77,7 @@ def make_sequences(cfg, n_lam=6, n_ic=2, seed=0):
 
 def closed_loop_cases(cfg, sel, n_lam=8, n_ic=2, seed=0):
     lam, _, U, u0, k1, g1 = _simulated(cfg, n_lam, n_ic, seed)
-    return T.ClosedLoopCases(lam[sel], k1[sel], g1[sel], u0[sel], U[sel])
+    return ClosedLoopCases(lam[sel], k1[sel], g1[sel], u0[sel], U[sel])
 
 
 @pytest.fixture(scope="module")
@@ -64,8 +86,8 @@ def tiny_data():
     lam, p, U = make_sequences(cfg, n_lam=8, n_ic=2)
     s, h = cfg.train.stride, cfg.train.hold_mean
     return {
-        "train": T.subsample(lam[:12], p[:12], U[:12], stride=s, hold_mean=h),
-        "val": T.subsample(lam[12:], p[12:], U[12:], stride=s, hold_mean=h),
+        "train": subsample(lam[:12], p[:12], U[:12], stride=s, hold_mean=h),
+        "val": subsample(lam[12:], p[12:], U[12:], stride=s, hold_mean=h),
     }
 
 
@@ -76,7 +98,7 @@ def test_loss_terms_against_hand_values():
     pred = np.array([[1.0, 2.0, 4.0], [9.0, 9.0, 9.0]])
     target = np.array([[0.0, 2.0, 2.0], [0.0, 0.0, 0.0]])
     w = np.array([1.0, 0.0])  # the second sequence is padding
-    t = T.loss_terms(pred, target, w, alpha=0.5, beta=0.1)
+    t = loss_terms(pred, target, w, alpha=0.5, beta=0.1)
     mse = (1 + 0 + 4) / 3
     du = (1**2 + 2**2) / 2
     amp = (1 + 4 + 16) / 3
@@ -85,7 +107,7 @@ def test_loss_terms_against_hand_values():
     assert float(t["amp"]) == pytest.approx(amp)
     assert float(t["total"]) == pytest.approx(mse + 0.5 * du + 0.1 * amp)
     # unweighted over two sequences: plain means over sequences and samples
-    t2 = T.loss_terms(pred, target)
+    t2 = loss_terms(pred, target)
     assert float(t2["mse"]) == pytest.approx((5 / 3 + 81) / 2)
     assert float(t2["du"]) == pytest.approx(du / 2)
     assert float(t2["total"]) == float(t2["mse"])  # MSE model: alpha = beta = 0
@@ -93,8 +115,8 @@ def test_loss_terms_against_hand_values():
 
 def test_relative_sequence_weights():
     U = np.array([[1.0, -1.0], [10.0, 10.0]])
-    np.testing.assert_array_equal(T.seq_weights(U, 0.0), [1.0, 1.0])
-    w = T.seq_weights(U, 1.0, eps=0.0)
+    np.testing.assert_array_equal(seq_weights(U, 0.0), [1.0, 1.0])
+    w = seq_weights(U, 1.0, eps=0.0)
     np.testing.assert_allclose(w, [1.0, 0.01])
     pred = U * 1.1  # 10% relative error on both: equal weighted contributions
     per = np.mean((pred - U) ** 2, axis=1) * w
@@ -102,26 +124,26 @@ def test_relative_sequence_weights():
 
 
 def test_late_weight_grows_as_exp_2rt_to_its_cap_with_mean_1():
-    w = T.late_weight(2001, 1e-3, rate=5.0, cap=1e3)
+    w = late_weight(2001, 1e-3, rate=5.0, cap=1e3)
     assert abs(float(np.mean(w)) - 1.0) < 1e-6
     assert w[500] / w[0] == pytest.approx(np.exp(5.0), rel=1e-5)  # t = 0.5 s
     assert w[-1] / w[0] == pytest.approx(1e3, rel=1e-5) and np.all(np.diff(w) >= 0)
-    np.testing.assert_array_equal(T.late_weight(5, 0.01, rate=0.0, cap=1e3), 1.0)
+    np.testing.assert_array_equal(late_weight(5, 0.01, rate=0.0, cap=1e3), 1.0)
 
 
 def test_early_weight():
-    w = T.early_weight(101, 0.01, a=9.0, tau=0.1)
+    w = early_weight(101, 0.01, a=9.0, tau=0.1)
     assert w.mean() == pytest.approx(1.0, rel=1e-6)
     assert w[0] / w[-1] == pytest.approx((1 + 9) / (1 + 9 * np.exp(-10)), rel=1e-5)
-    np.testing.assert_array_equal(T.early_weight(5, 0.01, a=0.0, tau=0.1), 1.0)
+    np.testing.assert_array_equal(early_weight(5, 0.01, a=0.0, tau=0.1), 1.0)
 
 
 def test_loss_weights_by_kind():
     cfg = get_config("paper")
-    assert T.loss_weights(cfg, T.LossKind.MSE) == (0.0, 0.0)
-    assert T.loss_weights(cfg, T.LossKind.MOD) == (5e-3, 1e-7)
+    assert loss_weights(cfg, LossKind.MSE) == (0.0, 0.0)
+    assert loss_weights(cfg, LossKind.MOD) == (5e-3, 1e-7)
     with pytest.raises(UserError, match="unknown loss"):
-        T.loss_kind("l1")
+        loss_kind("l1")
 
 
 # ----------------------------------------------------------------------------- normaliser
@@ -129,8 +151,8 @@ def test_loss_weights_by_kind():
 
 def test_normaliser_statistics_and_round_trip(tiny_data):
     tr = tiny_data["train"]
-    nrm = T.fit_normaliser(tr.lam, tr.p, tr.U, n_sensors=21, dt=0.01, floor=1e-3)
-    n = T.normalise(nrm, tr)
+    nrm = fit_normaliser(tr.lam, tr.p, tr.U, n_sensors=21, dt=0.01, floor=1e-3)
+    n = normalise(nrm, tr)
     assert n.lam.dtype == n.p.dtype == n.U.dtype == np.float32
     assert np.sqrt(np.mean(n.p.astype(np.float64) ** 2)) == pytest.approx(1.0, rel=1e-5)
     assert np.sqrt(np.mean(n.U.astype(np.float64) ** 2)) == pytest.approx(1.0, rel=1e-5)
@@ -138,23 +160,23 @@ def test_normaliser_statistics_and_round_trip(tiny_data):
     j = np.arange(tr.U.shape[1])
     back = np.asarray(nrm.U_inv(nrm.U(tr.U, j), j))
     np.testing.assert_allclose(back, tr.U, rtol=1e-6, atol=1e-12)
-    again = T.Normaliser.from_json(json.loads(json.dumps(nrm.to_json())))
+    again = Normaliser.from_json(json.loads(json.dumps(nrm.to_json())))
     for a, b in zip(again, nrm, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(UserError, match="incomplete"):
-        T.Normaliser.from_json({"lam_mean": [0.0]})
+        Normaliser.from_json({"lam_mean": [0.0]})
 
 
 def test_time_weight():
     t = np.arange(101) * 0.01
     p = np.exp(-10 * t)[None] * np.array([[1.0], [-2.0]])
-    np.testing.assert_array_equal(T.time_weight(p, floor=1.0), 0.0)  # paper: plain scalar
-    lw = T.time_weight(p, floor=1e-3)
+    np.testing.assert_array_equal(time_weight(p, floor=1.0), 0.0)  # paper: plain scalar
+    lw = time_weight(p, floor=1e-3)
     assert lw[0] == 0.0
     np.testing.assert_allclose(lw[:60], 10 * t[:60], atol=1e-12)  # undoes the decay ...
     np.testing.assert_allclose(lw[-1], np.log(1e3), rtol=1e-12)  # ... down to the floor
     with pytest.raises(UserError, match="norm_floor"):
-        T.time_weight(p, floor=0.0)
+        time_weight(p, floor=0.0)
 
 
 # ----------------------------------------------------------------------------- data
@@ -164,17 +186,17 @@ def test_subsample_and_hold_mean():
     lam = np.zeros((1, 5))
     p = np.arange(7.0)[None]
     U = np.array([[0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0]])
-    s = T.subsample(lam, p, U, stride=3)
+    s = subsample(lam, p, U, stride=3)
     np.testing.assert_array_equal(s.p, [[0.0, 3.0, 6.0]])
     np.testing.assert_array_equal(s.U, [[0.0, 6.0, 12.0]])
-    h = T.subsample(lam, p, U, stride=3, hold_mean=True)
+    h = subsample(lam, p, U, stride=3, hold_mean=True)
     np.testing.assert_array_equal(h.U, [[2.0, 8.0, 12.0]])  # means over [t_j, t_j+1)
     with pytest.raises(UserError, match="does not divide"):
-        T.subsample(lam, p, U, stride=4)
+        subsample(lam, p, U, stride=4)
     U2 = U.copy()
     U2[0, 3] = np.nan
     with pytest.raises(UserError, match="non-finite U"):
-        T.subsample(lam, p, U2, stride=3)
+        subsample(lam, p, U2, stride=3)
 
 
 def test_subsample_lead_targets_ahead_of_the_sample():
@@ -184,16 +206,16 @@ def test_subsample_lead_targets_ahead_of_the_sample():
     lam = np.zeros((1, 5))
     t = np.arange(7.0)
     for stride, lead in ((1, 0.5), (3, 0.5), (2, 0.25)):
-        s = T.subsample(lam, t[None], 2.0 * t[None], stride=stride, lead=lead, hold_mean=True)
+        s = subsample(lam, t[None], 2.0 * t[None], stride=stride, lead=lead, hold_mean=True)
         tj = t[::stride]
         want = 2.0 * np.minimum(tj + lead * stride, t[-1])
         np.testing.assert_allclose(s.U[0], want, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(s.p[0], tj)  # measurements stay at the samples
-    q = T.subsample(lam, t[None], (t**2)[None], stride=1, lead=0.5)
+    q = subsample(lam, t[None], (t**2)[None], stride=1, lead=0.5)
     np.testing.assert_allclose(q.U[0, :-1] - (t[:-1] + 0.5) ** 2, 0.25, atol=1e-12)
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(UserError, match="train.lead must be in"):
-            T.subsample(lam, t[None], t[None], stride=1, lead=bad)
+            subsample(lam, t[None], t[None], stride=1, lead=bad)
 
 
 def test_check_config_reads_a_missing_field_as_its_default():
@@ -203,20 +225,20 @@ def test_check_config_reads_a_missing_field_as_its_default():
     cfg = get_config("tiny")
     stored = to_dict(cfg)
     del stored["train"]["lead"]
-    T.check_config(stored, cfg, what="m")
+    check_config(stored, cfg, what="m")
     with pytest.raises(UserError, match="lead"):
-        T.check_config(stored, replace(cfg, train=replace(cfg.train, lead=0.5)), what="m")
+        check_config(stored, replace(cfg, train=replace(cfg.train, lead=0.5)), what="m")
 
 
 def test_mixing_is_exact_superposition():
     rng = np.random.default_rng(0)
     lam = np.repeat(rng.normal(size=(3, 4)), 2, axis=0)  # 3 lam x 2 sequences each
-    groups = T.lam_groups(lam)
+    groups = lam_groups(lam)
     assert [list(g) for g in groups] == [[0, 1], [0, 1], [2, 3], [2, 3], [4, 5], [4, 5]]
-    data = T.NormSeq(lam.astype(np.float32), rng.normal(size=(6, 9)).astype(np.float32),
+    data = NormSeq(lam.astype(np.float32), rng.normal(size=(6, 9)).astype(np.float32),
                      rng.normal(size=(6, 9)).astype(np.float32))
     r1, r2 = np.random.default_rng(7), np.random.default_rng(7)
-    lb, pb, Ub = T.mix_batch(r1, np.array([2, 5]), data, groups, prob=1.0)
+    lb, pb, Ub = mix_batch(r1, np.array([2, 5]), data, groups, prob=1.0)
     for b, i in enumerate([2, 5]):
         m = groups[i]
         r2.random()
@@ -224,7 +246,7 @@ def test_mixing_is_exact_superposition():
         np.testing.assert_allclose(pb[b], c @ data.p[m], rtol=1e-6)
         np.testing.assert_allclose(Ub[b], c @ data.U[m], rtol=1e-6)
         np.testing.assert_array_equal(lb[b], data.lam[i])
-    _, p0, U0 = T.mix_batch(r1, np.array([2, 5]), data, groups, prob=0.0)
+    _, p0, U0 = mix_batch(r1, np.array([2, 5]), data, groups, prob=0.0)
     np.testing.assert_array_equal(p0, data.p[[2, 5]])
 
 
@@ -234,7 +256,7 @@ def test_scale_batch_scales_each_pair_by_one_factor_in_range():
     rng = np.random.default_rng(0)
     p = rng.normal(size=(400, 7)).astype(np.float32) + 3.0
     U = rng.normal(size=(400, 7)).astype(np.float32) - 2.0
-    ps, Us = T.scale_batch(np.random.default_rng(1), p, U, 4.0)
+    ps, Us = scale_batch(np.random.default_rng(1), p, U, 4.0)
     c_p, c_U = ps / p, Us / U
     np.testing.assert_allclose(c_p, c_p[:, :1] * np.ones((1, 7)), rtol=1e-5)
     np.testing.assert_allclose(c_U, c_p, rtol=1e-5)
@@ -244,13 +266,13 @@ def test_scale_batch_scales_each_pair_by_one_factor_in_range():
     counts = np.histogram(np.log2(c), bins=[-2, -1, 0, 1, 2])[0]
     assert np.all(np.abs(counts - 100) < 40), counts
     r = np.random.default_rng(3)
-    p1, U1 = T.scale_batch(r, p, U, 1.0)
+    p1, U1 = scale_batch(r, p, U, 1.0)
     assert p1 is p and U1 is U and r.random() == np.random.default_rng(3).random()
 
 
 def test_scale_max_below_one_is_refused(tmp_path):
     with pytest.raises(UserError, match="scale_max"):
-        T.train_model(tiny_cfg(scale_max=0.5), workdir=tmp_path, kind="deeponet-lstm", loss="mod")
+        train_model(tiny_cfg(scale_max=0.5), workdir=tmp_path, kind="deeponet-lstm", loss="mod")
 
 
 # ----------------------------------------------------------------------------- excitation data
@@ -267,12 +289,12 @@ def test_observer_operator_reproduces_backstepping():
     sim = SimConfig(nx=d.nx, n_cheb=d.n_cheb, T=d.T, dt_sample=d.dt_sample)
     tr = simulate_with_gains(lam, k1, g1, jnp.asarray(np.sin(np.pi * x)), cfg=sim,
                              controller=BACKSTEPPING)
-    op = T.observer_operator(lam, k1, g1, nx=d.nx, n_cheb=d.n_cheb, dt=d.dt_sample)
-    U = np.asarray(T.apply_operator(op, tr.p))
+    op = observer_operator(lam, k1, g1, nx=d.nx, n_cheb=d.n_cheb, dt=d.dt_sample)
+    U = np.asarray(apply_operator(op, tr.p))
     assert np.linalg.norm(U - tr.U) / np.linalg.norm(tr.U) < 1e-3
     # linear in p
-    U2 = np.asarray(T.apply_operator(op, 2.0 * tr.p - 0.5 * tr.U))
-    U3 = np.asarray(T.apply_operator(op, tr.U))
+    U2 = np.asarray(apply_operator(op, 2.0 * tr.p - 0.5 * tr.U))
+    U3 = np.asarray(apply_operator(op, tr.U))
     np.testing.assert_allclose(U2, 2 * U - 0.5 * U3, rtol=1e-9, atol=1e-9)
 
 
@@ -280,19 +302,19 @@ def test_observer_operator_reproduces_backstepping():
 def test_excitation_sequences(tiny_data):
     cfg = tiny_cfg(excite_per_lam=2, excite_sigma=(1.0, 1.0))
     lams = np.unique(tiny_data["train"].lam, axis=0)[:2]
-    ex = T.excitation_sequences(cfg, np.repeat(lams, 3, axis=0), key=jax.random.key(1),
+    ex = excitation_sequences(cfg, np.repeat(lams, 3, axis=0), key=jax.random.key(1),
                                 per_lam=2)
     n_t = int(round(cfg.data.T / cfg.data.dt_sample)) + 1
     assert ex.p.shape == ex.U.shape == (4, n_t) and ex.lam.shape == (4, cfg.data.nx)
     assert np.all(np.isfinite(ex.p)) and np.all(np.isfinite(ex.U))
-    again = T.excitation_sequences(cfg, lams, key=jax.random.key(1), per_lam=2)
+    again = excitation_sequences(cfg, lams, key=jax.random.key(1), per_lam=2)
     np.testing.assert_array_equal(again.p, ex.p)  # deterministic in the key
     # labels are the operator applied to the disturbed loop's own measurements
     d = cfg.data
     k1, g1 = gains(jnp.asarray(ex.lam[0]))
-    op = T.observer_operator(jnp.asarray(ex.lam[0]), k1, g1, nx=d.nx, n_cheb=d.n_cheb,
+    op = observer_operator(jnp.asarray(ex.lam[0]), k1, g1, nx=d.nx, n_cheb=d.n_cheb,
                              dt=d.dt_sample)
-    np.testing.assert_allclose(np.asarray(T.apply_operator(op, jnp.asarray(ex.p[0]))), ex.U[0])
+    np.testing.assert_allclose(np.asarray(apply_operator(op, jnp.asarray(ex.p[0]))), ex.U[0])
 
 
 # ----------------------------------------------------------------------------- learning
@@ -301,14 +323,14 @@ def test_excitation_sequences(tiny_data):
 def test_a_few_hundred_steps_lower_the_loss(tiny_data):
     cfg = tiny_cfg()
     tr = tiny_data["train"]
-    nrm = T.fit_normaliser(tr.lam, tr.p, tr.U, n_sensors=cfg.model.n_sensors, dt=0.01,
+    nrm = fit_normaliser(tr.lam, tr.p, tr.U, n_sensors=cfg.model.n_sensors, dt=0.01,
                            floor=cfg.train.norm_floor)
-    n = T.normalise(nrm, tr)
+    n = normalise(nrm, tr)
     g, params = init_params(cfg.model, "deeponet-lstm", key=jax.random.key(0))
-    tx, _ = T.make_optimizer(replace(cfg, train=replace(cfg.train, lr=3e-3)), 200, 1)
+    tx, _ = make_optimizer(replace(cfg, train=replace(cfg.train, lr=3e-3)), 200, 1)
     opt = jax.jit(tx.init)(params)
-    mesh = T.data_mesh()
-    step, ev = T.make_steps(g, tx, alpha=0.0, beta=0.0, mesh=mesh)
+    mesh = data_mesh()
+    step, ev = make_steps(g, tx, alpha=0.0, beta=0.0, mesh=mesh)
     w = np.ones(n.p.shape[0], np.float32)
     before = float(ev(params, n.lam, n.p, n.U, w)["mse"])
     for _ in range(200):
@@ -328,7 +350,7 @@ def _params_equal(a, b):
 def test_checkpoint_round_trip(tmp_path):
     cfg = tiny_cfg()
     g, params = init_params(cfg.model, "deeponet-lstm", key=jax.random.key(3))
-    tx, _ = T.make_optimizer(cfg, 4, 2)
+    tx, _ = make_optimizer(cfg, 4, 2)
 
     @jax.jit
     def opt_after_one_update(params):
@@ -336,33 +358,33 @@ def test_checkpoint_round_trip(tmp_path):
         return tx.update(jax.tree.map(jnp.ones_like, params), opt, params)[1]
 
     opt = opt_after_one_update(params)  # a non-trivial optimiser state
-    nrm = T.Normaliser(*(jnp.asarray(v, jnp.float64) for v in
+    nrm = Normaliser(*(jnp.asarray(v, jnp.float64) for v in
                          (np.arange(21.0), 2.0, 3.0, 4.0, np.linspace(0, 1, 6), 0.01)))
-    meta = {"format": T.CHECKPOINT_FORMAT, "model": "deeponet-lstm", "loss": "mse", "epoch": 5,
-            "step": 17, "normaliser": nrm.to_json(), "config": T.to_dict(cfg)}
+    meta = {"format": CHECKPOINT_FORMAT, "model": "deeponet-lstm", "loss": "mse", "epoch": 5,
+            "step": 17, "normaliser": nrm.to_json(), "config": to_dict(cfg)}
     root = tmp_path / "checkpoints"
-    mngr = T._manager(root / "best", create=True)
-    T.save_checkpoint(mngr, 5, params, opt, meta)
+    mngr = _manager(root / "best", create=True)
+    save_checkpoint(mngr, 5, params, opt, meta)
     mngr.close()
-    r = T.restore_checkpoint(root, "best", opt_template=opt)
+    r = restore_checkpoint(root, "best", opt_template=opt)
     assert _params_equal(r.params, params)
     assert jax.tree.structure(r.opt_state) == jax.tree.structure(opt)
     assert _params_equal(r.opt_state, opt)
     assert r.meta["epoch"] == 5 and r.step == 5
-    back = T.Normaliser.from_json(r.meta["normaliser"])
+    back = Normaliser.from_json(r.meta["normaliser"])
     np.testing.assert_array_equal(np.asarray(back.log_w), np.linspace(0, 1, 6))
 
 
 def test_stored_config_of_an_older_checkpoint():
-    d = T.to_dict(tiny_cfg())
+    d = to_dict(tiny_cfg())
     del d["model"]["zero_preserving"]  # written before the option existed
-    assert T.stored_config({"config": d}).model.zero_preserving is False
-    assert T.stored_config({"config": T.to_dict(tiny_cfg())}) == tiny_cfg()
+    assert stored_config({"config": d}).model.zero_preserving is False
+    assert stored_config({"config": to_dict(tiny_cfg())}) == tiny_cfg()
 
 
 def test_train_writes_layout_and_resumes_like_uninterrupted(tmp_path, tiny_data):
     cfg = tiny_cfg(epochs=4, full_every=2, prefix_frac=0.5)  # prefix steps included
-    full = T.train_model(cfg, workdir=tmp_path / "a", loss="mod", data=tiny_data)
+    full = train_model(cfg, workdir=tmp_path / "a", loss="mod", data=tiny_data)
     mdir = full.model_dir
     assert mdir == tmp_path / "a" / "models" / "deeponet-lstm-mod"
     assert (mdir / "checkpoints" / "best").is_dir() and (mdir / "checkpoints" / "latest").is_dir()
@@ -378,25 +400,25 @@ def test_train_writes_layout_and_resumes_like_uninterrupted(tmp_path, tiny_data)
             raise Kill
 
     with pytest.raises(Kill):
-        T.train_model(cfg, workdir=tmp_path / "b", loss="mod", data=tiny_data,
+        train_model(cfg, workdir=tmp_path / "b", loss="mod", data=tiny_data,
                       callback=kill_after_2)
-    res = T.train_model(cfg, workdir=tmp_path / "b", loss="mod", data=tiny_data)
+    res = train_model(cfg, workdir=tmp_path / "b", loss="mod", data=tiny_data)
     assert res.resumed_from == 2 and res.epochs_done == 4
     hist_b = [json.loads(s) for s in (res.model_dir / "history.jsonl").read_text().splitlines()]
     assert [h["epoch"] for h in hist_b] == [1, 2, 3, 4]
     for ha, hb in zip(hist, hist_b, strict=True):
         assert ha["train_loss"] == pytest.approx(hb["train_loss"], rel=1e-6)
         assert ha["val_loss"] == pytest.approx(hb["val_loss"], rel=1e-6)
-    ra = T.restore_checkpoint(mdir / "checkpoints", "latest")
-    rb = T.restore_checkpoint(res.model_dir / "checkpoints", "latest")
+    ra = restore_checkpoint(mdir / "checkpoints", "latest")
+    rb = restore_checkpoint(res.model_dir / "checkpoints", "latest")
     la, lb = jax.tree.leaves(ra.params), jax.tree.leaves(rb.params)
     for x, y in zip(la, lb, strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
-    best = T.restore_checkpoint(mdir / "checkpoints", "best")
+    best = restore_checkpoint(mdir / "checkpoints", "best")
     assert best.meta["epoch"] == full.best_epoch
     assert best.meta["val_loss"] == pytest.approx(min(h["val_loss"] for h in hist))
     # a finished run reruns as a no-op
-    again = T.train_model(cfg, workdir=tmp_path / "a", loss="mod", data=tiny_data)
+    again = train_model(cfg, workdir=tmp_path / "a", loss="mod", data=tiny_data)
     assert again.resumed_from == 4 and len(again.history) == 4
 
 
@@ -404,11 +426,11 @@ def test_train_writes_layout_and_resumes_like_uninterrupted(tmp_path, tiny_data)
 def test_closed_loop_validation_selects_the_best_checkpoint(tmp_path, tiny_data):
     cfg = tiny_cfg(epochs=3, cl_val_every=1)
     data = dict(tiny_data, closed_loop=closed_loop_cases(tiny_cfg(), slice(12, 16)))
-    res = T.train_model(cfg, workdir=tmp_path, data=data)
+    res = train_model(cfg, workdir=tmp_path, data=data)
     scores = [h["cl_score"] for h in res.history]
     assert len(scores) == 3 and all(np.isfinite(scores))
     assert res.best_epoch == 1 + int(np.argmin(scores))
-    best = T.restore_checkpoint(res.model_dir / "checkpoints", "best")
+    best = restore_checkpoint(res.model_dir / "checkpoints", "best")
     assert best.meta["epoch"] == res.best_epoch
     # the score is the evaluation stage's E_U: check one case by hand
     from rdjax.models.controller import load_neural_controller
@@ -421,9 +443,9 @@ def test_closed_loop_validation_selects_the_best_checkpoint(tmp_path, tiny_data)
     tr = simulate_with_gains(*(jnp.asarray(a[0]) for a in c[:4]), cfg=sim,
                              controller=ld.controller, params=ld.params)
     E_U = float(jnp.linalg.norm(tr.U - c.U[0]) / np.linalg.norm(c.U[0]))
-    ev = T.make_closed_loop_eval(ld.controller.graphdef, cfg, ld.params["norm"],
-                                 T.ModelKind.DEEPONET_LSTM)
-    got, _ = ev(ld.params["net"], T.ClosedLoopCases(*(jnp.asarray(a) for a in c)))
+    ev = make_closed_loop_eval(ld.controller.graphdef, cfg, ld.params["norm"],
+                                 ModelKind.DEEPONET_LSTM)
+    got, _ = ev(ld.params["net"], ClosedLoopCases(*(jnp.asarray(a) for a in c)))
     assert float(got[0]) == pytest.approx(E_U, rel=1e-6)
 
 
@@ -431,7 +453,7 @@ def test_closed_loop_validation_selects_the_best_checkpoint(tmp_path, tiny_data)
 def trained_mse(tmp_path_factory, tiny_data):
     """A 2-epoch tiny MSE model (copy it before changing it)."""
     wd = tmp_path_factory.mktemp("trained")
-    T.train_model(tiny_cfg(epochs=2), workdir=wd, data=tiny_data)
+    train_model(tiny_cfg(epochs=2), workdir=wd, data=tiny_data)
     return wd
 
 
@@ -445,20 +467,20 @@ def _copy_of(src, dst):
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_data, monkeypatch,
                                                         trained_mse):
     _copy_of(trained_mse, tmp_path)
-    good = T.restore_checkpoint(T.model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints",
+    good = restore_checkpoint(model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints",
                                 "latest")
-    real = T.loss_terms
+    real = loss_terms
 
     def poisoned(pred, target, w=None, **kw):
         out = real(pred, target, w, **kw)
         return {k: v * jnp.nan for k, v in out.items()}
 
-    monkeypatch.setattr(T, "loss_terms", poisoned)
+    monkeypatch.setattr(supervised, "loss_terms", poisoned)
     with pytest.raises(UserError, match=r"loss became nan in epoch 3.*epoch 2"):
-        T.train_model(tiny_cfg(epochs=4), workdir=tmp_path, data=tiny_data)
+        train_model(tiny_cfg(epochs=4), workdir=tmp_path, data=tiny_data)
     monkeypatch.undo()
-    root = T.model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints"
-    after = T.restore_checkpoint(root, "latest")
+    root = model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints"
+    after = restore_checkpoint(root, "latest")
     assert after.meta["epoch"] == 2
     assert _params_equal(after.params, good.params)
     hist = (root.parent / "history.jsonl").read_text().splitlines()
@@ -470,29 +492,29 @@ def test_mismatched_or_corrupt_checkpoint_is_refused(tmp_path, tiny_data, traine
     _copy_of(trained_mse, tmp_path)
     bigger = replace(cfg, model=replace(cfg.model, lstm_hidden=cfg.model.lstm_hidden + 1))
     with pytest.raises(UserError, match="lstm_hidden"):
-        T.train_model(bigger, workdir=tmp_path, data=tiny_data)
+        train_model(bigger, workdir=tmp_path, data=tiny_data)
     other_stride = replace(cfg, train=replace(cfg.train, stride=5))
     with pytest.raises(UserError, match="do not fit the config"):  # data at stride 10
-        T.train_model(other_stride, workdir=tmp_path, data=tiny_data)
+        train_model(other_stride, workdir=tmp_path, data=tiny_data)
     lam, p, U = make_sequences(tiny_cfg(), n_lam=8, n_ic=2)
-    at5 = {"train": T.subsample(lam[:12], p[:12], U[:12], stride=5),
-           "val": T.subsample(lam[12:], p[12:], U[12:], stride=5)}
+    at5 = {"train": subsample(lam[:12], p[:12], U[:12], stride=5),
+           "val": subsample(lam[12:], p[12:], U[12:], stride=5)}
     with pytest.raises(UserError, match="stride"):  # data fit, the checkpoint does not
-        T.train_model(other_stride, workdir=tmp_path, data=at5)
-    root = T.model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints"
+        train_model(other_stride, workdir=tmp_path, data=at5)
+    root = model_dir(tmp_path, "deeponet-lstm", "mse") / "checkpoints"
     # damage every stored array file of the best checkpoint
     step_dir = next((root / "best").iterdir())
     for f in (step_dir / "params").rglob("*"):
         if f.is_file() and f.stat().st_size > 0 and f.parent.name == "d":
             f.write_bytes(b"garbage" * 10)
     with pytest.raises(UserError, match="corrupt"):
-        T.restore_checkpoint(root, "best")
+        restore_checkpoint(root, "best")
     (step_dir / "_CHECKPOINT_METADATA").unlink(missing_ok=True)
     (step_dir / "meta" / "metadata").write_text("{not json")
     with pytest.raises(UserError, match="corrupt|unreadable|not an rdjax"):
-        T.read_meta(root, "best")
+        read_meta(root, "best")
     with pytest.raises(UserError, match="no rdjax checkpoints"):
-        T.find_checkpoint_root(tmp_path)
+        find_checkpoint_root(tmp_path)
 
 
 # ----------------------------------------------------------------------------- devices
@@ -506,17 +528,18 @@ def test_data_parallel_two_devices_matches_one(tmp_path, tiny_data):
     script = textwrap.dedent(
         """
         import json, sys, numpy as np, jax
-        import rdjax.train as T
+        from rdjax.data.sequences import Sequences
+        from rdjax.learn.supervised import train_model
         from rdjax.config import get_config, replace
         assert len(jax.devices()) == 2, jax.devices()
         z = np.load(sys.argv[1] + "/d.npz")
-        data = {s: T.Sequences(z[s + "_lam"], z[s + "_p"], z[s + "_U"]) for s in ("train", "val")}
+        data = {s: Sequences(z[s + "_lam"], z[s + "_p"], z[s + "_U"]) for s in ("train", "val")}
         cfg = get_config("tiny")
         cfg = replace(cfg, train=replace(cfg.train, epochs=2, batch_size=4))
         out = {}
         for n in (1, 2):
-            r = T.train_model(cfg, workdir=sys.argv[1] + f"/d{n}", data=data,
-                              devices=jax.devices()[:n])
+            r = train_model(cfg, workdir=sys.argv[1] + f"/d{n}", data=data,
+                            devices=jax.devices()[:n])
             out[n] = [(h["train_loss"], h["val_loss"]) for h in r.history]
         print(json.dumps(out))
         """
@@ -535,7 +558,7 @@ def test_data_parallel_two_devices_matches_one(tmp_path, tiny_data):
 
 def test_cli_train_writes_history_plot_and_resumes(tmp_path, tiny_data, monkeypatch, capsys):
     (tmp_path / "data").mkdir()
-    monkeypatch.setattr(T, "load_sequences", lambda workdir, cfg, s: tiny_data[s])
+    monkeypatch.setattr(supervised, "load_sequences", lambda workdir, cfg, s: tiny_data[s])
     args = ["train", "--config", "tiny", "--loss", "mse", "--workdir", str(tmp_path),
             "--epochs", "2", "--no-progress"]
     assert main(args) == 0

@@ -21,7 +21,7 @@ from rdjax.models.normaliser import NormSeq
 
 
 def make_steps(graphdef, tx, *, alpha: float, beta: float, mesh, rel_weight: float = 0.0,
-               time_w=None):
+               time_w=None, terms_fn=loss_terms):
     """Jitted train and evaluation steps: params replicated, batches sharded on 'data'.
 
     The objective weighs sequences by w (``seq_weights``) and, with ``time_w`` (n_t,), the
@@ -31,10 +31,10 @@ def make_steps(graphdef, tx, *, alpha: float, beta: float, mesh, rel_weight: flo
 
     def loss_fn(params, lam, p, U, w):
         pred = nnx.merge(graphdef, params)(lam, p)
-        terms = loss_terms(pred, U, (w > 0).astype(pred.dtype), alpha=alpha, beta=beta)
+        terms = terms_fn(pred, U, (w > 0).astype(pred.dtype), alpha=alpha, beta=beta)
         if rel_weight == 0 and tw is None:
             return terms["total"], terms
-        obj = loss_terms(pred, U, w, alpha=alpha, beta=beta)
+        obj = terms_fn(pred, U, w, alpha=alpha, beta=beta)
         if tw is None:
             return obj["total"], terms
         e2 = (pred - U) ** 2 * jnp.asarray(tw[: pred.shape[-1]])
@@ -70,7 +70,7 @@ def _steps_for(graphdef, train_cfg, spe, n_epochs, alpha, beta, devices, loss_fn
         tw = lw if tw is None else (tw * lw / np.mean(tw * lw)).astype(np.float32)
     train_step, eval_step = make_steps(graphdef, tx, alpha=alpha, beta=beta,
                                        mesh=data_mesh(devices), rel_weight=train_cfg.rel_weight,
-                                       time_w=tw)
+                                       time_w=tw, terms_fn=loss_fn)
     return tx, sched, train_step, eval_step
 
 

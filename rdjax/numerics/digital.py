@@ -2,11 +2,12 @@
 
 ``rdjax.numerics.simulate.BACKSTEPPING`` folds the observer into the plant's propagator, so
 it reads p continuously and no measurement noise can reach it; ``SAMPLED_BACKSTEPPING``
-holds the exact law but its observer is still continuous.  ``DigitalBackstepping`` is what one
-would deploy next to a sampled neural controller: at each sample t_k it reads p_k, advances the observer
-over one period with p linear between the last two samples (the exact discretisation of
-``rdjax.numerics.compensator.observer_operator``) and applies U_k = int k1 uhat(t_k), held
-until t_{k+1}.  It sees exactly the measurements a neural controller sees, noise included.
+holds the exact law but its observer is still continuous.  ``DigitalBackstepping`` is what
+one would deploy next to a sampled neural controller: at each sample t_k it reads p_k,
+advances the observer over one period with p linear between the last two samples (the
+exact discretisation of ``rdjax.numerics.compensator.observer_operator``) and applies
+U_k = int k1 uhat(t_k), held until t_{k+1}.  It sees exactly the measurements a neural
+controller sees, noise included.
 
 ``lead`` > 0 applies U_k + lead (U_k - U_{k-1}) instead: the law extrapolated ``lead`` of a
 period ahead.  A held input lags the law it samples by half a period; ``lead=0.5`` removes
