@@ -31,7 +31,7 @@ import numpy as np
 import rdjax  # noqa: F401  (float64 for the numerics)
 from rdjax.errors import UserError
 from rdjax.eval.cases import table1_cases
-from rdjax.eval.metrics import _norm_IT
+from rdjax.eval.metrics import rel_error as E_U_of
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.simulate import BACKSTEPPING, Feedback, SimConfig, simulate_with_gains
 
@@ -92,8 +92,8 @@ class AddedError:
 
 
 def rel_error(U, U_bs):
-    """||U - U_bs|| / ||U_bs|| on I_T, the norm of rdjax.evaluate's E_U."""
-    return float(_norm_IT(jnp.asarray(U) - U_bs, cfg.dt_sample) / _norm_IT(U_bs, cfg.dt_sample))
+    """||U - U_bs|| / ||U_bs|| on I_T, rdjax.eval.metrics.rel_error."""
+    return float(E_U_of(jnp.asarray(U), U_bs, cfg.dt_sample))
 
 
 def teacher_forced(lam, p):

@@ -309,7 +309,7 @@ def test_decay_scale_multiplies_only_the_bank_log_decay_steps():
     those with 1 (same gradients, every step), and every other weight's are the same; an LSTM
     network (no bank) is untouched; a scale <= 0 is refused."""
     from rdjax.config import FinetuneConfig
-    from rdjax.learn.finetune import make_optimizer
+    from rdjax.learn.optim import for_finetuning as make_optimizer
 
     net = _controller(ModelKind.DEEPONET_LTI)[1]["net"]
     grads = [jax.tree.map(lambda a, i=i: jnp.sin(jnp.arange(a.size, dtype=a.dtype) + i)

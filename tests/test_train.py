@@ -23,7 +23,7 @@ from rdjax.errors import UserError
 from rdjax.eval.validation import make_closed_loop_eval
 from rdjax.learn.augment import mix_batch, scale_batch
 from rdjax.learn.losses import early_weight, late_weight, loss_terms, loss_weights, seq_weights
-from rdjax.learn.optim import make_optimizer
+from rdjax.learn.optim import for_training
 from rdjax.learn.sharding import data_mesh
 from rdjax.learn.steps import make_steps
 from rdjax.learn.supervised import train_model
@@ -327,7 +327,7 @@ def test_a_few_hundred_steps_lower_the_loss(tiny_data):
                            floor=cfg.train.norm_floor)
     n = normalise(nrm, tr)
     g, params = init_params(cfg.model, "deeponet-lstm", key=jax.random.key(0))
-    tx, _ = make_optimizer(replace(cfg, train=replace(cfg.train, lr=3e-3)), 200, 1)
+    tx, _ = for_training(replace(cfg.train, lr=3e-3), 200, 1)
     opt = jax.jit(tx.init)(params)
     mesh = data_mesh()
     step, ev = make_steps(g, tx, alpha=0.0, beta=0.0, mesh=mesh)
@@ -350,7 +350,7 @@ def _params_equal(a, b):
 def test_checkpoint_round_trip(tmp_path):
     cfg = tiny_cfg()
     g, params = init_params(cfg.model, "deeponet-lstm", key=jax.random.key(3))
-    tx, _ = make_optimizer(cfg, 4, 2)
+    tx, _ = for_training(cfg.train, 4, 2)
 
     @jax.jit
     def opt_after_one_update(params):

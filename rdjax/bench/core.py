@@ -29,7 +29,7 @@ def _rec(name, value, unit, **extra):
 
 def run():
     x = np.linspace(0.0, 1.0, 101)
-    key = jax.random.PRNGKey(0)
+    key = jax.random.key(0)
     k_nu, k_ic = jax.random.split(key)
     nus = jax.random.uniform(k_nu, (1000,), minval=3.0, maxval=10.0)
     lams = chebyshev_lam(nus, x)

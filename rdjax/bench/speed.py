@@ -37,13 +37,13 @@ def _compiled(fn, *args):
 
 def run():
     x = np.linspace(0.0, 1.0, 101)
-    nus = jax.random.uniform(jax.random.PRNGKey(1), (1000,), minval=4.0, maxval=9.0)
+    nus = jax.random.uniform(jax.random.key(1), (1000,), minval=4.0, maxval=9.0)
     lams = chebyshev_lam(nus, x)
     mc = get_config("paper").model
     S = jnp.asarray(sensor_matrix(101, mc.n_sensors), F32)
     from flax import nnx
 
-    model = build_model(mc, ModelKind.DEEPONET_LSTM, key=jax.random.PRNGKey(0))
+    model = build_model(mc, ModelKind.DEEPONET_LSTM, key=jax.random.key(0))
     gd, params = nnx.split(model, nnx.Param)
 
     def neural_init(params, lam):
@@ -114,7 +114,7 @@ def run():
     yield _rec("control_step_lstm_single_call_us",
                1e6 * _time(lambda p: ls(params, state0, p), p_seq[0], repeats=50), "us")
 
-    lti = build_model(mc, ModelKind.DEEPONET_LTI, key=jax.random.PRNGKey(0))
+    lti = build_model(mc, ModelKind.DEEPONET_LTI, key=jax.random.key(0))
     lgd, lparams = nnx.split(lti, nnx.Param)
     lstate0 = jax.jit(lambda p, lam: nnx.merge(lgd, p).init_state((lam.astype(F32) @ S.T) / 50.0))(
         lparams, lams[0])

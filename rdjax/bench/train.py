@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 from rdjax.config import get_config, replace
-from rdjax.learn.optim import make_optimizer
+from rdjax.learn.optim import for_training
 from rdjax.learn.sharding import data_mesh
 from rdjax.learn.steps import make_steps
 from rdjax.models.registry import init_params, param_counts
@@ -19,7 +19,7 @@ from rdjax.models.registry import init_params, param_counts
 def _train_rate(cfg, kind: str, *, batch: int, length: int, repeats: int = 3):
     mesh = data_mesh()
     g, params = init_params(cfg.model, kind, key=jax.random.key(0))
-    tx, _ = make_optimizer(cfg, 100, 10)
+    tx, _ = for_training(cfg.train, 100, 10)
     opt = jax.jit(tx.init)(params)
     step, _ = make_steps(g, tx, alpha=cfg.train.alpha, beta=cfg.train.beta, mesh=mesh)
     rng = np.random.default_rng(0)

@@ -38,7 +38,7 @@ KIND = "rdjax.data"
 SPLITS = ("train", "val", "test")
 
 
-CONVERGED_TOL = 1e-4  # ||u(T)|| below which a trajectory counts as stabilised
+CONVERGED_TOL = 1e-4  # ||u(T)|| at or below: converged (the Table 1 target; rdjax.eval.metrics)
 
 
 MATCH_KEYS = (

@@ -1,4 +1,14 @@
-"""
+"""The one definition of the metrics (paper Table 1), used by checkpoint selection, closed-loop
+fine-tuning, the evaluation and the robustness study:
+
+    ||u(., T)||_L2                                            final-state norm
+    E_u = ||u_* - u_bs||_L2(Q_T) / ||u_bs||_L2(Q_T),          Q_T = (0, 1) x (0, T)
+    E_U = ||U_* - U_bs||_L2(0,T) / ||U_bs||_L2(0,T)
+
+with u_bs, U_bs the same lam and u0 under backstepping output feedback.  Integrals: the
+trapezoid rule in t (at the output sample period, where a sampled controller's held input is
+known exactly) and on the equispaced x grid.  A case counts as *stabilised* when norm u(T) <=
+``STABLE_TOL`` (1e-2); the stricter ``CONVERGED_TOL`` (1e-4) is the Table 1 target.
 """
 
 from __future__ import annotations
@@ -9,14 +19,50 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rdjax.data.store import CONVERGED_TOL  # norm u(T) at or below: the Table 1 target
 from rdjax.numerics.simulate import SimConfig
+
+STABLE_TOL = 1e-2  # norm u(T) at or below: stabilised
+
+
+def trapezoid(f, dx, axis=-1):
+    """Trapezoid rule of samples f at spacing dx along ``axis``."""
+    f = jnp.moveaxis(f, axis, -1)
+    return dx * (jnp.sum(f, axis=-1) - 0.5 * (f[..., 0] + f[..., -1]))
+
+
+def norm_t(f, dt):
+    """||f||_L2(0,T) of samples at spacing dt (last axis)."""
+    return jnp.sqrt(trapezoid(f**2, dt))
+
+
+def norm_xt(f, dx, dt):
+    """||f||_L2(Q_T) of a field (..., n_t, nx)."""
+    return jnp.sqrt(trapezoid(trapezoid(f**2, dx, axis=-1), dt, axis=-1))
+
+
+def rel_error_sq(U, U_ref, dt):
+    """E_U^2 = ||U - U_ref||^2 / ||U_ref||^2 over (0, T) (last axis): the square, which the
+    fine-tuning objective differentiates."""
+    return trapezoid((U - U_ref) ** 2, dt) / trapezoid(U_ref**2, dt)
+
+
+def rel_error(U, U_ref, dt):
+    """E_U = ||U - U_ref||_L2(0,T) / ||U_ref||_L2(0,T) (last axis)."""
+    return norm_t(U - U_ref, dt) / norm_t(U_ref, dt)
+
+
+def stabilised(l2T, tol: float = STABLE_TOL):
+    """norm u(T) finite and at most ``tol`` (numpy bool array)."""
+    l2T = np.asarray(l2T)
+    return np.isfinite(l2T) & (l2T <= tol)
 
 
 def closed_loop_score(E_U, l2T) -> float:
-    """Selection score: mean of min(E_U, 1), +1 for each case not stabilised (||u(T)|| > 1e-2)."""
-    E_U, l2T = np.asarray(E_U), np.asarray(l2T)
-    bad = ~np.isfinite(l2T) | (l2T > 1e-2)
-    return float(np.mean(np.minimum(np.nan_to_num(E_U, nan=1.0, posinf=1.0), 1.0) + bad))
+    """Selection score: mean of min(E_U, 1), +1 for each case not stabilised."""
+    E_U = np.asarray(E_U)
+    return float(np.mean(np.minimum(np.nan_to_num(E_U, nan=1.0, posinf=1.0), 1.0)
+                         + ~stabilised(l2T)))
 
 
 class Metrics(NamedTuple):
@@ -26,30 +72,17 @@ class Metrics(NamedTuple):
     max_abs_U: jax.Array
 
 
-def _trapz(f, dx, axis=-1):
-    f = jnp.moveaxis(f, axis, -1)
-    return dx * (jnp.sum(f, axis=-1) - 0.5 * (f[..., 0] + f[..., -1]))
-
-
-def _norm_QT(f, dx, dt):
-    return jnp.sqrt(_trapz(_trapz(f**2, dx, axis=-1), dt, axis=-1))
-
-
-def _norm_IT(f, dt):
-    return jnp.sqrt(_trapz(f**2, dt))
-
-
 def compare(tr, ref, cfg: SimConfig) -> Metrics:
     """Metrics of trajectory ``tr`` against the backstepping trajectory ``ref`` (both with
     fields, same output grid)."""
     dx = 1.0 / (cfg.nx - 1)
     dt = cfg.dt_sample
-    E_u = _norm_QT(tr.u_xt - ref.u_xt, dx, dt) / _norm_QT(ref.u_xt, dx, dt)
-    E_U = _norm_IT(tr.U - ref.U, dt) / _norm_IT(ref.U, dt)
+    E_u = norm_xt(tr.u_xt - ref.u_xt, dx, dt) / norm_xt(ref.u_xt, dx, dt)
+    E_U = rel_error(tr.U, ref.U, dt)
     return Metrics(l2T=tr.l2[-1], E_u=E_u, E_U=E_U, max_abs_U=jnp.max(jnp.abs(tr.U)))
 
 
-def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = 1e-2) -> dict:
+def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = STABLE_TOL) -> dict:
     """Median / 90th percentile / max of E_U and E_u, and the fraction stabilised
     (||u(T)|| <= stable_tol), per controller."""
     out = {}
@@ -61,9 +94,8 @@ def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = 1e-2) -> d
             row[f"{key}_median"] = float(np.median(v))
             row[f"{key}_p90"] = float(np.quantile(v, 0.9))
             row[f"{key}_max"] = float(np.max(v))
-        l2T = np.asarray(m.l2T)
-        row["frac_stabilised"] = float(np.mean(np.isfinite(l2T) & (l2T <= stable_tol)))
-        row["frac_l2T_le_1e-4"] = float(np.mean(np.isfinite(l2T) & (l2T <= 1e-4)))
+        row["frac_stabilised"] = float(np.mean(stabilised(m.l2T, stable_tol)))
+        row["frac_l2T_le_1e-4"] = float(np.mean(stabilised(m.l2T, CONVERGED_TOL)))
         out[name] = row
     return out
 
@@ -82,7 +114,8 @@ def band_edges(nu_min: float, nu_max: float, width: float = 0.5) -> np.ndarray:
     return np.linspace(nu_min, nu_max, n + 1)
 
 
-def band_stats(metrics: dict[str, Metrics], nu, edges, *, stable_tol: float = 1e-2) -> list[dict]:
+def band_stats(metrics: dict[str, Metrics], nu, edges, *,
+               stable_tol: float = STABLE_TOL) -> list[dict]:
     """Test-split statistics per band of nu: one row per (controller, non-empty band)
     {"controller", "nu_lo", "nu_hi", "n", "E_U_median", "E_u_median", "l2T_median",
     "l2T_max", "frac_stabilised"}.  Bands are [lo, hi) except the last, [lo, hi]; a case
@@ -109,5 +142,5 @@ def band_stats(metrics: dict[str, Metrics], nu, edges, *, stable_tol: float = 1e
                          "E_U_median": float(np.median(vals["E_U"][sel])),
                          "E_u_median": float(np.median(vals["E_u"][sel])),
                          "l2T_median": float(np.median(l2T)), "l2T_max": float(np.max(l2T)),
-                         "frac_stabilised": float(np.mean(l2T <= stable_tol))})
+                         "frac_stabilised": float(np.mean(stabilised(l2T, stable_tol)))})
     return rows

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rdjax.eval.cases import ORDER, evaluate_cases
+from rdjax.eval.metrics import stabilised
 from rdjax.numerics.digital import DigitalBackstepping
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.simulate import Controller, Feedback, SimConfig
@@ -36,7 +37,6 @@ from rdjax.numerics.simulate import Controller, Feedback, SimConfig
 NOMINAL_NUS = (4.3, 6.5, 8.8)
 OUTSIDE_NUS = (3.0, 3.5, 9.5, 10.0)
 NOISE_SIGMAS = (0.01, 0.1, 0.5)
-STABLE_TOL = 1e-2
 
 
 class NoisyState(NamedTuple):
@@ -57,7 +57,7 @@ class NoisyController:
         return self.base.feedback
 
     def init(self, params, lam):
-        key = jax.random.fold_in(jax.random.PRNGKey(self.seed),
+        key = jax.random.fold_in(jax.random.key(self.seed),
                                  jnp.int32(jnp.round(1e3 * jnp.sum(jnp.abs(lam)))))
         return NoisyState(self.base.init(params, lam), key)
 
@@ -180,7 +180,7 @@ def breaks(rows: list[Row]) -> dict[str, list[str]]:
     fails: dict[str, dict[str, list[str]]] = {}
     for r in rows:
         d = fails.setdefault(r.controller, {})
-        if not (np.isfinite(r.l2T) and r.l2T <= STABLE_TOL):
+        if not stabilised(r.l2T):
             d.setdefault(r.scenario, []).append(
                 f"nu={r.nu:g}" + ("" if r.ic == "sin(pi x)" else f" {r.ic}"))
     return {c: [f"{s} ({', '.join(v)})" for s, v in d.items()] for c, d in fails.items()}

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from rdjax.config import Config
 from rdjax.data.sampling import sim_config
 from rdjax.data.sequences import ClosedLoopCases
+from rdjax.eval.metrics import rel_error
 from rdjax.models.controller import NeuralController
 from rdjax.models.normaliser import Normaliser
 from rdjax.models.registry import ModelKind
@@ -33,7 +34,7 @@ def make_closed_loop_eval(graphdef, cfg: Config, nrm: Normaliser, kind: ModelKin
         def one(lam, k1, g1, u0, U_ref):
             tr = simulate_with_gains(lam, k1, g1, u0, cfg=sim, controller=ctrl,
                                      params={"net": params, "norm": nrm})
-            e = jnp.sqrt(jnp.sum((tr.U - U_ref) ** 2) / jnp.sum(U_ref**2))
+            e = rel_error(tr.U, U_ref, d.dt_sample)  # the evaluation's E_U
             return jnp.where(jnp.isfinite(e), e, jnp.inf), tr.l2[-1]
 
         return jax.vmap(one)(*cases)

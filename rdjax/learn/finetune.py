@@ -68,7 +68,7 @@ from rdjax.learn.finetune_objective import (
     make_validator,
     validation_summary,
 )
-from rdjax.learn.optim import decay_step_scale
+from rdjax.learn.optim import for_finetuning
 from rdjax.models.checkpoint import _manager, find_checkpoint_root, read_meta, save_checkpoint
 from rdjax.models.registry import ModelKind, abstract_split
 from rdjax.numerics.simulate import SimConfig
@@ -94,18 +94,6 @@ def project_decay_floor(loaded, min_decay: float):
     return replace(loaded, controller=replace(loaded.controller, graphdef=graphdef),
                    params={**loaded.params, "net": net},
                    config=replace(loaded.config, model=mc))
-
-
-def make_optimizer(net, fc: FinetuneConfig):
-    """Clipped Adam on a linear warm-up then cosine decay to 5 % of fc.lr, the bank's log decay
-    rates stepping at fc.lr_decay_scale x the rest."""
-    # a linear warm-up: a fresh Adam moves every weight by ~lr from the first step, which
-    # destabilised an already fine-tuned paper model within 25 steps (val norm u(T) 7e-5 -> 6e13)
-    warm = max(1, min(50, fc.steps // 10))
-    sched = optax.warmup_cosine_decay_schedule(0.0, fc.lr, warm, max(fc.steps, warm + 1),
-                                               end_value=0.05 * fc.lr)
-    return optax.chain(optax.clip_by_global_norm(fc.clip_norm), optax.adam(sched),
-                       decay_step_scale(net, fc.lr_decay_scale))
 
 
 def single_mode_cases(lams, coeffs, frac: float, *, decay: float, seed: int = 0):
@@ -175,7 +163,7 @@ def finetune(
     every = loaded.control_every(sim.dt_sample)
     loss = make_loss(controller, sim, every, fc)
     net, norm = params["net"], params["norm"]
-    tx = make_optimizer(net, fc)
+    tx = for_finetuning(net, fc)
     opt = tx.init(net)
 
     if fc.w_sup > 0 and sup_data is None:
@@ -200,7 +188,7 @@ def finetune(
         return net, opt, val, aux
 
     lt, ut = (np.asarray(a) for a in train_cases)
-    key = jax.random.PRNGKey(fc.seed)
+    key = jax.random.key(fc.seed)
 
     ref_t = map_chunks(make_reference(sim), (lt, ut), 200)
     if use_sup:

@@ -28,6 +28,7 @@ import numpy as np
 from rdjax.config import FinetuneConfig
 from rdjax.data.sequences import map_chunks
 from rdjax.errors import UserError
+from rdjax.eval.metrics import rel_error_sq, trapezoid
 from rdjax.models.controller import predict
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
@@ -41,9 +42,9 @@ def _imit(e2, fc: FinetuneConfig):
 
 def _objective(U, l2, U_obs, U_bs, l2_bs, dt, fc: FinetuneConfig):
     n = l2.shape[-1]
-    trap = lambda f: dt * (jnp.sum(f, -1) - 0.5 * (f[..., 0] + f[..., -1]))
+    trap = lambda f: trapezoid(f, dt)  # the evaluation's quadrature (rdjax.eval.metrics)
     ref = trap(U_bs**2)
-    E_U2 = trap((U - U_bs) ** 2) / ref
+    E_U2 = rel_error_sq(U, U_bs, dt)
     track = trap((U - jax.lax.stop_gradient(U_obs)) ** 2) / ref
     i0 = min(int(fc.tail_from * (n - 1) + 0.5), n - 2)  # n // 2 at 1/2; two samples at least
     late = trap(l2[..., i0:] ** 2)

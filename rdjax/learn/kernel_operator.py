@@ -14,6 +14,7 @@ from flax import nnx
 
 from rdjax.config import KernelOperatorConfig
 from rdjax.errors import UserError
+from rdjax.learn.optim import for_kernel_operator
 from rdjax.models.kernel_operator import (
     KernelDeepONet,
     KernelNormaliser,
@@ -32,7 +33,7 @@ def train_kernel_operator(
         lam_mean=s_tr.mean(0), lam_std=s_tr.std(0) + 1e-6,
         k_scale=float(np.std(k1_tr)) + 1e-12, g_scale=float(np.std(g1_tr)) + 1e-12,
     )
-    key = jax.random.PRNGKey(cfg.seed)
+    key = jax.random.key(cfg.seed)
     k_init, k_shuf = jax.random.split(key)
     model = KernelDeepONet(cfg, rngs=nnx.Rngs(params=k_init))
     graphdef, params = nnx.split(model, nnx.Param)
@@ -46,8 +47,7 @@ def train_kernel_operator(
     n = tr[0].shape[0]
     bs = min(cfg.batch_size, n)
     steps_per_epoch = max(1, n // bs)
-    sched = optax.cosine_decay_schedule(cfg.lr, cfg.epochs * steps_per_epoch, alpha=0.01)
-    tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(sched))
+    tx = for_kernel_operator(cfg, steps_per_epoch)
     opt = tx.init(params)
 
     def loss_fn(params, ln, kn, gn):

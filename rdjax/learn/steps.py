@@ -13,9 +13,8 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from rdjax.config import Config
 from rdjax.learn.losses import early_weight, late_weight, loss_terms
-from rdjax.learn.optim import make_optimizer
+from rdjax.learn.optim import for_training
 from rdjax.learn.sharding import _put, data_mesh
 from rdjax.models.normaliser import NormSeq
 
@@ -61,7 +60,7 @@ def _steps_for(graphdef, train_cfg, spe, n_epochs, alpha, beta, devices, loss_fn
     """Optimiser and jitted steps, reused by later calls with the same setting (one
     compilation per shape); ``loss_fn`` is part of the key so that a replaced
     ``loss_terms`` (tests) is picked up."""
-    tx, sched = make_optimizer(Config(train=train_cfg), spe, n_epochs)
+    tx, sched = for_training(train_cfg, spe, n_epochs)
     tw = None
     if train_cfg.early_weight > 0:
         tw = early_weight(n_t, dt, train_cfg.early_weight, train_cfg.early_tau)
