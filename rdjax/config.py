@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from rdjax.errors import UserError
@@ -302,6 +303,11 @@ PRESETS: dict[str, Config] = {
         eval=EvalConfig(max_test=2),
     ),
 }
+
+
+def default_workdir(cfg: Config) -> Path:
+    """Where a stage of ``cfg`` reads and writes when no workdir is given: runs/<config name>."""
+    return Path("runs") / cfg.name
 
 
 def get_config(name: str) -> Config:

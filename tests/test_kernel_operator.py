@@ -9,6 +9,7 @@ import pytest
 from rdjax.config import KernelOperatorConfig
 from rdjax.errors import UserError
 from rdjax.learn.kernel_operator import relative_errors, train_kernel_operator
+from rdjax.models.checkpoint import CHECKPOINT_FORMAT, save_model
 from rdjax.models.kernel_operator import load_checked, load_kernel_operator, save_kernel_operator
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains_batch
@@ -51,9 +52,16 @@ def test_round_trip_and_grid_check(trained, tmp_path):
     np.testing.assert_array_equal(np.asarray(back.gains(va[0])[0]), np.asarray(op.gains(va[0])[0]))
     with pytest.raises(UserError, match="nx=101"):
         load_checked(tmp_path / "ko", 51)
-    with pytest.raises(UserError, match="kernel_operator.json"):
+    with pytest.raises(UserError, match="not found"):
         load_checked(tmp_path / "nothing", 101)
-    (tmp_path / "ko" / "params.npz").write_bytes(b"not a zip")
+    # the one checkpoint format: a network's checkpoint is not a kernel operator ...
+    save_model(tmp_path / "net", 0, op.params, {"format": CHECKPOINT_FORMAT, "model": "deeponet"})
+    with pytest.raises(UserError, match="not a kernel operator"):
+        load_kernel_operator(tmp_path / "net")
+    # ... and damaged weights are refused with one line
+    for f in (tmp_path / "ko" / "checkpoints").rglob("*"):
+        if f.is_file() and "params" in f.parts and f.stat().st_size > 1000:
+            f.write_bytes(b"\0" * f.stat().st_size)
     with pytest.raises(UserError):
         load_kernel_operator(tmp_path / "ko")
 

@@ -14,6 +14,8 @@ from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
 from rdjax.eval.cases import evaluate_cases, table1_cases
 from rdjax.models.controller import load_neural_controller
+from rdjax.models.kernel_operator import load_checked, predict_gains
+from rdjax.numerics.simulate import BACKSTEPPING
 
 PRE = Path(__file__).resolve().parents[1] / "pretrained"
 
@@ -117,6 +119,25 @@ def test_pretrained_reproduces_table1(config, table, role, dirname, kind):
         np.testing.assert_allclose(m[role].E_U[i], r["E_U"], rtol=1e-2, err_msg=f"E_U nu={r['nu']}")
         np.testing.assert_allclose(m[role].E_u[i], r["E_u"], rtol=1e-2, err_msg=f"E_u nu={r['nu']}")
         np.testing.assert_allclose(m[role].l2T[i], r["l2T"], rtol=1e-1, err_msg=f"l2T nu={r['nu']}")
+
+
+def test_pretrained_kernel_operator_reproduces_table1():
+    """The committed kernel operator, in the one checkpoint format, loads and gives its rows of
+    the committed Table 1 (its gains feed the exact float64 law: tight tolerances)."""
+    if not (PRE / "paper-kernel-operator").exists():
+        pytest.skip("pretrained/paper-kernel-operator is not in this checkout")
+    rows = [r for r in json.loads((PRE / "table1.json").read_text())
+            if r["controller"] == "kernel-operator"]
+    cfg = get_config("paper")
+    sim = sim_config(cfg.data)
+    op = load_checked(PRE / "paper-kernel-operator", sim.nx)
+    lams, u0s = table1_cases(sim.x, [r["nu"] for r in rows])
+    gains_fn = lambda pr, lam: predict_gains(op.graphdef, pr[0], pr[1], lam, op.cfg)
+    m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers={"ko": (BACKSTEPPING, 1, gains_fn)},
+                          params={"ko": (op.params, op.nrm)}, chunk=len(rows))
+    for i, r in enumerate(rows):
+        np.testing.assert_allclose(m["ko"].E_U[i], r["E_U"], rtol=2e-3, err_msg=f"nu={r['nu']}")
+        np.testing.assert_allclose(m["ko"].l2T[i], r["l2T"], rtol=1e-4, err_msg=f"nu={r['nu']}")
 
 
 @pytest.mark.slow

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 import numpy as np
 
-from rdjax.config import PRESETS
+from rdjax.config import PRESETS, default_workdir
 from rdjax.errors import UserError
 from rdjax.io import load_npy
 from rdjax.numerics.families import chebyshev_lam, sine_series
@@ -100,3 +101,14 @@ def add_lam_args(p):
         metavar="FILE.npy",
         help="lam at n >= 5 equispaced points of [0,1], ends included (interpolated to --nx)",
     )
+
+
+def workdir_of(args, cfg) -> Path:
+    """--workdir, or the config's default run folder (rdjax.config.default_workdir)."""
+    return Path(args.workdir) if getattr(args, "workdir", None) else default_workdir(cfg)
+
+
+def refuse_overwrite(out: Path, overwrite: bool) -> None:
+    """UserError unless ``out`` is new or --overwrite was given."""
+    if Path(out).exists() and not overwrite:
+        raise UserError(f"{out} exists; pass --overwrite to replace it")

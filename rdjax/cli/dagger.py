@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from rdjax.cli.common import add_run_args
+from rdjax.cli.common import add_run_args, refuse_overwrite, workdir_of
 from rdjax.config import DaggerConfig, get_config, replace
 from rdjax.errors import UserError
 from rdjax.learn.dagger import dagger
@@ -17,7 +17,7 @@ def cmd_dagger(args) -> None:
     cfg = get_config(args.config)
     if args.scale_max is not None:  # amplitude augmentation of the rounds' training
         cfg = replace(cfg, train=replace(cfg.train, scale_max=args.scale_max))
-    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    workdir = workdir_of(args, cfg)
     src = Path(args.source or workdir / "models" / "deeponet-lstm-mod")
     if args.out is None:  # named after the source's kind (deeponet-lstm or deeponet-lti)
 
@@ -25,8 +25,7 @@ def cmd_dagger(args) -> None:
         out = workdir / "models" / f"{kind}-dagger"
     else:
         out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise UserError(f"{out} exists; pass --overwrite to replace it")
+    refuse_overwrite(out, args.overwrite)
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "
                         f"{args.config} --workdir {workdir}` first")

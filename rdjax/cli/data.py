@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 import re
 import sys
-from pathlib import Path
 
+from rdjax.cli.common import workdir_of
 from rdjax.config import PRESETS, get_config, replace
 from rdjax.data.generate import cpu_pool_env, make_dataset, summary_lines
 from rdjax.errors import UserError
@@ -54,7 +54,7 @@ def cmd_data(args) -> None:
             raise UserError(f"--chunk-lam must be >= 1, got {args.chunk_lam}")
         cfg = replace(cfg, data=replace(cfg.data, chunk_lam=args.chunk_lam))
     seed = cfg.seed if args.seed is None else args.seed
-    workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
+    workdir = workdir_of(args, cfg)
     if (workdir / "data").exists() and not (workdir / "data").is_dir():
         raise UserError(f"{workdir / 'data'} exists and is not a directory")
     bar = None

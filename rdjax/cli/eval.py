@@ -4,16 +4,15 @@
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-from rdjax.cli.common import add_run_args
+from rdjax.cli.common import add_run_args, workdir_of
 from rdjax.config import get_config
 from rdjax.eval.report import run_eval, stats_markdown, table_markdown
 
 
 def cmd_eval(args) -> None:
     cfg = get_config(args.config)
-    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    workdir = workdir_of(args, cfg)
     res = run_eval(cfg, workdir, args.checkpoint, test_split=not args.no_test_split,
                    log=lambda s: print(s, file=sys.stderr))
     print(table_markdown(res["rows"]))

@@ -8,7 +8,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from rdjax.cli.common import add_run_args, float_list
+from rdjax.cli.common import add_run_args, float_list, refuse_overwrite, workdir_of
 from rdjax.config import IMIT, TAIL_REF, FinetuneConfig, get_config
 from rdjax.data.sampling import initial_condition, sim_config
 from rdjax.data.sequences import subsample, target_options
@@ -38,7 +38,7 @@ def cmd_finetune(args) -> None:
 
 
     cfg = get_config(args.config)
-    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    workdir = workdir_of(args, cfg)
     if args.source:
         src = Path(args.source)
     else:  # the DAgger model where `rdjax dagger` made one, else the supervised one
@@ -56,8 +56,7 @@ def cmd_finetune(args) -> None:
         raise UserError(f"--T must be in (0, {cfg.data.T}], got {T}")
     loaded = load_neural_controller(src, kind="neural")
     out = Path(args.out or workdir / "models" / f"{loaded.kind.value}-finetuned")
-    if out.exists() and not args.overwrite:
-        raise UserError(f"{out} exists; pass --overwrite to replace it")
+    refuse_overwrite(out, args.overwrite)
     d = cfg.data
     every = loaded.control_every(d.dt_sample)  # UserError unless the data step divides it
     sim = sim_config(d, T=T)
@@ -173,10 +172,9 @@ def cmd_blend(args) -> None:
 
 
     cfg = get_config(args.config)
-    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    workdir = workdir_of(args, cfg)
     out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise UserError(f"{out} exists; pass --overwrite to replace it")
+    refuse_overwrite(out, args.overwrite)
     if not all(0.0 <= a <= 1.0 for a in args.alphas):
         raise UserError(f"--alphas must lie in [0, 1], got {args.alphas}")
     a = load_neural_controller(args.a, kind="neural")

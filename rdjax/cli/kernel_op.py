@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rdjax.cli.common import add_run_args
-from rdjax.config import KernelOperatorConfig, get_config
+from rdjax.cli.common import add_run_args, refuse_overwrite, workdir_of
+from rdjax.config import get_config
 from rdjax.data.store import load_split
 from rdjax.errors import UserError
 from rdjax.io import atomic_dir
@@ -25,16 +25,15 @@ def cmd_kernel_operator(args) -> None:
 
 
     cfg = get_config(args.config)
-    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    workdir = workdir_of(args, cfg)
     out = Path(args.out or workdir / "models" / DIRNAME)
     if args.epochs is not None and args.epochs < 1:
         raise UserError(f"--epochs must be >= 1, got {args.epochs}")
-    if out.exists() and not args.overwrite:
-        raise UserError(f"{out} exists; pass --overwrite to replace it")
+    refuse_overwrite(out, args.overwrite)
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
     lt, kt, gt = unique_lams(tr)
     lv, kv, gv = unique_lams(va)
-    kc = KernelOperatorConfig(nx=cfg.data.nx, n_sensors=cfg.model.n_sensors, seed=args.seed)
+    kc = replace(cfg.kernel_op, nx=cfg.data.nx, n_sensors=cfg.model.n_sensors, seed=args.seed)
     if args.epochs is not None:
         kc = replace(kc, epochs=args.epochs)
 
@@ -44,14 +43,11 @@ def cmd_kernel_operator(args) -> None:
     op = train_kernel_operator(lt, kt, gt, lv, kv, gv, cfg=kc, progress=progress)
     pk, pg = jax.jit(op.gains)(lv)
     ek, eg = relative_errors(np.asarray(pk), kv), relative_errors(np.asarray(pg), gv)
+    val = {"k1_rel_err_median": float(np.median(ek)), "k1_rel_err_max": float(ek.max()),
+           "g1_rel_err_median": float(np.median(eg)), "g1_rel_err_max": float(eg.max()),
+           "n_lam": int(len(lv))}
     with atomic_dir(out) as tmp:
-        save_kernel_operator(tmp, op)
-        meta = json.loads((tmp / "kernel_operator.json").read_text())
-        meta["data_config"] = asdict(cfg.data)
-        meta["val"] = {"k1_rel_err_median": float(np.median(ek)), "k1_rel_err_max": float(ek.max()),
-                       "g1_rel_err_median": float(np.median(eg)), "g1_rel_err_max": float(eg.max()),
-                       "n_lam": int(len(lv))}
-        (tmp / "kernel_operator.json").write_text(json.dumps(meta, indent=2))
+        save_kernel_operator(tmp, op, extra={"data_config": asdict(cfg.data), "val": val})
     print(f"kernel operator: {op.n_params} parameters, {len(lt)} training lam, "
           f"{op.train_seconds:.1f} s; validation ({len(lv)} lam) max|err|/max|ref|: "
           f"k1 median {np.median(ek):.2e} max {ek.max():.2e}, g1 median {np.median(eg):.2e} "

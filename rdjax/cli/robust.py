@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
-from rdjax.cli.common import add_run_args
+from rdjax.cli.common import add_run_args, workdir_of
 from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
@@ -21,7 +20,7 @@ MARK = "<!-- robustness -->"
 
 def cmd_robustness(args) -> None:
     cfg = get_config(args.config)
-    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    workdir = workdir_of(args, cfg)
     if not args.T > 0:
         raise UserError(f"--T must be > 0, got {args.T}")
     d = cfg.data

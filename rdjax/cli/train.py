@@ -6,9 +6,8 @@ from __future__ import annotations
 import json
 import math
 import sys
-from pathlib import Path
 
-from rdjax.cli.common import add_run_args
+from rdjax.cli.common import add_run_args, workdir_of
 from rdjax.config import get_config, replace
 from rdjax.errors import UserError
 from rdjax.eval.plots import plot_history
@@ -103,7 +102,7 @@ def cmd_train(args) -> None:
         if not (math.isfinite(args.lti_first_weight) and 0.0 <= args.lti_first_weight <= 1.0):
             raise UserError(f"--lti-first-weight must be in [0, 1], got {args.lti_first_weight}")
         cfg = replace(cfg, model=replace(cfg.model, lti_first_weight=args.lti_first_weight))
-    workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg.name
+    workdir = workdir_of(args, cfg)
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "
                         f"{args.config} --workdir {workdir}` first")

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rdjax.config import Config
-from rdjax.data.sampling import sim_config
+from rdjax.data.sampling import initial_condition, sim_config, u0_coeffs
 from rdjax.data.sequences import Sequences, map_chunks
 from rdjax.numerics.compensator import apply_operator, observer_operator
 from rdjax.numerics.kernels import gains
@@ -42,20 +42,6 @@ class _Disturbed:
         return j + 1, params[jnp.minimum(j, params.shape[0] - 1)]
 
 
-def sample_u0(rng: np.random.Generator, shape: tuple, cfg: Config) -> np.ndarray:
-    """Smooth initial conditions like the data set's: sum_k a_k sin(k pi x), a_k ~ N(0,1) /
-    k^ic_decay, scaled to ||u0|| ~ U[ic_norm_min, ic_norm_max]."""
-    d = cfg.data
-    x = np.linspace(0.0, 1.0, d.nx)
-    k = np.arange(1, d.ic_modes + 1)
-    a = rng.normal(size=(*shape, d.ic_modes)) / k**d.ic_decay
-    u0 = a @ np.sin(np.pi * k[:, None] * x[None, :])
-    norm = np.sqrt(np.trapezoid(u0**2, x, axis=-1))
-    u0 *= (rng.uniform(d.ic_norm_min, d.ic_norm_max, shape) / norm)[..., None]
-    u0[..., 0] = u0[..., -1] = 0.0
-    return u0
-
-
 def excitation_sequences(cfg: Config, lams, *, key: jax.Array, per_lam: int) -> Sequences:
     """``per_lam`` disturbed backstepping closed loops for each lam (rows of ``lams``), labelled
     with the exact operator T[lam, p]; at the data's sample period (not yet subsampled).
@@ -65,8 +51,10 @@ def excitation_sequences(cfg: Config, lams, *, key: jax.Array, per_lam: int) -> 
     d, t = cfg.data, cfg.train
     lams = np.unique(np.asarray(lams, np.float64), axis=0)
     L = lams.shape[0]
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
-    u0 = sample_u0(rng, (L, per_lam), cfg)
+    k_dir, k_norm, k_rest = jax.random.split(key, 3)
+    x = sim_config(d).x
+    u0 = initial_condition(np.asarray(u0_coeffs(d, k_dir, k_norm, (L, per_lam))), x)
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(k_rest)).ravel().tolist())
     dtc = t.stride * d.dt_sample
     tc = np.arange(int(round(d.T / dtc)) + 1) * dtc
     M = 10

@@ -22,7 +22,7 @@ import numpy as np
 
 from rdjax.config import DataConfig
 from rdjax.errors import UserError
-from rdjax.numerics.families import sine_series
+from rdjax.numerics.families import sample_sine_coeffs, sine_series
 from rdjax.numerics.simulate import SimConfig
 
 
@@ -69,15 +69,19 @@ def sample_inputs(dc: DataConfig, *, key: jax.Array) -> Samples:
     # on the CPU backend whatever the default device, so the inputs are the same everywhere
     with jax.default_device(jax.devices("cpu")[0]):
         nu = jax.random.uniform(k_nu, (dc.n_lam,), f64, dc.nu_min, dc.nu_max)
-        k = jnp.arange(1, dc.ic_modes + 1, dtype=f64)
-        a = jax.random.normal(k_dir, (dc.n_lam, dc.n_ic, dc.ic_modes), f64) / k**dc.ic_decay
-        r = jax.random.uniform(k_norm, (dc.n_lam, dc.n_ic), f64, dc.ic_norm_min, dc.ic_norm_max)
-        a = a * (r / jnp.sqrt(0.5 * jnp.sum(a * a, axis=-1)))[..., None]
+        a = u0_coeffs(dc, k_dir, k_norm, (dc.n_lam, dc.n_ic))
         perm = np.asarray(jax.random.permutation(k_split, dc.n_lam))
     n_tr, n_va, _ = split_counts(dc.n_lam, dc.split)
     cuts = {"train": perm[:n_tr], "val": perm[n_tr : n_tr + n_va], "test": perm[n_tr + n_va :]}
     split = {s: np.sort(v).astype(np.int64) for s, v in cuts.items()}
     return Samples(nu=np.asarray(nu), u0_coeffs=np.asarray(a), split=split)
+
+
+def u0_coeffs(dc: DataConfig, k_dir, k_norm, shape: tuple):
+    """The data config's initial-condition family (``rdjax.numerics.families.
+    sample_sine_coeffs``): sine coefficients of shape ``shape + (ic_modes,)``."""
+    return sample_sine_coeffs(k_dir, k_norm, shape, modes=dc.ic_modes, decay=dc.ic_decay,
+                              norm_min=dc.ic_norm_min, norm_max=dc.ic_norm_max)
 
 
 def initial_condition(u0_coeffs, x) -> np.ndarray:

@@ -48,6 +48,7 @@ last step are not kept), so a fine-tuned model loads like any other:
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -69,7 +70,11 @@ from rdjax.learn.finetune_objective import (
     validation_summary,
 )
 from rdjax.learn.optim import for_finetuning
-from rdjax.models.checkpoint import _manager, find_checkpoint_root, read_meta, save_checkpoint
+from rdjax.models.checkpoint import (
+    find_checkpoint_root,
+    read_meta,
+    save_model,
+)
 from rdjax.models.registry import ModelKind, abstract_split
 from rdjax.numerics.simulate import SimConfig
 
@@ -250,12 +255,7 @@ def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig, *,
     else:
         meta["blend"] = {**rec, **blend_info}
     out = Path(out_dir)
-    root = out / "checkpoints"
-    for which in ("best", "latest"):
-        mngr = _manager(root / which, create=True)
-        save_checkpoint(mngr, step, net, np.zeros(1), meta)
-    import json
-
+    save_model(out, step, net, meta)
     name = "finetune_history.jsonl" if blend_info is None else "blend_history.jsonl"
     atomic_write_text(out / name,
                       "".join(json.dumps(r) + "\n" for r in history))

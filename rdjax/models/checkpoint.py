@@ -113,6 +113,18 @@ def save_checkpoint(mngr, step: int, params, opt_state, meta: dict) -> None:
     mngr.wait_until_finished()
 
 
+def save_model(model_dir, step: int, params, meta: dict) -> Path:
+    """One network's weights as both its best and its latest checkpoint, without optimiser
+    state: what a stage that ends with one network writes (closed-loop fine-tuning, the
+    kernel operator).  Returns the checkpoint root."""
+    root = Path(model_dir) / "checkpoints"
+    for which in ("best", "latest"):
+        mngr = _manager(root / which, create=True)
+        save_checkpoint(mngr, step, params, np.zeros(1), meta)
+        mngr.close()
+    return root
+
+
 class Restored(NamedTuple):
     params: nnx.State
     opt_state: Any  # None unless an optimiser template was given
@@ -168,18 +180,22 @@ def stored_config(meta: dict) -> Config:
     return from_dict(d)
 
 
-def restore_checkpoint(root: Path, which: str, *, opt_template=None) -> Restored:
-    """Restore params (and the optimiser state if a template is given) of root/which."""
+def restore_checkpoint(root: Path, which: str, *, opt_template=None, template=None) -> Restored:
+    """Restore params (and the optimiser state if a template is given) of root/which.
+    ``template``: the abstract parameters where they are not a network of the config tree
+    (the kernel operator); by default they are built from the stored config and kind."""
     got = read_meta(root, which)
     if got is None:
         raise UserError(f"no checkpoint in {root / which}")
     meta, step = got
-    try:
-        cfg = stored_config(meta)
-        kind = model_kind(meta["model"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"checkpoint {root / which} has an invalid config record: {e}") from None
-    template = abstract_split(cfg.model, kind).params
+    if template is None:
+        try:
+            cfg = stored_config(meta)
+            kind = model_kind(meta["model"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"checkpoint {root / which} has an invalid config record: "
+                            f"{e}") from None
+        template = abstract_split(cfg.model, kind).params
     sds = lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype)
     abstract_params = jax.tree.map(sds, _pure_abstract(template))
     ocp = _ocp()

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -23,8 +22,14 @@ from flax import nnx
 
 from rdjax.config import KernelOperatorConfig
 from rdjax.errors import UserError
-from rdjax.io import atomic_save_npz, atomic_write_json, load_json, load_npz
-from rdjax.models.layers import MLP
+from rdjax.models.checkpoint import (
+    CHECKPOINT_FORMAT,
+    find_checkpoint_root,
+    read_meta,
+    restore_checkpoint,
+    save_model,
+)
+from rdjax.models.layers import MLP, sensor_matrix
 
 F32 = jnp.float32
 
@@ -53,8 +58,8 @@ class KernelNormaliser(NamedTuple):
 
 
 def _sensors(lam, cfg: KernelOperatorConfig):
-    idx = np.round(np.linspace(0, cfg.nx - 1, cfg.n_sensors)).astype(int)
-    return lam[..., idx]
+    """lam on the nx grid -> at the n_sensors sensor points (the networks' sensor matrix)."""
+    return lam @ jnp.asarray(sensor_matrix(cfg.nx, cfg.n_sensors).T, lam.dtype)
 
 
 def predict_gains(graphdef, params, nrm: KernelNormaliser, lam, cfg: KernelOperatorConfig):
@@ -81,44 +86,42 @@ class TrainedKernelOperator(NamedTuple):
         return int(sum(np.prod(v.shape) for v in jax.tree.leaves(self.params)))
 
 
-def _value(v):
-    return v.get_value() if hasattr(v, "get_value") else v
+KIND = "kernel-operator"  # the model record of its checkpoints
+DIRNAME = "kernel-operator"  # its default folder under <workdir>/models
 
 
-def save_kernel_operator(path, op: TrainedKernelOperator) -> None:
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    flat = {"/".join(map(str, k)): np.asarray(_value(v))
-            for k, v in nnx.to_flat_state(op.params)}
-    atomic_save_npz(path / "params.npz", **flat)
-    atomic_write_json(path / "kernel_operator.json", {
-        "config": asdict(op.cfg),
-        "normaliser": {k: np.asarray(v).tolist() for k, v in op.nrm._asdict().items()},
-        "history": op.history,
-        "train_seconds": op.train_seconds,
-    })
+def save_kernel_operator(path, op: TrainedKernelOperator, *, extra: dict | None = None) -> None:
+    """The kernel operator in rdjax's one checkpoint format (``rdjax.models.checkpoint``):
+    its weights, and in the metadata its config, normaliser, training history and ``extra``."""
+    meta = {"format": CHECKPOINT_FORMAT, "model": KIND, "epoch": op.cfg.epochs, "step": 0,
+            "kernel_op": asdict(op.cfg), "normaliser": _nrm_json(op.nrm),
+            "history": op.history, "train_seconds": op.train_seconds, **(extra or {})}
+    save_model(path, 0, op.params, meta)
+
+
+def _nrm_json(nrm: KernelNormaliser) -> dict:
+    return {k: np.asarray(v).tolist() for k, v in nrm._asdict().items()}
 
 
 def load_kernel_operator(path) -> TrainedKernelOperator:
-    path = Path(path)
-    meta = load_json(path / "kernel_operator.json")
+    root = find_checkpoint_root(path)
+    got = read_meta(root, "best") or read_meta(root, "latest")
+    if got is None:
+        raise UserError(f"no checkpoint in {root}")
+    meta = got[0]
+    if meta.get("model") != KIND:
+        raise UserError(f"{path} holds a {meta.get('model')} model, not a kernel operator "
+                        f"(train one with `rdjax kernel-operator`)")
     try:
-        cfg = KernelOperatorConfig(**meta["config"])
+        cfg = KernelOperatorConfig(**meta["kernel_op"])
         nrm = KernelNormaliser(**{k: np.asarray(v) if isinstance(v, list) else float(v)
                                   for k, v in meta["normaliser"].items()})
     except (KeyError, TypeError) as e:
-        raise UserError(f"{path}: malformed kernel_operator.json ({e})") from None
-    model = nnx.eval_shape(lambda: KernelDeepONet(cfg, rngs=nnx.Rngs(params=0)))
-    graphdef, abstract = nnx.split(model, nnx.Param)
-    flat = load_npz(path / "params.npz")
-    leaves = []
-    for k, v in nnx.to_flat_state(abstract):
-        name = "/".join(map(str, k))
-        shape = _value(v).shape
-        if name not in flat or flat[name].shape != shape:
-            raise UserError(f"{path}: parameter {name} missing or of the wrong shape")
-        leaves.append((k, jnp.asarray(flat[name], F32)))
-    params = nnx.from_flat_state(leaves)
+        raise UserError(f"{path}: malformed kernel-operator record ({e})") from None
+    graphdef, abstract = nnx.split(
+        nnx.eval_shape(lambda: KernelDeepONet(cfg, rngs=nnx.Rngs(params=0))), nnx.Param)
+    which = "best" if (root / "best").is_dir() else "latest"
+    params = restore_checkpoint(root, which, template=abstract).params
     return TrainedKernelOperator(cfg, graphdef, params, nrm, meta.get("history", []),
                                  float(meta.get("train_seconds", 0.0)))
 
@@ -127,14 +130,8 @@ def describe(op: TrainedKernelOperator) -> str:
     return json.dumps({"params": op.n_params, "train_seconds": round(op.train_seconds, 1)})
 
 
-DIRNAME = "kernel-operator"
-
-
 def load_checked(path, nx: int):
     """Load a kernel operator and check it fits a grid of nx points (UserError otherwise)."""
-    path = Path(path)
-    if not (path / "kernel_operator.json").is_file():
-        raise UserError(f"{path}: no kernel_operator.json (train one with `rdjax kernel-operator`)")
     op = load_kernel_operator(path)
     if op.cfg.nx != nx:
         raise UserError(f"kernel operator {path} has nx={op.cfg.nx}; the config needs nx={nx}")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from rdjax.numerics.grid import Chebyshev, lagrange_matrix
+from rdjax.numerics.simulate import collocate, operators_for
 
 
 def observer_operator(lam, k1, g1, *, nx: int, n_cheb: int, dt: float, order: int = 7):
@@ -25,16 +25,11 @@ def observer_operator(lam, k1, g1, *, nx: int, n_cheb: int, dt: float, order: in
 
     Same collocation as ``rdjax.numerics.simulate`` (Chebyshev nodes, spectral u_x(0),
     Clenshaw-Curtis weights, U = int k1 uhat with the U(1) term folded in)."""
-    ch = Chebyshev(n_cheb)
-    n, m = n_cheb, n_cheb - 1
-    D, w = ch.D, ch.weights
-    D2 = D @ D
-    to = jnp.asarray(lagrange_matrix(nx, ch.x, order))
-    lam_c, k1_c, g1_c = to @ lam, to @ k1, to @ g1
-    Ap = jnp.asarray(D2[1:n, 1:n]) + jnp.diag(lam_c[1:-1])
-    cp_int, cp_N, D2iN = jnp.asarray(D[0, 1:n]), float(D[0, n]), jnp.asarray(D2[1:n, n])
-    row = jnp.asarray(w[1:n]) * k1_c[1:-1] / (1.0 - w[n] * k1_c[-1])
-    g = g1_c[1:-1]
+    o = operators_for(nx, n_cheb, order)
+    c = collocate(lam, k1, g1, o)
+    m = n_cheb - 1
+    Ap, row, g = c.Ap, c.row, c.g
+    cp_int, cp_N, D2iN = jnp.asarray(o.cp_int), o.cp_N, jnp.asarray(o.D2iN)
     # uhat' = uhat_xx + lam uhat + g1 (p - uhat_x(0)),  uhat(1) = U = row . uhat
     A = Ap - jnp.outer(g, cp_int) + jnp.outer(D2iN - g * cp_N, row)
     M = jnp.zeros((m + 2, m + 2), A.dtype)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -22,3 +23,16 @@ def sine_series(coeffs, x):
     x = jnp.asarray(x, jnp.float64)
     k = jnp.arange(1, coeffs.shape[-1] + 1)
     return jnp.einsum("...k,kx->...x", coeffs, jnp.sin(jnp.pi * k[:, None] * x[None, :]))
+
+
+def sample_sine_coeffs(k_dir, k_norm, shape: tuple, *, modes: int, decay: float,
+                       norm_min: float, norm_max: float):
+    """Random smooth initial conditions u0 = sum_{k<=modes} a_k sin(k pi x) (the data set's
+    family): a_k ~ N(0, 1) / k**decay from ``k_dir``, then scaled so that
+    ||u0||_L2 = sqrt(sum_k a_k^2 / 2) ~ U[norm_min, norm_max] from ``k_norm``.
+    Returns float64 coefficients of shape ``shape + (modes,)``."""
+    f64 = jnp.float64
+    k = jnp.arange(1, modes + 1, dtype=f64)
+    a = jax.random.normal(k_dir, (*shape, modes), f64) / k**decay
+    r = jax.random.uniform(k_norm, shape, f64, norm_min, norm_max)
+    return a * (r / jnp.sqrt(0.5 * jnp.sum(a * a, axis=-1)))[..., None]

@@ -28,6 +28,7 @@ by the applied U, so ||uhat - u|| is meaningful even where the control law ignor
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
@@ -36,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rdjax.numerics.grid import Chebyshev, barycentric_matrix, lagrange_matrix
+from rdjax.numerics.grid import Chebyshev, Grid, barycentric_matrix, lagrange_matrix
 from rdjax.numerics.kernels import DEFAULT_KERNEL, KernelConfig, gains
 
 
@@ -104,7 +105,7 @@ class SimConfig:
 
     @property
     def x(self) -> np.ndarray:
-        return np.linspace(0.0, 1.0, self.nx)
+        return Grid(self.nx).x
 
 
 class Controller(Protocol):
@@ -162,33 +163,65 @@ class Trajectory(NamedTuple):
     U_obs: jax.Array | None = None
 
 
-class _Ops(NamedTuple):
+class Ops(NamedTuple):
     """Numpy constants of the discretisation (closed over as constants by jit)."""
 
     D2ii: np.ndarray
     D2iN: np.ndarray
-    cp_int: np.ndarray
+    cp_int: np.ndarray  # p = u_x(0) = cp_int . u_interior + cp_N u(1)
     cp_N: float
-    w_int: np.ndarray
+    w_int: np.ndarray  # Clenshaw-Curtis weights of the interior nodes and of x = 1
     w_N: float
     to_cheb: np.ndarray  # (n+1, nx) equispaced -> Chebyshev nodes
     to_grid: np.ndarray  # (nx, n+1) Chebyshev -> equispaced
 
 
-def operators(cfg: SimConfig) -> _Ops:
-    ch = Chebyshev(cfg.n_cheb)
+def operators(cfg: SimConfig) -> Ops:
+    """The collocation constants of ``cfg`` (its grid, resolution and interpolation)."""
+    return operators_for(cfg.nx, cfg.n_cheb, cfg.interp_order)
+
+
+@functools.lru_cache(maxsize=32)
+def operators_for(nx: int, n_cheb: int, interp_order: int) -> Ops:
+    ch = Chebyshev(n_cheb)
     D, D2, w = ch.D, ch.D2, ch.weights
-    n = cfg.n_cheb
-    return _Ops(
+    n = n_cheb
+    ops = Ops(
         D2ii=D2[1:n, 1:n],
         D2iN=D2[1:n, n],
         cp_int=D[0, 1:n],
         cp_N=float(D[0, n]),
         w_int=w[1:n],
         w_N=float(w[n]),
-        to_cheb=lagrange_matrix(cfg.nx, ch.x, cfg.interp_order),
-        to_grid=barycentric_matrix(ch.x, cfg.x, cheb=True),
+        to_cheb=lagrange_matrix(nx, ch.x, interp_order),
+        to_grid=barycentric_matrix(ch.x, Grid(nx).x, cheb=True),
     )
+    for a in ops:
+        if isinstance(a, np.ndarray):
+            a.setflags(write=False)
+    return ops
+
+
+class Collocated(NamedTuple):
+    """One lam and its gains on the collocation nodes: what the plant, the observer and the
+    control law are built from (the simulator and the exact sampled compensator alike)."""
+
+    Ap: jax.Array  # (m, m) d^2/dx^2 + lam on the interior nodes (u(0) = 0, u(1) eliminated)
+    row: jax.Array  # (m,) U = row . w: int_0^1 k1 w dy with the w(1) = U term folded in
+    denom: jax.Array  # () 1 - w_N k1(1), the fold's divisor
+    g: jax.Array  # (m,) the observer gain g1 on the interior nodes
+
+
+def collocate(lam, k1, g1, o: Ops) -> Collocated:
+    """lam, k1, g1 given on the equispaced grid (nx,) -> ``Collocated``."""
+    f = lambda a: jnp.asarray(a, lam.dtype)
+    lam_c = f(o.to_cheb) @ lam
+    k1_c = f(o.to_cheb) @ k1
+    g1_c = f(o.to_cheb) @ g1
+    Ap = f(o.D2ii) + jnp.diag(lam_c[1:-1])
+    # U = int_0^1 k1 w dy over [0, w_int, U]  =>  U (1 - w_N k1(1)) = sum w_int k1 w_int
+    denom = 1.0 - o.w_N * k1_c[-1]
+    return Collocated(Ap, f(o.w_int) * k1_c[1:-1] / denom, denom, g1_c[1:-1])
 
 
 class Propagator(NamedTuple):
@@ -215,17 +248,12 @@ def build_propagator(
     dt = cfg.dt_sample
     m = cfg.n_cheb - 1
     f = lambda a: jnp.asarray(a, lam.dtype)
-    lam_c = f(o.to_cheb) @ lam
-    k1_c = f(o.to_cheb) @ k1
-    g1_c = f(o.to_cheb) @ g1
-    Ap = f(o.D2ii) + jnp.diag(lam_c[1:-1])
-    inj = jnp.outer(g1_c[1:-1], f(o.cp_int))
+    c = collocate(lam, k1, g1, o)
+    Ap, denom, row = c.Ap, c.denom, c.row
+    inj = jnp.outer(c.g, f(o.cp_int))
     Z = jnp.zeros((m, m), lam.dtype)
     A = jnp.block([[Ap, Z], [inj, Ap - inj]])
     B = jnp.concatenate([f(o.D2iN), f(o.D2iN)])
-    # U = int_0^1 k1 w dy over [0, w_int, U]  =>  U (1 - w_N k1(1)) = sum w_int k1 w_int
-    denom = 1.0 - o.w_N * k1_c[-1]
-    row = f(o.w_int) * k1_c[1:-1] / denom
     zero = jnp.zeros((m,), lam.dtype)
     none = jnp.zeros((2 * m,), lam.dtype)
     Kc, Kv, Ks = none, jnp.ones((), lam.dtype), none
