@@ -14,7 +14,7 @@ from rdjax.config import PRESETS, default_workdir
 from rdjax.errors import UserError
 from rdjax.io import load_npy
 from rdjax.numerics.families import chebyshev_lam, sine_series
-from rdjax.numerics.grid import lagrange_matrix
+from rdjax.numerics.grid import Grid, lagrange_matrix
 
 
 def config_help() -> str:
@@ -65,18 +65,18 @@ def read_profile(path: str, what: str, nx: int) -> np.ndarray:
         raise UserError(f"{what} file {path} contains NaN or inf")
     if a.shape[0] == nx:
         return a
-    xq = np.linspace(0.0, 1.0, nx)
+    xq = Grid(nx).x
     return lagrange_matrix(a.shape[0], xq, min(7, a.shape[0] - 1)) @ a
 
 
 def lam_from_args(args, nx: int) -> np.ndarray:
     if args.lam is not None:
         return read_profile(args.lam, "lam", nx)
-    return np.asarray(chebyshev_lam(args.nu, np.linspace(0.0, 1.0, nx)))
+    return np.asarray(chebyshev_lam(args.nu, Grid(nx).x))
 
 
 def u0_from_args(args, nx: int) -> np.ndarray:
-    x = np.linspace(0.0, 1.0, nx)
+    x = Grid(nx).x
     if args.u0 is not None:
         u0 = read_profile(args.u0, "u0", nx)
         scale = max(1.0, float(np.max(np.abs(u0))))

@@ -8,7 +8,8 @@ import sys
 
 from rdjax.cli.common import workdir_of
 from rdjax.config import PRESETS, get_config, replace
-from rdjax.data.generate import cpu_pool_env, make_dataset, summary_lines
+from rdjax.data.devices import cpu_pool_env
+from rdjax.data.generate import make_dataset, summary_lines
 from rdjax.errors import UserError
 
 

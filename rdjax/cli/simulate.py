@@ -9,6 +9,7 @@ from rdjax.cli.common import add_lam_args, finite_float, float_list, lam_from_ar
 from rdjax.errors import UserError
 from rdjax.io import atomic_save_npz
 from rdjax.models.controller import load_neural_controller
+from rdjax.numerics.grid import Grid
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.simulate import BUILTIN_CONTROLLERS, SimConfig, simulate
 
@@ -22,7 +23,7 @@ def cmd_kernels(args) -> None:
     lam = lam_from_args(args, args.nx)
     k1, g1 = jax.jit(gains)(lam)
     atomic_save_npz(
-        args.out, x=np.linspace(0, 1, args.nx), lam=lam, k1=np.asarray(k1), g1=np.asarray(g1)
+        args.out, x=Grid(args.nx).x, lam=lam, k1=np.asarray(k1), g1=np.asarray(g1)
     )
 
 

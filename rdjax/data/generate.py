@@ -21,151 +21,23 @@ complete data set), and the chunks are removed.
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
 import os
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import rdjax
 from rdjax.config import Config, DataConfig, to_dict
-from rdjax.data.sampling import Samples, initial_condition, sample_inputs, sim_config
+from rdjax.data.chunks import chunk_inputs, chunk_path, fingerprint, load_chunk, remove_chunks
+from rdjax.data.devices import put_global, sharded_runner, usable_devices
+from rdjax.data.sampling import Samples, sample_inputs, sim_config
 from rdjax.data.store import CONVERGED_TOL, FORMAT, IC_FAMILY, KIND, LAM_FAMILY, SPLITS
 from rdjax.errors import UserError
-from rdjax.io import atomic_save_npz, atomic_write_json, load_json, load_npz, sha256_file
-from rdjax.numerics.families import chebyshev_lam
-from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_batch
-
-_CHUNK_ARRAYS = ("fingerprint", "chunk", "lam_start", "nu", "lam", "k1", "g1", "u0_coeffs",
-                 "U", "p", "l2T", "maxU")
-
-
-def _simulate_chunks(lams, u0s, *, cfg: SimConfig):
-    traj, k1, g1 = simulate_batch(lams, u0s, cfg=cfg, controller=BACKSTEPPING)
-    return dict(
-        U=traj.U,
-        p=traj.p,
-        l2T=traj.l2[..., -1],
-        maxU=jnp.max(jnp.abs(traj.U), axis=-1),
-        k1=k1,
-        g1=g1,
-    )
-
-
-@functools.lru_cache(maxsize=8)
-def _runner(cfg: SimConfig, devices: tuple):
-    """Jitted chunk simulator with inputs and outputs sharded over the lam axis of ``devices``
-    (cached so that repeated data sets in one process compile once)."""
-    from jax.sharding import AxisType, NamedSharding, PartitionSpec
-
-    mesh = jax.make_mesh((len(devices),), ("lam",), axis_types=(AxisType.Auto,),
-                         devices=devices)
-    sharding = NamedSharding(mesh, PartitionSpec("lam"))
-    fn = jax.jit(
-        functools.partial(_simulate_chunks, cfg=cfg),
-        in_shardings=(sharding, sharding),
-        out_shardings=sharding,
-    )
-    return fn, sharding
-
-
-def _put(host: np.ndarray, sharding) -> jax.Array:
-    """A global array from a host array every process holds in full (multi-host safe)."""
-    return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
-
-
-def _cpu_pool_size() -> int:
-    for var in ("PJRT_NPROC", "NPROC"):  # what XLA's CPU client sizes its thread pool from
-        v = os.environ.get(var)
-        if v is not None and v.strip().isdigit():
-            return int(v)
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
-
-
-def cpu_pool_env(n_devices: int) -> dict[str, str]:
-    """Environment to set (before jax starts its CPU backend) so that ``n_devices`` CPU devices
-    can run LAPACK calls concurrently: jaxlib 0.10's batched LU waits inside a thread-pool task
-    for tasks queued on the same pool, which deadlocks once every pool thread holds a device's
-    computation (seen here: 2 forced devices on 2 cores hang about half the time)."""
-    if n_devices <= 1 or _cpu_pool_size() > n_devices:
-        return {}
-    return {"PJRT_NPROC": str((os.cpu_count() or 1) + n_devices)}
-
-
-def _usable_devices(devices) -> tuple:
-    devices = tuple(jax.devices() if devices is None else devices)
-    if not devices:
-        raise UserError("no JAX devices to run on")
-    local = [d for d in devices if d.process_index == jax.process_index()]
-    if local and local[0].platform == "cpu" and len(local) > 1 and _cpu_pool_size() <= len(local):
-        warnings.warn(
-            f"{len(local)} CPU devices but a {_cpu_pool_size()}-thread XLA pool: concurrent "
-            f"LAPACK calls can deadlock, so the data are generated on one device (same bytes). "
-            f"Set PJRT_NPROC={(os.cpu_count() or 1) + len(local)} before starting Python to use "
-            f"all of them (`rdjax data` does this itself).",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        return (local[0],)
-    return devices
-
-
-def fingerprint(cfg: Config, seed: int) -> str:
-    """Identity of the bytes a run produces: chunks and data sets are reused only on a match."""
-    ident = {
-        "format": FORMAT,
-        "rdjax": rdjax.__version__,
-        "jax": jax.__version__,
-        "platform": jax.devices()[0].platform,
-        "seed": int(seed),
-        "data": to_dict(cfg.data),
-    }
-    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
-
-
-def _chunk_path(root: Path, i: int) -> Path:
-    return root / "chunks" / f"chunk_{i:05d}.npz"
-
-
-def _chunk_inputs(dc: DataConfig, s: Samples, x: np.ndarray, i: int):
-    """lam (c, nx), u0 (c, n_ic, nx) of chunk i, padded to chunk_lam with its last lam."""
-    c = dc.chunk_lam
-    ids = np.arange(i * c, min((i + 1) * c, dc.n_lam))
-    ids = np.concatenate([ids, np.full(c - len(ids), ids[-1])])
-    lam = np.asarray(chebyshev_lam(s.nu[ids], x, dc.amplitude))
-    return lam, initial_condition(s.u0_coeffs[ids], x)
-
-
-def _load_chunk(path: Path, *, fp: str, i: int, dc: DataConfig, s: Samples, n_t: int):
-    """The chunk's arrays if it is complete and belongs to this run, else None."""
-    try:
-        z = load_npz(path, required=_CHUNK_ARRAYS)
-    except UserError:
-        return None
-    lo = i * dc.chunk_lam
-    n = min(dc.chunk_lam, dc.n_lam - lo)
-    ok = (
-        str(z["fingerprint"]) == fp
-        and int(z["chunk"]) == i
-        and int(z["lam_start"]) == lo
-        and z["U"].shape == (n, dc.n_ic, n_t)
-        and z["p"].shape == (n, dc.n_ic, n_t)
-        and z["k1"].shape == (n, dc.nx)
-        and np.array_equal(z["nu"], s.nu[lo : lo + n])
-        and np.array_equal(z["u0_coeffs"], s.u0_coeffs[lo : lo + n])
-    )
-    return z if ok else None
+from rdjax.io import atomic_save_npz, atomic_write_json, load_json, sha256_file
 
 
 def make_dataset(
@@ -198,7 +70,7 @@ def make_dataset(
         if meta is not None:
             if progress is not None:
                 progress(n_traj, n_traj)
-            _remove_chunks(root)
+            remove_chunks(root)
             return _summary(meta, root, wall=time.perf_counter() - t_start, reused=True,
                             n_devices=0, chunks_reused=0, sim_rate=None)
 
@@ -206,91 +78,28 @@ def make_dataset(
     (root / "meta.json").unlink(missing_ok=True)  # from here on the directory is incomplete
     (root / "generation.json").unlink(missing_ok=True)
     s = sample_inputs(dc, key=jax.random.key(seed))
-    x = sim_cfg.x
-    n_t = sim_cfg.n_samples + 1
     n_chunks = -(-dc.n_lam // dc.chunk_lam)
     multi = jax.process_count() > 1
-
-    # which chunks are already there (and belong to this run)
-    missing = []
-    for i in range(n_chunks):
-        path = _chunk_path(root, i)
-        if path.exists() and _load_chunk(path, fp=fp, i=i, dc=dc, s=s, n_t=n_t) is not None:
-            continue
-        if path.exists() and not multi:
-            path.unlink()  # stale (another config, seed or version) or torn: never reused
-        missing.append(i)
-    if multi:  # pragma: no cover - needs several processes
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices("rdjax.data: chunk scan")
-    c = dc.chunk_lam
-    lam_in = lambda i: min(c, dc.n_lam - i * c)  # real lam in chunk i
+    missing = _missing_chunks(root, fp, dc, s, sim_cfg.n_samples + 1, n_chunks, multi=multi)
+    _sync(multi, "chunk scan")
+    lam_in = lambda i: min(dc.chunk_lam, dc.n_lam - i * dc.chunk_lam)  # real lam in chunk i
     n_new = sum(lam_in(i) for i in missing) * dc.n_ic
-    done = n_traj - n_new
-    if progress is not None:
-        progress(done, n_traj)
-
-    devs = _usable_devices(devices)
-    fn, sharding = _runner(sim_cfg, devs)
-    n_dev = len(devs)
+    report = (lambda done: progress(min(done, n_traj), n_traj)) if progress else (lambda d: None)
+    report(n_traj - n_new)
+    devs = usable_devices(devices)
     t_sim = time.perf_counter()
-    for g in range(0, len(missing), n_dev):
-        group = missing[g : g + n_dev]
-        slots = group + [group[-1]] * (n_dev - len(group))  # pad the last group
-        inputs = [_chunk_inputs(dc, s, x, i) for i in slots]
-        lam_h = np.concatenate([a for a, _ in inputs])
-        u0_h = np.concatenate([b for _, b in inputs])
-        out = fn(_put(lam_h, sharding), _put(u0_h, sharding))
-        # each addressable shard is exactly one chunk: this process saves its own
-        per_slot: dict[int, dict[str, np.ndarray]] = {}
-        for name, arr in out.items():
-            for shard in arr.addressable_shards:
-                slot = (shard.index[0].start or 0) // c
-                per_slot.setdefault(slot, {})[name] = np.asarray(shard.data)
-        for slot, arrs in sorted(per_slot.items()):
-            if slot >= len(group):
-                continue  # padding slot
-            i = group[slot]
-            lo, n = i * c, lam_in(i)
-            arrs = {k: v[:n] for k, v in arrs.items()}
-            bad = [k for k, v in arrs.items() if not np.all(np.isfinite(v))]
-            if bad:
-                raise UserError(
-                    f"chunk {i} (lam ids {lo}..{lo + n - 1}) produced non-finite {bad}; "
-                    f"nothing was written for it"
-                )
-            atomic_save_npz(
-                _chunk_path(root, i),
-                fingerprint=np.array(fp),
-                chunk=np.array(i),
-                lam_start=np.array(lo),
-                nu=s.nu[lo : lo + n],
-                lam=lam_h[slot * c : slot * c + n],
-                u0_coeffs=s.u0_coeffs[lo : lo + n],
-                **arrs,
-            )
-            done += n * dc.n_ic
-        if progress is not None:
-            progress(min(done, n_traj), n_traj)
+    _simulate_missing(missing, devs, sim_cfg, dc, s, root, fp, done=n_traj - n_new,
+                      report=report)
     sim_wall = time.perf_counter() - t_sim
-
-    if multi:  # pragma: no cover - needs several processes
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices("rdjax.data: chunks written")
-        if jax.process_index() != 0:
-            multihost_utils.sync_global_devices("rdjax.data: assembled")
-            meta = load_json(root / "meta.json")
-            return _summary(meta, root, wall=time.perf_counter() - t_start, reused=False,
-                            n_devices=n_dev, chunks_reused=n_chunks - len(missing),
-                            sim_rate=n_new / sim_wall if n_new else None)
-
-    meta = _assemble(cfg, seed, fp, s, root, n_chunks=n_chunks, x=x, t=sim_cfg.t)
-    wall = time.perf_counter() - t_start
-    summary = _summary(meta, root, wall=wall, reused=False, n_devices=n_dev,
-                       chunks_reused=n_chunks - len(missing),
-                       sim_rate=n_new / sim_wall if n_new else None)
+    stats = dict(n_devices=len(devs), chunks_reused=n_chunks - len(missing),
+                 sim_rate=n_new / sim_wall if n_new else None)
+    _sync(multi, "chunks written")
+    if multi and jax.process_index() != 0:  # pragma: no cover - needs several processes
+        _sync(multi, "assembled")
+        return _summary(load_json(root / "meta.json"), root, wall=time.perf_counter() - t_start,
+                        reused=False, **stats)
+    meta = _assemble(cfg, seed, fp, s, root, n_chunks=n_chunks, x=sim_cfg.x, t=sim_cfg.t)
+    summary = _summary(meta, root, wall=time.perf_counter() - t_start, reused=False, **stats)
     summary["replaced"] = replaced
     gen = {k: summary[k] for k in ("wall_s", "trajectories_per_s", "sim_trajectories_per_s",
                                    "n_devices", "chunks_reused", "chunks_total")}
@@ -298,12 +107,74 @@ def make_dataset(
                processes=jax.process_count())
     atomic_write_json(root / "generation.json", gen)
     atomic_write_json(root / "meta.json", meta)  # last: marks the data set complete
-    _remove_chunks(root)
-    if multi:  # pragma: no cover
+    remove_chunks(root)
+    _sync(multi, "assembled")
+    return summary
+
+
+def _sync(multi: bool, what: str) -> None:
+    """A barrier across the processes of a multi-host run (nothing on one process)."""
+    if multi:  # pragma: no cover - needs several processes
         from jax.experimental import multihost_utils
 
-        multihost_utils.sync_global_devices("rdjax.data: assembled")
-    return summary
+        multihost_utils.sync_global_devices(f"rdjax.data: {what}")
+
+
+def _missing_chunks(root: Path, fp: str, dc: DataConfig, s: Samples, n_t: int, n_chunks: int,
+                    *, multi: bool) -> list[int]:
+    """The chunks not yet on disk for this run; a stale or torn one is removed (on one
+    process: with several, each process only reads)."""
+    missing = []
+    for i in range(n_chunks):
+        path = chunk_path(root, i)
+        if path.exists() and load_chunk(path, fp=fp, i=i, dc=dc, s=s, n_t=n_t) is not None:
+            continue
+        if path.exists() and not multi:
+            path.unlink()  # stale (another config, seed or version) or torn: never reused
+        missing.append(i)
+    return missing
+
+
+def _simulate_missing(missing, devs, sim_cfg, dc: DataConfig, s: Samples, root: Path, fp: str,
+                      *, done: int, report) -> None:
+    """Simulate the missing chunks ``len(devs)`` at a time (one chunk per device) and save
+    each as it completes; ``report(done)`` after every group."""
+    fn, sharding = sharded_runner(sim_cfg, devs)
+    n_dev, x = len(devs), sim_cfg.x
+    for g in range(0, len(missing), n_dev):
+        group = missing[g : g + n_dev]
+        slots = group + [group[-1]] * (n_dev - len(group))  # pad the last group
+        inputs = [chunk_inputs(dc, s, x, i) for i in slots]
+        lam_h = np.concatenate([a for a, _ in inputs])
+        u0_h = np.concatenate([b for _, b in inputs])
+        out = fn(put_global(lam_h, sharding), put_global(u0_h, sharding))
+        # each addressable shard is exactly one chunk: this process saves its own
+        per_slot: dict[int, dict[str, np.ndarray]] = {}
+        for name, arr in out.items():
+            for shard in arr.addressable_shards:
+                slot = (shard.index[0].start or 0) // dc.chunk_lam
+                per_slot.setdefault(slot, {})[name] = np.asarray(shard.data)
+        for slot, arrs in sorted(per_slot.items()):
+            if slot < len(group):  # not a padding slot
+                done += _save_chunk(root, fp, dc, s, group[slot], arrs,
+                                    lam_h[slot * dc.chunk_lam:(slot + 1) * dc.chunk_lam])
+        report(done)
+
+
+def _save_chunk(root: Path, fp: str, dc: DataConfig, s: Samples, i: int, arrs: dict,
+                lam: np.ndarray) -> int:
+    """Write chunk i (its padding cut off); returns the trajectories it holds."""
+    lo = i * dc.chunk_lam
+    n = min(dc.chunk_lam, dc.n_lam - lo)
+    arrs = {k: v[:n] for k, v in arrs.items()}
+    bad = [k for k, v in arrs.items() if not np.all(np.isfinite(v))]
+    if bad:
+        raise UserError(f"chunk {i} (lam ids {lo}..{lo + n - 1}) produced non-finite {bad}; "
+                        f"nothing was written for it")
+    atomic_save_npz(chunk_path(root, i), fingerprint=np.array(fp), chunk=np.array(i),
+                    lam_start=np.array(lo), nu=s.nu[lo : lo + n], lam=lam[:n],
+                    u0_coeffs=s.u0_coeffs[lo : lo + n], **arrs)
+    return n * dc.n_ic
 
 
 def _assemble(cfg: Config, seed: int, fp: str, s: Samples, root: Path, *, n_chunks: int, x, t):
@@ -312,7 +183,7 @@ def _assemble(cfg: Config, seed: int, fp: str, s: Samples, root: Path, *, n_chun
     n_t = len(t)
     chunks = []
     for i in range(n_chunks):
-        z = _load_chunk(_chunk_path(root, i), fp=fp, i=i, dc=dc, s=s, n_t=n_t)
+        z = load_chunk(chunk_path(root, i), fp=fp, i=i, dc=dc, s=s, n_t=n_t)
         if z is None:
             raise UserError(f"chunk {i} of {root} vanished or changed while assembling; rerun")
         chunks.append(z)
@@ -376,23 +247,6 @@ def _assemble(cfg: Config, seed: int, fp: str, s: Samples, root: Path, *, n_chun
             "frac_l2T_le_1e-4": float(np.mean(l2T <= CONVERGED_TOL)),
         },
     }
-
-
-def _remove_chunks(root: Path) -> None:
-    """Remove the chunks and any temporary files a killed writer left (rdjax.io names them
-    ``.<name>.<random>.tmp``)."""
-    d = root / "chunks"
-    if d.is_dir():
-        for pattern in ("chunk_*.npz", ".chunk_*.tmp"):
-            for f in d.glob(pattern):
-                f.unlink(missing_ok=True)
-        try:
-            d.rmdir()
-        except OSError:
-            pass
-    for name in (*(f"{s}.npz" for s in SPLITS), "meta.json", "generation.json"):
-        for f in root.glob(f".{name}.*.tmp"):
-            f.unlink(missing_ok=True)
 
 
 def _complete_meta(root: Path, fp: str) -> dict | None:

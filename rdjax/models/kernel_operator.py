@@ -43,7 +43,7 @@ class KernelDeepONet(nnx.Module):
 
     def __call__(self, lam_n):
         """lam_n (..., n_sensors) normalised -> (k1_n, g1_n) each (..., nx), normalised."""
-        x = jnp.linspace(0.0, 1.0, self.cfg.nx, dtype=F32)[:, None]
+        x = jnp.linspace(0.0, 1.0, self.cfg.nx, dtype=F32)[:, None]  # float32 trunk input
         t = nnx.silu(self.trunk(x))  # (nx, m)
         b = self.branch(lam_n)  # (..., 2m)
         bk, bg = b[..., : self.cfg.m], b[..., self.cfg.m :]

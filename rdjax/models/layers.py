@@ -14,13 +14,14 @@ from flax import nnx
 
 from rdjax.config import ModelConfig
 from rdjax.errors import UserError
+from rdjax.numerics.grid import Grid
 
 F32 = jnp.float32
 
 
 def sensor_points(n_sensors: int) -> np.ndarray:
     """Equispaced sensor coordinates x_i = i/(n_sensors-1) on [0, 1]."""
-    return np.linspace(0.0, 1.0, n_sensors)
+    return Grid(n_sensors).x
 
 
 def sensor_matrix(nx: int, n_sensors: int) -> np.ndarray:
@@ -29,7 +30,7 @@ def sensor_matrix(nx: int, n_sensors: int) -> np.ndarray:
     if n_sensors < 2 or nx < 2:
         raise UserError(f"need >= 2 sensors and grid points, got n_sensors={n_sensors}, nx={nx}")
     xs = sensor_points(n_sensors)
-    xg = np.linspace(0.0, 1.0, nx)
+    xg = Grid(nx).x
     S = np.zeros((n_sensors, nx))
     pos = xs * (nx - 1)
     lo = np.clip(np.floor(pos + 1e-9).astype(int), 0, nx - 2)

@@ -14,13 +14,14 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Grid:
-    """Equispaced grid x_i = i/(nx-1) on [0, 1] with trapezoid weights."""
+    """Equispaced grid x_i = i/(nx-1) on [0, 1] with trapezoid weights: the data grid of lam,
+    u0, the kernels and the fields, the sensor points of the networks, the kernel lattices."""
 
     nx: int = 101
 
     def __post_init__(self):
-        if int(self.nx) != self.nx or self.nx < 5:
-            raise ValueError(f"grid needs nx >= 5 points, got {self.nx}")
+        if int(self.nx) != self.nx or self.nx < 2:
+            raise ValueError(f"a grid needs nx >= 2 points, got {self.nx}")
 
     @property
     def x(self) -> np.ndarray:
@@ -130,7 +131,7 @@ def barycentric_matrix(xn: np.ndarray, xq: np.ndarray, *, cheb: bool) -> np.ndar
 @functools.lru_cache(maxsize=128)
 def _lagrange_cached(nx: int, xq_key: tuple, order: int) -> np.ndarray:
     xq = np.array(xq_key)
-    xn = np.linspace(0.0, 1.0, nx)
+    xn = Grid(nx).x
     h = 1.0 / (nx - 1)
     p = min(order, nx - 1)  # degree
     M = np.zeros((len(xq), nx))

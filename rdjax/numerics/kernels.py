@@ -27,9 +27,8 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from rdjax.numerics.grid import lagrange_matrix
+from rdjax.numerics.grid import Grid, lagrange_matrix
 
 
 @dataclass(frozen=True)
@@ -113,7 +112,7 @@ def _k1_impl(lam: jax.Array, cfg: KernelConfig, keep_full: bool):
     ks, fulls = [], []
     for r in cfg.levels:
         M = (nx - 1) * r
-        xf = np.linspace(0.0, 1.0, M + 1)
+        xf = Grid(M + 1).x
         L = jnp.asarray(lagrange_matrix(nx, xf, cfg.interp_order), lam.dtype)
         lam_f = L @ lam
         last, hist = _march(lam_f, dx / r, keep_levels=keep_full)
