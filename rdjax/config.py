@@ -206,7 +206,7 @@ class FinetuneConfig:
             if not (math.isfinite(v) and v >= 0):
                 raise UserError(f"finetune.{name} must be a finite number >= 0, got {v!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
-            raise UserError(f"finetune.seed must be an integer >= 0, got {self.seed!r}")
+            raise UserError(f"finetune.seed must be >= 0 (an integer), got {self.seed!r}")
         if self.imit not in IMIT:
             raise UserError(f"imit must be one of {', '.join(IMIT)}, got {self.imit!r}")
         if not (math.isfinite(self.lr_decay_scale) and self.lr_decay_scale > 0):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +113,14 @@ def refuse_overwrite(out: Path, overwrite: bool) -> None:
     """UserError unless ``out`` is new or --overwrite was given."""
     if Path(out).exists() and not overwrite:
         raise UserError(f"{out} exists; pass --overwrite to replace it")
+
+
+def config_from_flags(cls, section: str, **fields):
+    """``cls(**fields)``, its construction-time checks (rdjax.config) being the only ones: a
+    bad value is reported under its flag's name (``finetune.w_sup`` -> ``--w-sup``)."""
+    try:
+        return cls(**fields)
+    except UserError as e:
+        msg = re.sub(rf"\b{section}\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"),
+                     str(e))
+        raise UserError(msg) from None

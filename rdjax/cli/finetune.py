@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 
-from rdjax.cli.common import add_run_args, float_list, refuse_overwrite, workdir_of
+import numpy as np
+
+from rdjax.cli.common import (
+    add_run_args,
+    config_from_flags,
+    float_list,
+    refuse_overwrite,
+    workdir_of,
+)
 from rdjax.config import IMIT, TAIL_REF, FinetuneConfig, get_config
 from rdjax.data.sampling import initial_condition, sim_config
 from rdjax.data.sequences import subsample, target_options
@@ -32,39 +40,68 @@ VAL_SEED = 1_000_003  # the single-mode validation cases' seed, independent of -
 
 
 def cmd_finetune(args) -> None:
-    from dataclasses import replace
-
-    import numpy as np
-
-
     cfg = get_config(args.config)
     workdir = workdir_of(args, cfg)
-    if args.source:
-        src = Path(args.source)
-    else:  # the DAgger model where `rdjax dagger` made one, else the supervised one
-        src = workdir / "models" / "deeponet-lstm-dagger"
-        if not src.is_dir():
-            src = workdir / "models" / "deeponet-lstm-mod"
-    if args.steps < 1 or args.batch < 1:
-        raise UserError("--steps and --batch must be >= 1")
-    if not (math.isfinite(args.lr) and args.lr > 0):
-        raise UserError(f"--lr must be a positive number, got {args.lr}")
-    if args.seed < 0:
-        raise UserError(f"--seed must be >= 0, got {args.seed}")
+    # every option is checked here, by the config it sets, before anything is loaded
+    fc = _objective_config(args, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+                           detach_plant=args.detach_plant, lr_decay_scale=args.lr_decay_scale)
     T = min(1.0, cfg.data.T) if args.T is None else args.T
     if not (0 < T <= cfg.data.T):
         raise UserError(f"--T must be in (0, {cfg.data.T}], got {T}")
+    src = _source(args, workdir)
     loaded = load_neural_controller(src, kind="neural")
     out = Path(args.out or workdir / "models" / f"{loaded.kind.value}-finetuned")
     refuse_overwrite(out, args.overwrite)
-    d = cfg.data
-    every = loaded.control_every(d.dt_sample)  # UserError unless the data step divides it
-    sim = sim_config(d, T=T)
+    every = loaded.control_every(cfg.data.dt_sample)  # UserError unless the data step divides
+    sim = sim_config(cfg.data, T=T)
     if sim.n_samples % every:
         raise UserError(f"--T {T} is not a whole number of control periods "
                         f"({loaded.dt_sample:g} s)")
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
-    x = sim.x
+    lam_t, u0_t, keep = _training_cases(args, tr, cfg.data)
+    lam_v, u0_v, n_val = _validation_cases(args, cfg.data, va)
+    loaded, projected = _projected(args, loaded)
+    fc = replace(fc, n_val=lam_v.shape[0], val_every=max(1, min(fc.val_every, fc.steps)))
+    sup_data = None
+    if fc.w_sup > 0:
+        sup_data = (_sequences(loaded, cfg.data, tr, keep),
+                    _sequences(loaded, cfg.data, va, n_val))
+
+    def write(net, hist):
+        with atomic_dir(out) as tmp:
+            save_finetuned(src, tmp, net, hist, fc, config=loaded.config if projected else None)
+            if projected:
+                write_model_config(tmp, loaded.kind, loaded.loss, loaded.config)
+            elif (src / "config.json").is_file():
+                shutil.copy2(src / "config.json", tmp / "config.json")
+
+    try:
+        net, hist, sec = finetune(
+            loaded, (lam_t, initial_condition(u0_t, sim.x)),
+            (lam_v, initial_condition(u0_v, sim.x)), sim=sim, fc=fc,
+            on_eval=lambda rec, _net: print(json.dumps(rec), file=sys.stderr, flush=True),
+            sup_data=sup_data)
+    except NonFiniteObjective as e:
+        write(e.best_net, e.history)
+        k = min(e.history, key=lambda h: h["val"])["step"]
+        raise UserError(f"{e}; stopped, and wrote the best network so far (validation at step "
+                        f"{k}) to {out}") from None
+    write(net, hist)
+    print(f"fine-tuned {args.steps} steps in {sec:.0f} s; best validation objective "
+          f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
+
+
+def _source(args, workdir: Path) -> Path:
+    """--from, else the DAgger model where `rdjax dagger` made one, else the supervised one."""
+    if args.source:
+        return Path(args.source)
+    src = workdir / "models" / "deeponet-lstm-dagger"
+    return src if src.is_dir() else workdir / "models" / "deeponet-lstm-mod"
+
+
+def _training_cases(args, tr, d):
+    """(lams, sine coefficients, mask of the split's cases kept): the training split within
+    --nu-range, plus --single-mode x as many single-mode cases."""
     lam_t, u0_t = tr.lam, tr.u0_coeffs
     keep = np.ones(lam_t.shape[0], bool)
     if args.nu_range is not None:
@@ -82,63 +119,28 @@ def cmd_finetune(args) -> None:
         lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
     if lam_t.shape[0] < args.batch or (args.w_sup > 0 and int(keep.sum()) < args.batch):
         raise UserError(f"--batch {args.batch} exceeds the {int(keep.sum())} training cases")
-    lam_v, u0_v, n_val = _validation_cases(args, d, va)
+    return lam_t, u0_t, keep
+
+
+def _projected(args, loaded):
+    """(the model, whether it was projected onto --lti-min-rate's decay floor)."""
     if loaded.kind.value != "deeponet-lti" and (args.lr_decay_scale != 1.0
                                                   or args.lti_min_rate is not None):
         raise UserError("--lr-decay-scale and --lti-min-rate apply to a deeponet-lti model "
                         f"(its filter bank), not {loaded.kind.value}")
-    projected = args.lti_min_rate is not None
-    if projected:
-        loaded = project_decay_floor(loaded, min_decay_of_rate(args.lti_min_rate,
-                                                               loaded.dt_sample))
-    fc = _objective_config(args, n_val=lam_v.shape[0], steps=args.steps, batch=args.batch,
-                           lr=args.lr, seed=args.seed, detach_plant=args.detach_plant,
-                           lr_decay_scale=args.lr_decay_scale)
-    sup_data = None
-    if fc.w_sup > 0:
-        sup_data = (_sequences(loaded, d, tr, keep), _sequences(loaded, d, va, n_val))
-    fc = replace(fc, val_every=max(1, min(fc.val_every, fc.steps)))
-
-    def log(rec, _net):
-        print(json.dumps(rec), file=sys.stderr, flush=True)
-
-    def write(net, hist):
-        with atomic_dir(out) as tmp:
-            save_finetuned(src, tmp, net, hist, fc, config=loaded.config if projected else None)
-            if projected:
-                write_model_config(tmp, loaded.kind, loaded.loss, loaded.config)
-            elif (src / "config.json").is_file():
-                shutil.copy2(src / "config.json", tmp / "config.json")
-
-    try:
-        net, hist, sec = finetune(
-            loaded,
-            (lam_t, np.asarray(initial_condition(u0_t, x))),
-            (lam_v, np.asarray(initial_condition(u0_v, x))),
-            sim=sim, fc=fc, on_eval=log, sup_data=sup_data,
-        )
-    except NonFiniteObjective as e:
-        write(e.best_net, e.history)
-        k = min(e.history, key=lambda h: h["val"])["step"]
-        raise UserError(f"{e}; stopped, and wrote the best network so far (validation at step "
-                        f"{k}) to {out}") from None
-    write(net, hist)
-    print(f"fine-tuned {args.steps} steps in {sec:.0f} s; best validation objective "
-          f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
+    if args.lti_min_rate is None:
+        return loaded, False
+    return project_decay_floor(loaded, min_decay_of_rate(args.lti_min_rate,
+                                                         loaded.dt_sample)), True
 
 
 def _objective_config(args, **kw):
-    """The FinetuneConfig of the objective options (weights checked), plus ``kw``."""
-    import numpy as np
-
-
-    for name in ("w_imit", "w_track", "w_tail", "w_effort", "w_sup"):
-        v = getattr(args, name)
-        if not (np.isfinite(v) and v >= 0):
-            raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
-    return FinetuneConfig(w_imit=args.w_imit, imit=args.imit, w_track=args.w_track,
-                          w_tail=args.w_tail, w_effort=args.w_effort, w_sup=args.w_sup,
-                          tail_ref=args.tail_ref, tail_from=args.tail_from, **kw)
+    """The FinetuneConfig of the objective options plus ``kw``, checked by the config itself
+    (an error names the flag: finetune.w_sup -> --w-sup)."""
+    return config_from_flags(FinetuneConfig, "finetune", w_imit=args.w_imit, imit=args.imit,
+                             w_track=args.w_track, w_tail=args.w_tail, w_effort=args.w_effort,
+                             w_sup=args.w_sup, tail_ref=args.tail_ref, tail_from=args.tail_from,
+                             **kw)
 
 
 def _validation_cases(args, d, va):

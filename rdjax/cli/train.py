@@ -4,10 +4,9 @@
 from __future__ import annotations
 
 import json
-import math
 import sys
 
-from rdjax.cli.common import add_run_args, workdir_of
+from rdjax.cli.common import add_run_args, config_from_flags, workdir_of
 from rdjax.config import get_config, replace
 from rdjax.errors import UserError
 from rdjax.eval.plots import plot_history
@@ -77,31 +76,23 @@ def cmd_train(args) -> None:
     cfg = get_config(args.config)
     if args.epochs is not None and args.epochs < 1:
         raise UserError(f"--epochs must be >= 1, got {args.epochs}")
-    if args.lr is not None:
-        if not (math.isfinite(args.lr) and args.lr > 0):
-            raise UserError(f"--lr must be a positive number, got {args.lr}")
-        cfg = replace(cfg, train=replace(cfg.train, lr=args.lr))
-    if args.lead is not None:
-        if not (math.isfinite(args.lead) and 0.0 <= args.lead <= 1.0):
-            raise UserError(f"--lead must be in [0, 1] (a fraction of the sample period), "
-                            f"got {args.lead}")
-        cfg = replace(cfg, train=replace(cfg.train, lead=args.lead))
-    if args.late_rate is not None:
-        if not (math.isfinite(args.late_rate) and args.late_rate >= 0):
-            raise UserError(f"--late-rate must be a rate >= 0 in s^-1, got {args.late_rate}")
-        cfg = replace(cfg, train=replace(cfg.train, late_rate=args.late_rate))
+    # each flag sets a config field; the config's own construction checks it (rdjax.config)
+    over = {k: v for k in ("lr", "lead", "late_rate") if (v := getattr(args, k)) is not None}
+    if over:
+        cfg = replace(cfg, train=config_from_flags(lambda **kw: replace(cfg.train, **kw),
+                                                   "train", **over))
+    model = {}
     if args.lti_min_rate is not None:
-        dt = cfg.train.stride * cfg.data.dt_sample
-        if args.model != "deeponet-lti":
-            raise UserError("--lti-min-rate applies to --model deeponet-lti only")
-        cfg = replace(cfg, model=replace(cfg.model,
-                                         lti_min_decay=min_decay_of_rate(args.lti_min_rate, dt)))
+        model["lti_min_decay"] = min_decay_of_rate(args.lti_min_rate,
+                                                   cfg.train.stride * cfg.data.dt_sample)
     if args.lti_first_weight is not None:
-        if args.model != "deeponet-lti":
-            raise UserError("--lti-first-weight applies to --model deeponet-lti only")
-        if not (math.isfinite(args.lti_first_weight) and 0.0 <= args.lti_first_weight <= 1.0):
-            raise UserError(f"--lti-first-weight must be in [0, 1], got {args.lti_first_weight}")
-        cfg = replace(cfg, model=replace(cfg.model, lti_first_weight=args.lti_first_weight))
+        model["lti_first_weight"] = args.lti_first_weight
+    if model and args.model != "deeponet-lti":
+        flag = "--lti-min-rate" if args.lti_min_rate is not None else "--lti-first-weight"
+        raise UserError(f"{flag} applies to --model deeponet-lti only")
+    if model:
+        cfg = replace(cfg, model=config_from_flags(lambda **kw: replace(cfg.model, **kw),
+                                                   "model", **model))
     workdir = workdir_of(args, cfg)
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "

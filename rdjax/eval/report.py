@@ -11,6 +11,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from rdjax.data.sampling import initial_condition, sim_config
@@ -120,100 +121,112 @@ def _staged(final: Path, names: tuple[str, ...]):
 
 
 def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log) -> dict:
-    import jax
-
-
-    d = cfg.data
-    sim = sim_config(d)  # the simulator the data config implies
+    """Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split for every
+    controller ``build_controllers`` finds; writes ``<workdir>/eval`` (tables, figures) and
+    ``<workdir>/report.md``.  Returns {"rows": Table 1 rows, "stats": test-split stats}."""
+    sim = sim_config(cfg.data)  # the simulator the data config implies
     controllers, params, sources = build_controllers(cfg, sim, workdir, specs, log)
-
-    # --- Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split.  When all
-    # cases fit one batch they run as one (each controller compiled once: the tiny and quick
-    # presets); otherwise Table 1 runs as its own batch of len(nus), as the committed
-    # pretrained/table1*.json were made: a float32 network's closed loop moves by a few ulps
-    # with the batch size, which shows in norm u(T) near 1e-8.
-    x = sim.x
     nus = tuple(float(v) for v in cfg.eval.nus)
-    lams, u0s = table1_cases(x, nus)
-    n_t1, n_test, nu_test = len(nus), 0, None
-    if test_split:
-        data_dir = workdir / "data"
-        if not (data_dir / "meta.json").exists():
-            log(f"note: no data set in {data_dir}; skipping the test-split statistics "
-                f"(run `rdjax data --config {cfg.name}` first)")
-        else:
-            ts = load_split(workdir, cfg, "test")
-            n_test = min(len(ts.lam), cfg.eval.max_test)
-            nu_test = np.asarray(ts.nu[:n_test])
-            lams = np.concatenate([lams, np.asarray(ts.lam[:n_test])])
-            u0s = np.concatenate([u0s, np.asarray(initial_condition(ts.u0_coeffs[:n_test], x))])
+    lams, u0s, nu_test = _cases(cfg, workdir, sim, nus, test_split=test_split, log=log)
     t0 = time.perf_counter()
-    run = lambda a, b, **kw: evaluate_cases(a, b, cfg=sim, controllers=controllers,
-                                            params=params, **kw)
-    if n_t1 + n_test <= CHUNK:
-        m_all, tr = run(lams, u0s, chunk=n_t1 + n_test, fields_for=n_t1)
-        m_test = jax.tree.map(lambda a: a[n_t1:], m_all)
-        m = jax.tree.map(lambda a: a[:n_t1], m_all)
-    else:
-        m, tr = run(lams[:n_t1], u0s[:n_t1], chunk=n_t1, keep_fields=True)
-        m_test, _ = run(lams[n_t1:], u0s[n_t1:], chunk=CHUNK)
-    log(f"table 1 ({n_t1} cases) and test split ({n_test} trajectories) x "
+    m, tr, m_test = _run_cases(lams, u0s, len(nus), sim=sim, controllers=controllers,
+                               params=params)
+    log(f"table 1 ({len(nus)} cases) and test split ({len(lams) - len(nus)} trajectories) x "
         f"{len(controllers) + 1} controllers in {time.perf_counter() - t0:.1f} s")
-    rows = []
-    for i, nu in enumerate(nus):
-        for name in ORDER:
-            if name not in m:
-                continue
-            rows.append(dict(
-                nu=nu, ic="sin(pi x)", controller=name, l2T=float(m[name].l2T[i]),
-                E_u=None if name == "backstepping" else float(m[name].E_u[i]),
-                E_U=None if name == "backstepping" else float(m[name].E_U[i]),
-            ))
+    rows = _table_rows(nus, m)
+    stats = bands = None
     # every output of this run is built in a staging folder and moved into eval/ at the
     # end; an output this run does not make (no test split, no fields) is removed there
     with _staged(workdir / "eval", EVAL_FILES) as out:
         atomic_write_json(out / "table1.json", rows)
         atomic_write_text(out / "table1.md", table_markdown(rows))
-
-        # figures
-        t = sim.t
-        figs = []
-        k = nus.index(6.5) if 6.5 in nus else len(nus) // 2
-        nu_f = nus[k]
-        fields = {n: tr[n].u_xt[k] for n in ("backstepping", "mse", "mod") if n in tr}
-        if len(fields) > 1:
-            plots.surfaces(t, x, fields, out / "surfaces.png",
-                           title=f"Closed-loop responses, nu = {nu_f}, u0 = sin(pi x)")
-            figs.append(("Closed-loop responses and differences", "surfaces.png"))
-        closed = [n for n in ORDER if n in tr and n != "open-loop"]
-        plots.control_inputs(t, {n: tr[n].U[k] for n in closed}, out / "control.png",
-                             title=f"Boundary control, nu = {nu_f}")
-        figs.append(("Boundary control input", "control.png"))
-        plots.l2_norms(t, {n: tr[n].l2[k] for n in closed}, out / "l2.png",
-                       title=f"Closed-loop L2 norm, nu = {nu_f}")
-        figs.append(("L2 norm of the closed-loop state", "l2.png"))
-        plots.open_loop(t, {nu: tr["open-loop"].l2[i] for i, nu in enumerate(nus)},
-                        out / "open_loop.png")
-        figs.append(("Open-loop divergence", "open_loop.png"))
-        histories = {}
-        for role, path in sources.items():
-            h = _find_history(Path(path))
-            if h:
-                histories[role] = h
-        if histories:
-            plots.training_losses(histories, out / "loss.png")
-            figs.append(("Training and validation loss", "loss.png"))
-
-        # held-out test split
-        stats = bands = None
-        if n_test:
+        figs = _figures(out, sim, nus, tr, sources)
+        if nu_test is not None and len(nu_test):
             stats = summary_stats(m_test)
             atomic_write_json(out / "test_stats.json", stats)
             atomic_write_text(out / "test_stats.md", stats_markdown(stats))
             bands = band_stats(m_test, nu_test, band_edges(cfg.data.nu_min, cfg.data.nu_max))
             atomic_write_json(out / "test_bands.json", bands)
             atomic_write_text(out / "test_bands.md", bands_markdown(bands))
+    atomic_write_text(workdir / "report.md", _report(cfg, sources, rows, stats, bands, figs))
+    return {"rows": rows, "stats": stats}
 
+
+def _cases(cfg, workdir: Path, sim, nus, *, test_split: bool, log):
+    """(lams, u0s, nu of the test cases or None): Table 1's cases first, then up to
+    cfg.eval.max_test trajectories of the test split where there is a data set."""
+    lams, u0s = table1_cases(sim.x, nus)
+    if not test_split:
+        return lams, u0s, None
+    data_dir = workdir / "data"
+    if not (data_dir / "meta.json").exists():
+        log(f"note: no data set in {data_dir}; skipping the test-split statistics "
+            f"(run `rdjax data --config {cfg.name}` first)")
+        return lams, u0s, None
+    ts = load_split(workdir, cfg, "test")
+    n = min(len(ts.lam), cfg.eval.max_test)
+    return (np.concatenate([lams, np.asarray(ts.lam[:n])]),
+            np.concatenate([u0s, np.asarray(initial_condition(ts.u0_coeffs[:n], sim.x))]),
+            np.asarray(ts.nu[:n]))
+
+
+def _run_cases(lams, u0s, n_t1: int, *, sim, controllers, params):
+    """(Table 1 metrics, Table 1 trajectories with fields, test metrics).  When all cases fit
+    one batch they run as one (each controller compiled once: the tiny and quick presets);
+    otherwise Table 1 runs as its own batch of n_t1, as the committed pretrained tables were
+    made: a float32 network's closed loop moves by a few ulps with the batch size, which shows
+    in norm u(T) near 1e-8."""
+    run = lambda a, b, **kw: evaluate_cases(a, b, cfg=sim, controllers=controllers,
+                                            params=params, **kw)
+    if len(lams) <= CHUNK:
+        m_all, tr = run(lams, u0s, chunk=len(lams), fields_for=n_t1)
+        return (jax.tree.map(lambda a: a[:n_t1], m_all), tr,
+                jax.tree.map(lambda a: a[n_t1:], m_all))
+    m, tr = run(lams[:n_t1], u0s[:n_t1], chunk=n_t1, keep_fields=True)
+    m_test, _ = run(lams[n_t1:], u0s[n_t1:], chunk=CHUNK)
+    return m, tr, m_test
+
+
+def _table_rows(nus, m) -> list[dict]:
+    rows = []
+    for i, nu in enumerate(nus):
+        for name in (n for n in ORDER if n in m):
+            bs = name == "backstepping"
+            rows.append(dict(nu=nu, ic="sin(pi x)", controller=name, l2T=float(m[name].l2T[i]),
+                             E_u=None if bs else float(m[name].E_u[i]),
+                             E_U=None if bs else float(m[name].E_U[i])))
+    return rows
+
+
+def _figures(out: Path, sim, nus, tr, sources) -> list[tuple[str, str]]:
+    """The report's figures at nu = 6.5 (or the middle nu); returns (caption, file) pairs."""
+    t, x = sim.t, sim.x
+    figs = []
+    k = nus.index(6.5) if 6.5 in nus else len(nus) // 2
+    nu_f = nus[k]
+    fields = {n: tr[n].u_xt[k] for n in ("backstepping", "mse", "mod") if n in tr}
+    if len(fields) > 1:
+        plots.surfaces(t, x, fields, out / "surfaces.png",
+                       title=f"Closed-loop responses, nu = {nu_f}, u0 = sin(pi x)")
+        figs.append(("Closed-loop responses and differences", "surfaces.png"))
+    closed = [n for n in ORDER if n in tr and n != "open-loop"]
+    plots.control_inputs(t, {n: tr[n].U[k] for n in closed}, out / "control.png",
+                         title=f"Boundary control, nu = {nu_f}")
+    figs.append(("Boundary control input", "control.png"))
+    plots.l2_norms(t, {n: tr[n].l2[k] for n in closed}, out / "l2.png",
+                   title=f"Closed-loop L2 norm, nu = {nu_f}")
+    figs.append(("L2 norm of the closed-loop state", "l2.png"))
+    plots.open_loop(t, {nu: tr["open-loop"].l2[i] for i, nu in enumerate(nus)},
+                    out / "open_loop.png")
+    figs.append(("Open-loop divergence", "open_loop.png"))
+    histories = {role: h for role, path in sources.items() if (h := _find_history(Path(path)))}
+    if histories:
+        plots.training_losses(histories, out / "loss.png")
+        figs.append(("Training and validation loss", "loss.png"))
+    return figs
+
+
+def _report(cfg, sources, rows, stats, bands, figs) -> str:
     report = [f"# rdjax evaluation: config `{cfg.name}`\n"]
     report.append("Models: " + (", ".join(f"{r} = `{p}`" for r, p in sources.items()) or "none")
                   + "\n")
@@ -227,8 +240,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     report.append("\n## Figures\n")
     for cap, f in figs:
         report.append(f"### {cap}\n\n![{cap}](eval/{f})\n")
-    atomic_write_text(workdir / "report.md", "\n".join(report))
-    return {"rows": rows, "stats": stats}
+    return "\n".join(report)
 
 
 def _find_history(path: Path) -> list[dict] | None:

@@ -164,43 +164,18 @@ def finetune(
     Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
     validation (record: step, train objective, val objective, val median E_U, val max l2T,
     and with the supervised term its val median E_tf)."""
-    controller, params = loaded.controller, loaded.params
-    every = loaded.control_every(sim.dt_sample)
-    loss = make_loss(controller, sim, every, fc)
-    net, norm = params["net"], params["norm"]
-    tx = for_finetuning(net, fc)
-    opt = tx.init(net)
-
     if fc.w_sup > 0 and sup_data is None:
         raise UserError("w_sup > 0 needs the recorded sequences (sup_data)")
-    use_sup = fc.w_sup > 0
-    # the two gradients are separate programs (see make_reference), summed before the update
-    grad_cl = jax.jit(jax.value_and_grad(loss, has_aux=True))
-    sup = make_supervised_loss(controller.graphdef, fc) if use_sup else None
-    grad_sup = jax.jit(jax.value_and_grad(sup, has_aux=True)) if use_sup else None
-
-    @jax.jit
-    def update(net, opt, g):
-        upd, opt = tx.update(g, opt, net)
-        return optax.apply_updates(net, upd), opt
-
-    def step(net, opt, lams, u0s, refs, seqs):
-        (val, aux), g = grad_cl(net, norm, lams, u0s, refs)
-        if use_sup:
-            (v_s, _), g_s = grad_sup(net, norm, *seqs)
-            val, g = val + v_s, jax.tree.map(jnp.add, g, g_s)
-        net, opt = update(net, opt, g)
-        return net, opt, val, aux
-
+    net, norm = loaded.params["net"], loaded.params["norm"]
+    tx = for_finetuning(net, fc)
+    opt = tx.init(net)
+    step = _make_step(loaded, sim, fc, tx, norm)
     lt, ut = (np.asarray(a) for a in train_cases)
     key = jax.random.key(fc.seed)
-
     ref_t = map_chunks(make_reference(sim), (lt, ut), 200)
-    if use_sup:
-        st = [np.asarray(a) for a in sup_data[0]]
+    st = [np.asarray(a) for a in sup_data[0]] if fc.w_sup > 0 else None
     validate = make_validator(loaded, val_cases, sim=sim, fc=fc,
-                              sup_val=sup_data[1] if use_sup else None)
-
+                              sup_val=sup_data[1] if fc.w_sup > 0 else None)
     v0, aux0 = validate(net)
     best = (v0, net)
     history = [{"step": 0, **validation_summary(v0, aux0)}]
@@ -208,13 +183,7 @@ def finetune(
         on_eval(history[-1], net)
     t0 = time.perf_counter()
     for s in range(1, fc.steps + 1):
-        key, sub = jax.random.split(key)
-        idx = np.asarray(jax.random.choice(sub, lt.shape[0], (fc.batch,), replace=False))
-        seqs = None
-        if use_sup:
-            key, sub = jax.random.split(key)
-            i_s = np.asarray(jax.random.choice(sub, st[0].shape[0], (fc.batch,), replace=False))
-            seqs = tuple(jnp.asarray(a[i_s]) for a in st)
+        key, idx, seqs = _draw_batch(key, lt.shape[0], st, fc.batch)
         net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]),
                                 jax.tree.map(lambda a, i=idx: jnp.asarray(a[i]), ref_t), seqs)
         if not np.isfinite(float(val)):
@@ -230,6 +199,45 @@ def finetune(
             if on_eval:
                 on_eval(rec, net)
     return best[1], history, time.perf_counter() - t0
+
+
+def _make_step(loaded, sim: SimConfig, fc: FinetuneConfig, tx, norm):
+    """(net, opt, lams, u0s, refs, seqs) -> (net, opt, objective, aux): one optimiser step on
+    the closed-loop objective, plus the supervised term's gradient where fc.w_sup > 0 (the two
+    are separate programs, see make_reference, summed before the update)."""
+    loss = make_loss(loaded.controller, sim, loaded.control_every(sim.dt_sample), fc)
+    grad_cl = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    use_sup = fc.w_sup > 0
+    if use_sup:
+        sup = make_supervised_loss(loaded.controller.graphdef, fc)
+        grad_sup = jax.jit(jax.value_and_grad(sup, has_aux=True))
+
+    @jax.jit
+    def update(net, opt, g):
+        upd, opt = tx.update(g, opt, net)
+        return optax.apply_updates(net, upd), opt
+
+    def step(net, opt, lams, u0s, refs, seqs):
+        (val, aux), g = grad_cl(net, norm, lams, u0s, refs)
+        if use_sup:
+            (v_s, _), g_s = grad_sup(net, norm, *seqs)
+            val, g = val + v_s, jax.tree.map(jnp.add, g, g_s)
+        net, opt = update(net, opt, g)
+        return net, opt, val, aux
+
+    return step
+
+
+def _draw_batch(key, n_cases: int, sup, batch: int):
+    """(key, case indices, supervised sequences or None) of one step, drawn without
+    replacement (cases first, then sequences: the order the committed runs used)."""
+    key, sub = jax.random.split(key)
+    idx = np.asarray(jax.random.choice(sub, n_cases, (batch,), replace=False))
+    if sup is None:
+        return key, idx, None
+    key, sub = jax.random.split(key)
+    i_s = np.asarray(jax.random.choice(sub, sup[0].shape[0], (batch,), replace=False))
+    return key, idx, tuple(jnp.asarray(a[i_s]) for a in sup)
 
 
 def save_finetuned(src_dir, out_dir, net, history, fc: FinetuneConfig, *,
