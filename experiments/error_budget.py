@@ -33,7 +33,8 @@ from rdjax.errors import UserError
 from rdjax.eval.cases import table1_cases
 from rdjax.eval.metrics import rel_error as E_U_of
 from rdjax.numerics.kernels import gains
-from rdjax.numerics.simulate import BACKSTEPPING, Feedback, SimConfig, simulate_with_gains
+from rdjax.numerics.propagator import Feedback
+from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--nus", type=float, nargs="+", default=[4.3, 6.5, 8.8])

@@ -28,7 +28,7 @@ from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
 from rdjax.models.controller import load_neural_controller
-from rdjax.numerics.simulate import Feedback
+from rdjax.numerics.propagator import Feedback
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,7 +33,7 @@ from rdjax.eval.certify import closed_loop_matrix, decay_rate, plant_rate
 from rdjax.models.controller import load_neural_controller
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains
-from rdjax.numerics.simulate import Feedback, build_propagator
+from rdjax.numerics.propagator import Feedback, build_propagator
 
 ap = argparse.ArgumentParser()
 ap.add_argument("model", help="a deeponet-lti model directory")

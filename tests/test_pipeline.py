@@ -164,8 +164,7 @@ def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
 
     from rdjax.config import get_config
     from rdjax.errors import UserError
-    from rdjax.learn.supervised import init_from
-    from rdjax.models.checkpoint import load_trained
+    from rdjax.models.checkpoint import init_from, load_trained
 
     wd, _ = run_dir
     (tmp_path / "data").symlink_to(wd / "data")

@@ -14,7 +14,8 @@ import pytest
 from rdjax.eval.robustness import NoisyController, Row, breaks, markdown
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains
-from rdjax.numerics.simulate import Feedback, SimConfig, simulate_with_gains
+from rdjax.numerics.propagator import Feedback
+from rdjax.numerics.simulate import SimConfig, simulate_with_gains
 
 ROOT = Path(__file__).resolve().parents[1]
 

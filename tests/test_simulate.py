@@ -10,13 +10,12 @@ import pytest
 
 from rdjax.numerics.families import chebyshev_lam, sine_series
 from rdjax.numerics.kernels import gains
+from rdjax.numerics.propagator import Feedback, build_propagator
 from rdjax.numerics.simulate import (
     BACKSTEPPING,
     OPEN_LOOP,
     STATE_FEEDBACK,
-    Feedback,
     SimConfig,
-    build_propagator,
     simulate,
     simulate_batch_jit,
     simulate_jit,
@@ -95,7 +94,7 @@ def test_time_propagation_is_exact_against_stiff_ode_solver():
     # continuous generator from the propagator's building blocks: log of Phi is awkward, so
     # rebuild A_cl with a tiny dt and differentiate: A = (Phi(dt) - I)/dt is first order...
     # instead integrate the ODE whose exact flow the propagator claims to be.
-    from rdjax.numerics.simulate import operators
+    from rdjax.numerics.propagator import operators
 
     o = operators(cfg)
     m = cfg.n_cheb - 1

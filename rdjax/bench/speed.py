@@ -25,7 +25,8 @@ from rdjax.models.layers import sensor_matrix
 from rdjax.models.registry import ModelKind, build_model
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains
-from rdjax.numerics.simulate import Feedback, SimConfig, build_propagator
+from rdjax.numerics.propagator import Feedback, build_propagator
+from rdjax.numerics.simulate import SimConfig
 
 F32 = jnp.float32
 

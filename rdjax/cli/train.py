@@ -10,7 +10,8 @@ from rdjax.cli.common import add_run_args, config_from_flags, workdir_of
 from rdjax.config import get_config, replace
 from rdjax.errors import UserError
 from rdjax.eval.plots import plot_history
-from rdjax.learn.supervised import init_from, train_model
+from rdjax.learn.supervised import train_model
+from rdjax.models.checkpoint import init_from
 from rdjax.models.registry import min_decay_of_rate, model_kind, param_counts
 
 

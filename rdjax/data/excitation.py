@@ -23,7 +23,8 @@ from rdjax.data.sampling import initial_condition, sim_config, u0_coeffs
 from rdjax.data.sequences import Sequences, map_chunks
 from rdjax.numerics.compensator import apply_operator, observer_operator
 from rdjax.numerics.kernels import gains
-from rdjax.numerics.simulate import Feedback, simulate_with_gains
+from rdjax.numerics.propagator import Feedback
+from rdjax.numerics.simulate import simulate_with_gains
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,7 +33,8 @@ from flax import nnx
 
 from rdjax.errors import UserError
 from rdjax.models.registry import ModelKind
-from rdjax.numerics.simulate import Feedback, SimConfig, build_propagator, operators
+from rdjax.numerics.propagator import Feedback, build_propagator, operators
+from rdjax.numerics.simulate import SimConfig
 
 _propagator = jax.jit(build_propagator, static_argnames=("cfg", "feedback"))
 

@@ -32,7 +32,8 @@ from rdjax.eval.cases import ORDER, evaluate_cases
 from rdjax.eval.metrics import stabilised
 from rdjax.numerics.digital import DigitalBackstepping
 from rdjax.numerics.families import chebyshev_lam
-from rdjax.numerics.simulate import Controller, Feedback, SimConfig
+from rdjax.numerics.propagator import Feedback
+from rdjax.numerics.simulate import Controller, SimConfig
 
 NOMINAL_NUS = (4.3, 6.5, 8.8)
 OUTSIDE_NUS = (3.0, 3.5, 9.5, 10.0)

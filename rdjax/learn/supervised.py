@@ -58,7 +58,6 @@ from rdjax.models.checkpoint import (
     CHECKPOINT_FORMAT,
     _manager,
     check_config,
-    load_trained,
     model_dir,
     read_meta,
     restore_checkpoint,
@@ -406,26 +405,3 @@ def _setup(cfg, workdir, kind, loss, n_epochs, data, cb, devices, init):
         cl_eval=cl_eval, cases=cases, k_shuffle=k_shuffle, root=root, hist_path=hist_path,
         cb=cb)
     return ctx, st, data_rec, mdir
-
-
-def init_from(path, cfg, *, kind: str):
-    """(params, normaliser) of the trained model at ``path`` for a new run of ``cfg``: the
-    network config must be the same; the normaliser keeps the source's lam, p and U scales and
-    takes the new config's controller period.  UserError if the two do not fit."""
-    src_cfg, src_kind, _, _, params, nrm, _ = load_trained(path)
-    if src_kind is not model_kind(kind):
-        raise UserError(f"--init-from {path} holds a {src_kind.value} model, not {kind}")
-    # the DeepONet-LTI's decay floor and first-sample weight act on the same parameters:
-    # the new run starts from the source's weights under its own setting
-    have, want = to_dict(src_cfg.model), to_dict(cfg.model)
-    for k in ("lti_min_decay", "lti_first_weight"):
-        have[k] = want[k]
-    if have != want:
-        diff = sorted(k for k, v in want.items() if have.get(k) != v)
-        raise UserError(f"--init-from {path}: its network differs from the {cfg.name} "
-                        f"config's in {', '.join(diff)}")
-    if cfg.train.norm_floor < 1 or bool(jnp.any(nrm.log_w != 0)):
-        raise UserError("--init-from needs the plain scalar normalisation (train.norm_floor "
-                        "= 1) in both the source and the new config")
-    dt = cfg.train.stride * cfg.data.dt_sample
-    return params, nrm._replace(dt=jnp.asarray(dt, jnp.float64))

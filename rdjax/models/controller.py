@@ -20,7 +20,7 @@ from rdjax.models.registry import (
     LossKind,
     ModelKind,
 )
-from rdjax.numerics.simulate import Feedback
+from rdjax.numerics.propagator import Feedback
 
 
 def predict(graphdef, params, nrm: Normaliser, lam_grid, p) -> jax.Array:

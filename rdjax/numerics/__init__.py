@@ -11,6 +11,7 @@ from rdjax.numerics.digital import DigitalBackstepping
 from rdjax.numerics.families import chebyshev_lam, sine_series
 from rdjax.numerics.grid import Chebyshev, Grid
 from rdjax.numerics.kernels import control_kernel, gains, observer_kernel
+from rdjax.numerics.propagator import Feedback
 from rdjax.numerics.simulate import (
     BACKSTEPPING,
     BUILTIN_CONTROLLERS,
@@ -18,7 +19,6 @@ from rdjax.numerics.simulate import (
     SAMPLED_BACKSTEPPING,
     STATE_FEEDBACK,
     Controller,
-    Feedback,
     SimConfig,
     Trajectory,
     simulate,

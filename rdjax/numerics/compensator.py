@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from rdjax.numerics.simulate import collocate, operators_for
+from rdjax.numerics.propagator import collocate, operators_for
 
 
 def observer_operator(lam, k1, g1, *, nx: int, n_cheb: int, dt: float, order: int = 7):

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from rdjax.numerics.compensator import observer_operator
 from rdjax.numerics.kernels import DEFAULT_KERNEL, KernelConfig, gains
-from rdjax.numerics.simulate import Feedback
+from rdjax.numerics.propagator import Feedback
 
 
 class DigitalState(NamedTuple):

@@ -27,8 +27,6 @@ by the applied U, so ||uhat - u|| is meaningful even where the control law ignor
 
 from __future__ import annotations
 
-import enum
-import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
@@ -37,17 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rdjax.numerics.grid import Chebyshev, Grid, barycentric_matrix, lagrange_matrix
+from rdjax.numerics.grid import Grid
 from rdjax.numerics.kernels import DEFAULT_KERNEL, KernelConfig, gains
-
-
-class Feedback(enum.Enum):
-    """Continuous-time linear law folded exactly into the propagator."""
-
-    NONE = "none"  # U = v (sampled part only)
-    STATE = "state"  # U = int k1 u + v
-    OBSERVER = "observer"  # U = int k1 uhat + v
-    OBSERVER_SAMPLED = "observer-sampled"  # U = int k1 uhat(t_k) + v_k, held (sample and hold)
+from rdjax.numerics.propagator import Feedback, build_propagator, operators
 
 
 @dataclass(frozen=True)
@@ -132,10 +122,16 @@ class _Linear:
 
 
 OPEN_LOOP = _Linear(Feedback.NONE)
+
+
 STATE_FEEDBACK = _Linear(Feedback.STATE)
+
+
 BACKSTEPPING = _Linear(Feedback.OBSERVER)
-# the same law sampled and held at the control period: the floor of any sampled controller
+
+
 SAMPLED_BACKSTEPPING = _Linear(Feedback.OBSERVER_SAMPLED)
+
 
 BUILTIN_CONTROLLERS = {
     "open-loop": OPEN_LOOP,
@@ -161,117 +157,6 @@ class Trajectory(NamedTuple):
     # uhat(1) = the value it would set: what backstepping would apply now.  Equal to U under
     # backstepping; under any other controller the on-policy expert label (rdjax.learn.finetune)
     U_obs: jax.Array | None = None
-
-
-class Ops(NamedTuple):
-    """Numpy constants of the discretisation (closed over as constants by jit)."""
-
-    D2ii: np.ndarray
-    D2iN: np.ndarray
-    cp_int: np.ndarray  # p = u_x(0) = cp_int . u_interior + cp_N u(1)
-    cp_N: float
-    w_int: np.ndarray  # Clenshaw-Curtis weights of the interior nodes and of x = 1
-    w_N: float
-    to_cheb: np.ndarray  # (n+1, nx) equispaced -> Chebyshev nodes
-    to_grid: np.ndarray  # (nx, n+1) Chebyshev -> equispaced
-
-
-def operators(cfg: SimConfig) -> Ops:
-    """The collocation constants of ``cfg`` (its grid, resolution and interpolation)."""
-    return operators_for(cfg.nx, cfg.n_cheb, cfg.interp_order)
-
-
-@functools.lru_cache(maxsize=32)
-def operators_for(nx: int, n_cheb: int, interp_order: int) -> Ops:
-    ch = Chebyshev(n_cheb)
-    D, D2, w = ch.D, ch.D2, ch.weights
-    n = n_cheb
-    ops = Ops(
-        D2ii=D2[1:n, 1:n],
-        D2iN=D2[1:n, n],
-        cp_int=D[0, 1:n],
-        cp_N=float(D[0, n]),
-        w_int=w[1:n],
-        w_N=float(w[n]),
-        to_cheb=lagrange_matrix(nx, ch.x, interp_order),
-        to_grid=barycentric_matrix(ch.x, Grid(nx).x, cheb=True),
-    )
-    for a in ops:
-        if isinstance(a, np.ndarray):
-            a.setflags(write=False)
-    return ops
-
-
-class Collocated(NamedTuple):
-    """One lam and its gains on the collocation nodes: what the plant, the observer and the
-    control law are built from (the simulator and the exact sampled compensator alike)."""
-
-    Ap: jax.Array  # (m, m) d^2/dx^2 + lam on the interior nodes (u(0) = 0, u(1) eliminated)
-    row: jax.Array  # (m,) U = row . w: int_0^1 k1 w dy with the w(1) = U term folded in
-    denom: jax.Array  # () 1 - w_N k1(1), the fold's divisor
-    g: jax.Array  # (m,) the observer gain g1 on the interior nodes
-
-
-def collocate(lam, k1, g1, o: Ops) -> Collocated:
-    """lam, k1, g1 given on the equispaced grid (nx,) -> ``Collocated``."""
-    f = lambda a: jnp.asarray(a, lam.dtype)
-    lam_c = f(o.to_cheb) @ lam
-    k1_c = f(o.to_cheb) @ k1
-    g1_c = f(o.to_cheb) @ g1
-    Ap = f(o.D2ii) + jnp.diag(lam_c[1:-1])
-    # U = int_0^1 k1 w dy over [0, w_int, U]  =>  U (1 - w_N k1(1)) = sum w_int k1 w_int
-    denom = 1.0 - o.w_N * k1_c[-1]
-    return Collocated(Ap, f(o.w_int) * k1_c[1:-1] / denom, denom, g1_c[1:-1])
-
-
-class Propagator(NamedTuple):
-    """Exact one-sample-period propagator of the closed loop for one lam."""
-
-    Phi: jax.Array  # (2m, 2m)
-    Gamma: jax.Array  # (2m,)
-    Kc: jax.Array  # (2m,)  U = Kc z + Kv * (Ks z_k + v_k), the bracket held over a period
-    Kv: jax.Array  # ()     coefficient of the held part (1 unless the law contains U itself)
-    Ks: jax.Array  # (2m,)  sampled (held) linear law
-    Kobs: jax.Array  # (2m,)  the backstepping law on the observer state (Trajectory.U_obs)
-
-
-def build_propagator(
-    lam: jax.Array,
-    k1: jax.Array,
-    g1: jax.Array,
-    *,
-    cfg: SimConfig,
-    feedback: Feedback,
-) -> Propagator:
-    """Propagator for lam, k1, g1 given on the equispaced grid (nx,)."""
-    o = operators(cfg)
-    dt = cfg.dt_sample
-    m = cfg.n_cheb - 1
-    f = lambda a: jnp.asarray(a, lam.dtype)
-    c = collocate(lam, k1, g1, o)
-    Ap, denom, row = c.Ap, c.denom, c.row
-    inj = jnp.outer(c.g, f(o.cp_int))
-    Z = jnp.zeros((m, m), lam.dtype)
-    A = jnp.block([[Ap, Z], [inj, Ap - inj]])
-    B = jnp.concatenate([f(o.D2iN), f(o.D2iN)])
-    zero = jnp.zeros((m,), lam.dtype)
-    none = jnp.zeros((2 * m,), lam.dtype)
-    Kc, Kv, Ks = none, jnp.ones((), lam.dtype), none
-    if feedback is Feedback.STATE:
-        Kc, Kv = jnp.concatenate([row, zero]), 1.0 / denom
-    elif feedback is Feedback.OBSERVER:
-        Kc, Kv = jnp.concatenate([zero, row]), 1.0 / denom
-    elif feedback is Feedback.OBSERVER_SAMPLED:
-        Ks = jnp.concatenate([zero, row])
-    elif feedback is not Feedback.NONE:  # pragma: no cover - enum is closed
-        raise ValueError(f"unknown feedback {feedback}")
-    Acl = A + jnp.outer(B, Kc)
-    Bv = B * Kv
-    aug = jnp.zeros((2 * m + 1, 2 * m + 1), lam.dtype)
-    aug = aug.at[: 2 * m, : 2 * m].set(Acl * dt).at[: 2 * m, 2 * m].set(Bv * dt)
-    E = jax.scipy.linalg.expm(aug)
-    return Propagator(Phi=E[: 2 * m, : 2 * m], Gamma=E[: 2 * m, 2 * m], Kc=Kc, Kv=Kv, Ks=Ks,
-                      Kobs=jnp.concatenate([zero, row]))
 
 
 def _l2(w_int, w_N, v_int, v_N):
@@ -302,25 +187,8 @@ def simulate_with_gains(
     u0_c = f(o.to_cheb) @ u0
     z0 = jnp.concatenate([u0_c[1:-1], jnp.zeros((m,), dtype)])
     cstate0 = controller.init(params, lam)
-    cp_int, w_int, to_grid = f(o.cp_int), f(o.w_int), f(o.to_grid)
-
-    def full(v_int, U):
-        return to_grid @ jnp.concatenate([jnp.zeros((1,), dtype), v_int, U[None]])
-
-    def outputs(z, U, p):
-        u, uh = z[:m], z[m:]
-        out = dict(
-            U=U,
-            p=p,
-            l2=_l2(w_int, o.w_N, u, U),
-            l2hat=_l2(w_int, o.w_N, uh, U),
-            l2err=_l2(w_int, o.w_N, uh - u, jnp.zeros((), dtype)),
-            U_obs=prop.Kobs @ z,
-        )
-        if save_fields:
-            out["u_xt"] = full(u, U)
-            out["uhat_xt"] = full(uh, U)
-        return out
+    cp_int = f(o.cp_int)
+    outputs, full = _output_fns(o, prop, m, dtype, save_fields)
 
     def substep(v, z):
         # one output sample with the sampled input v held; U is continuous within the hold
@@ -356,19 +224,36 @@ def simulate_with_gains(
         lambda a, b: jnp.concatenate([a.reshape((-1,) + a.shape[2:]), b]), outs, last
     )
     zT = carry[0]
-    uT = full(zT[:m], outs["U"][-1])
-    return Trajectory(
-        t=f(cfg.t),
-        U=outs["U"],
-        p=outs["p"],
-        l2=outs["l2"],
-        l2hat=outs["l2hat"],
-        l2err=outs["l2err"],
-        uT=uT,
-        u_xt=outs.get("u_xt"),
-        uhat_xt=outs.get("uhat_xt"),
-        U_obs=outs["U_obs"],
-    )
+    return Trajectory(t=f(cfg.t), uT=full(zT[:m], outs["U"][-1]), u_xt=outs.get("u_xt"),
+                      uhat_xt=outs.get("uhat_xt"),
+                      **{k: outs[k] for k in ("U", "p", "l2", "l2hat", "l2err", "U_obs")})
+
+
+def _output_fns(o, prop, m: int, dtype, save_fields: bool):
+    """(outputs(z, U, p) -> dict of one sample's outputs, full(v_int, U) -> the field on the
+    equispaced grid) of the closed loop's state z = [u, uhat] at the interior nodes."""
+    f = lambda a: jnp.asarray(a, dtype)
+    w_int, to_grid = f(o.w_int), f(o.to_grid)
+
+    def full(v_int, U):
+        return to_grid @ jnp.concatenate([jnp.zeros((1,), dtype), v_int, U[None]])
+
+    def outputs(z, U, p):
+        u, uh = z[:m], z[m:]
+        out = dict(
+            U=U,
+            p=p,
+            l2=_l2(w_int, o.w_N, u, U),
+            l2hat=_l2(w_int, o.w_N, uh, U),
+            l2err=_l2(w_int, o.w_N, uh - u, jnp.zeros((), dtype)),
+            U_obs=prop.Kobs @ z,
+        )
+        if save_fields:
+            out["u_xt"] = full(u, U)
+            out["uhat_xt"] = full(uh, U)
+        return out
+
+    return outputs, full
 
 
 def simulate(
@@ -420,4 +305,6 @@ def simulate_batch(
 
 
 simulate_jit = jax.jit(simulate, static_argnames=("cfg", "controller", "save_fields"))
+
+
 simulate_batch_jit = jax.jit(simulate_batch, static_argnames=("cfg", "controller", "save_fields"))
