@@ -6,13 +6,16 @@
 # network that sums its samples gives p_0 the weight of every later sample, where the
 # trapezoid rule gives it half; the error, 1/2 dt k(t_j) p_0, lasts as long as the kernel.
 # This probe runs Table 1 (u0 = sin(pi x)) with the controller's first measurement scaled by
-# each c (the network itself unchanged) and prints one JSON line per (c, nu):
+# each c (the network itself unchanged) and gives one row per (c, nu), printed as one JSON
+# line each (`--json PATH` also writes the list of rows):
 #
 #     python experiments/first_sample.py runs/late5/models/deeponet-lti-mod --c 1 0.75 0.5
 #
 # A network trained under c = 1 has partly absorbed the error into its kernel, so its best c
 # need not be 1/2; `rdjax train --model deeponet-lti --lti-first-weight 0.5` trains the
 # network under the trapezoid weight instead (rdjax.model.DeepONetLTI).
+#
+# From Python, `main(argv, out=None)` returns the rows, with keys c, nu, l2T, E_u, E_U.
 
 # %%
 import argparse
@@ -27,6 +30,7 @@ import rdjax  # noqa: F401  (float64 for the numerics)
 from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
+from rdjax.io import atomic_write_json
 from rdjax.models.controller import load_neural_controller
 from rdjax.numerics.propagator import Feedback
 
@@ -48,22 +52,43 @@ class FirstScaled:
         return (s, j + 1), U
 
 
-ap = argparse.ArgumentParser()
-ap.add_argument("checkpoint", help="a DeepONet-LSTM or DeepONet-LTI model directory")
-ap.add_argument("--c", type=float, nargs="+", default=[1.0, 0.75, 0.5])
-args = ap.parse_args()
-try:
-    ld = load_neural_controller(args.checkpoint)
-except UserError as e:
-    sys.exit(f"error: {e}")
-cfg = ld.config
-sim = sim_config(cfg.data)
-lams, u0s = table1_cases(sim.x, cfg.eval.nus)
-ctrls = {f"c={c:g}": (FirstScaled(ld.controller, float(c)), ld.control_every(sim.dt_sample))
-         for c in args.c}
-m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls,
-                      params={k: ld.params for k in ctrls}, chunk=len(cfg.eval.nus))
-for c, name in zip(args.c, ctrls, strict=True):
-    for i, nu in enumerate(cfg.eval.nus):
-        print(json.dumps({"c": c, "nu": nu, "l2T": float(m[name].l2T[i]),
-                          "E_u": float(m[name].E_u[i]), "E_U": float(m[name].E_U[i])}))
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("checkpoint", help="a DeepONet-LSTM or DeepONet-LTI model directory")
+    ap.add_argument("--c", type=float, nargs="+", default=[1.0, 0.75, 0.5])
+    ap.add_argument("--json", default=None, metavar="PATH", help="also write the rows here")
+    return ap.parse_args(argv)
+
+
+def first_sample_rows(ld, cs) -> list[dict]:
+    """Table 1 of the loaded controller `ld` with its first sample scaled by each c in `cs`."""
+    cfg = ld.config
+    sim = sim_config(cfg.data)
+    lams, u0s = table1_cases(sim.x, cfg.eval.nus)
+    ctrls = {f"c={c:g}": (FirstScaled(ld.controller, float(c)), ld.control_every(sim.dt_sample))
+             for c in cs}
+    m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls,
+                          params={k: ld.params for k in ctrls}, chunk=len(cfg.eval.nus))
+    return [{"c": c, "nu": nu, "l2T": float(m[name].l2T[i]), "E_u": float(m[name].E_u[i]),
+             "E_U": float(m[name].E_U[i])}
+            for c, name in zip(cs, ctrls, strict=True) for i, nu in enumerate(cfg.eval.nus)]
+
+
+def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]:
+    """One row per (c, nu) (see the module docstring); `out` or --json also writes them."""
+    args = parse_args(argv)
+    rows = first_sample_rows(load_neural_controller(args.checkpoint), args.c)
+    path = out if out is not None else args.json
+    if path is not None:
+        atomic_write_json(path, rows)
+    return rows
+
+
+# %%
+if __name__ == "__main__":
+    try:
+        for rec in main():
+            print(json.dumps(rec))
+    except UserError as e:
+        sys.exit(f"error: {e}")
+    sys.exit(0)

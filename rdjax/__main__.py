@@ -1,3 +1,5 @@
+"""``python -m rdjax``."""
+
 from rdjax.cli import main
 
 raise SystemExit(main())

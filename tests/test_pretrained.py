@@ -4,6 +4,8 @@ Guards the promise that `rdjax eval --checkpoint pretrained/...` gives the READM
 on any machine: a change to the model, the normaliser, the checkpoint format or the simulator
 that alters a trained controller's closed loop fails here."""
 
+import functools
+import importlib.util
 import json
 from pathlib import Path
 
@@ -12,6 +14,7 @@ import pytest
 
 from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
+from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
 from rdjax.models.controller import load_neural_controller
 from rdjax.models.kernel_operator import load_checked, predict_gains
@@ -99,6 +102,21 @@ def _script(name, *args):
                            *map(str, args)], capture_output=True, text=True)
 
 
+@functools.cache
+def _experiment(name):
+    """experiments/<name> imported as a module (experiments/ is not a package)."""
+    path = PRE.parent / "experiments" / name
+    spec = importlib.util.spec_from_file_location(f"experiments_{path.stem}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _main(name, *args):
+    """The rows of experiments/<name>'s main() for these command-line arguments."""
+    return _experiment(name).main([str(a) for a in args])
+
+
 @pytest.mark.parametrize("config,table,role,dirname,kind", CASES)
 def test_pretrained_reproduces_table1(config, table, role, dirname, kind):
     if not (PRE / dirname).exists() or not (PRE / table).exists():
@@ -144,14 +162,10 @@ def test_pretrained_kernel_operator_reproduces_table1():
 def test_fine_grid_script_agrees_with_table1():
     """experiments/fine_grid.py: on a 0.1 ms grid the hold shows between the samples, but a
     1 ms controller's E_U stays within 2x of the 1 ms-grid Table 1 (README quotes both)."""
-    import re
-
     d, table = PRE / "paper-1ms-dagger", PRE / "table1-1ms.json"
     if not d.exists() or not table.exists():
         pytest.skip("pretrained/paper-1ms-dagger is not in this checkout")
-    r = _script("fine_grid.py", d)
-    assert r.returncode == 0, r.stderr[-2000:]
-    got = {float(nu): float(e) for nu, e in re.findall(r"nu=([\d.]+):.*E_U ([\d.e+-]+)", r.stdout)}
+    got = {row["nu"]: row["E_U"] for row in _main("fine_grid.py", d)}
     ref = {row["nu"]: row["E_U"] for row in json.loads(table.read_text())
            if row["controller"] == "dagger"}
     assert set(got) == set(ref) == {4.3, 6.5, 8.8}
@@ -163,15 +177,12 @@ def test_fine_grid_script_agrees_with_table1():
 def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
     """experiments/hold_floors.py: at 1 ms it gives the sampled and digital backstepping rows
     of the committed 1 ms Table 1; at 0.5 ms both floors are about half (first order)."""
-    import re
-
     table = PRE / "table1-1ms.json"
     if not table.exists():
         pytest.skip("pretrained/table1-1ms.json is not in this checkout")
-    r = _script("hold_floors.py", "--periods", "1e-3", "5e-4", "--nus", "6.5")
-    assert r.returncode == 0, r.stderr[-2000:]
-    got = {(float(h), name): (float(a), float(b)) for h, name, a, b in re.findall(
-        r"([\d.]+) ms\s+(\S+)\s+nu 6.5: E_U ([\d.e+-]+) E_u ([\d.e+-]+)", r.stdout)}
+    rows = _main("hold_floors.py", "--periods", "1e-3", "5e-4", "--nus", "6.5")
+    assert {row["nu"] for row in rows} == {6.5}
+    got = {(row["period"] * 1e3, row["controller"]): (row["E_U"], row["E_u"]) for row in rows}
     rows = {row["controller"]: row for row in json.loads(table.read_text()) if row["nu"] == 6.5}
     for name in ("sampled-backstepping", "digital-backstepping"):
         E_U, E_u = got[(1.0, name)]
@@ -184,11 +195,6 @@ def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
         assert got[(h, "digital-lead-0.5")][1] < 0.15 * got[(h, "digital-backstepping")][1], got
 
 
-def _error_budget(*args):
-    r = _script("error_budget.py", *args)
-    return r, [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
-
-
 @pytest.mark.slow  # three script runs, 17 s: the default tier is kept under its budget
 def test_error_budget_gain_is_linear_and_largest_at_nu_6_5():
     """experiments/error_budget.py: the closed loop's gain on an added controller error does
@@ -196,13 +202,12 @@ def test_error_budget_gain_is_linear_and_largest_at_nu_6_5():
     below 0.5 at nu = 8.8 (README: why nu = 6.5 is the hard cell)."""
     gains = {}
     for v in (1e-3, 3e-2):
-        r, rows = _error_budget("--nus", 6.5, 8.8, "--windows", 0.1, 0.5, "--v", v)
-        assert r.returncode == 0, r.stderr[-2000:]
+        rows = _main("error_budget.py", "--nus", 6.5, 8.8, "--windows", 0.1, 0.5, "--v", v)
         gains[v] = {row["nu"]: row["gain"] for row in rows}
     assert gains[1e-3] == pytest.approx(gains[3e-2], rel=1e-6)
     assert gains[1e-3][6.5] > 2.0 and gains[1e-3][8.8] < 0.5, gains
-    r, _ = _error_budget("--windows", 0.5, 0.1)
-    assert r.returncode != 0 and r.stderr.strip().startswith("error: --windows takes pairs")
+    with pytest.raises(UserError, match=r"^--windows takes pairs"):
+        _main("error_budget.py", "--windows", 0.5, 0.1)
 
 
 @pytest.mark.slow
@@ -212,8 +217,7 @@ def test_error_budget_closed_loop_matches_table1_05ms():
     d, table = PRE / "paper-05ms-finetuned", PRE / "table1-05ms.json"
     if not d.exists() or not table.exists():
         pytest.skip("pretrained/paper-05ms-finetuned is not in this checkout")
-    r, rows = _error_budget("--nus", 6.5, "--windows", 0.1, 0.5, "--checkpoint", d)
-    assert r.returncode == 0, r.stderr[-2000:]
+    rows = _main("error_budget.py", "--nus", 6.5, "--windows", 0.1, 0.5, "--checkpoint", d)
     (row,) = [x for x in rows if "checkpoint" in x]
     ref = [x for x in json.loads(table.read_text())
            if x["nu"] == 6.5 and x["controller"] == "finetuned"][0]
@@ -227,9 +231,7 @@ def test_nu_sweep_centres_are_table1_and_the_window_brackets_them():
     d, table = PRE / "paper-05ms-mod-long", PRE / "table1-05ms-long.json"
     if not d.exists() or not table.exists():
         pytest.skip("pretrained/paper-05ms-mod-long is not in this checkout")
-    r = _script("nu_sweep.py", "--config", "paper-05ms", d, "--n", 3, "--half-width", 0.1)
-    assert r.returncode == 0, r.stderr[-2000:]
-    rows = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    rows = _main("nu_sweep.py", "--config", "paper-05ms", d, "--n", 3, "--half-width", 0.1)
     windows = [w for w in rows if "window" in w]
     assert len(rows) == 9 + 3 and len(windows) == 3
     ref = {row["nu"]: row for row in json.loads(table.read_text()) if row["controller"] == "mod"}
@@ -242,19 +244,24 @@ def test_nu_sweep_centres_are_table1_and_the_window_brackets_them():
             assert v["centre"] == pytest.approx(ref[nu][k], rel=1e-1 if k == "l2T" else 1e-2)
             assert v["min"] <= min(v["centre"], v["median"]) <= max(v["centre"], v["median"]) \
                 <= v["max"]
-    r = _script("nu_sweep.py", d, "--n", 4)
-    assert r.returncode != 0 and "--n must be odd" in r.stderr
+    with pytest.raises(UserError, match="--n must be odd"):
+        _main("nu_sweep.py", d, "--n", 4)
 
 
-def test_compensator_poles_script_stable_compensator_and_the_known_plant_rates():
+def test_compensator_poles_script_stable_compensator_and_the_known_plant_rates(tmp_path):
     """experiments/compensator_poles.py: the observer-based compensator p -> U is stable at
     every Table 1 nu (a damped pair is its slowest mode), the plant's open-loop growth rate
     is the one the simulator reproduces (14.30 at nu = 6.5; negative at 8.8, which is open-loop
-    stable), and driven by a recorded backstepping run's p it returns that run's U."""
-    r = _script("compensator_poles.py", "--check", "--nus", 4.3, 6.5, 8.8)
+    stable), and driven by a recorded backstepping run's p it returns that run's U.
+
+    The one experiment run on the command line (the others call main()): its --json file holds
+    the rows it prints, one JSON line each."""
+    out = tmp_path / "poles.json"
+    r = _script("compensator_poles.py", "--check", "--nus", 4.3, 6.5, 8.8, "--json", out)
     assert r.returncode == 0, r.stderr[-2000:]
-    rows = {row["nu"]: row for row in (json.loads(line) for line in r.stdout.splitlines()
-                                       if line.startswith("{"))}
+    written = json.loads(out.read_text())
+    assert written == [json.loads(line) for line in r.stdout.splitlines()]
+    rows = {row["nu"]: row for row in written}
     assert set(rows) == {4.3, 6.5, 8.8}
     for nu, row in rows.items():
         re0, im0 = row["compensator_poles"][0]
@@ -281,9 +288,7 @@ def test_lti_certificate_agrees_with_the_simulated_closed_loop():
     d = PRE / "paper-05ms-lti"
     if not d.exists():
         pytest.skip("pretrained/paper-05ms-lti is not in this checkout")
-    r = _script("lti_certificate.py", d, "--nus", 6.5, 9.5, 10)
-    assert r.returncode == 0, r.stderr[-2000:]
-    rows = {row["nu"]: row for row in map(json.loads, r.stdout.splitlines())}
+    rows = {row["nu"]: row for row in _main("lti_certificate.py", d, "--nus", 6.5, 9.5, 10)}
     assert rows[6.5]["stable"] and rows[9.5]["stable"] and not rows[10.0]["stable"]
     assert rows[6.5]["rate_network"] == pytest.approx(-4.20, abs=0.02)
     assert rows[6.5]["rate_backstepping"] == pytest.approx(-np.pi**2, abs=1e-3)
@@ -306,9 +311,7 @@ def test_floor_projection_probe_moves_the_slow_modes_of_the_committed_model():
     d = PRE / "paper-05ms-lti-lead"
     if not d.exists():
         pytest.skip("pretrained/paper-05ms-lti-lead is not in this checkout")
-    r = _script("floor_projection.py", d, "--rates", 7)
-    assert r.returncode == 0, r.stderr[-2000:]
-    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    rows = _main("floor_projection.py", d, "--rates", 7)
     table = {row["nu"]: row for row in json.loads((PRE / "table1-05ms-lti-lead.json")
                                                    .read_text()) if row["controller"] == "lti"}
     base = {row["nu"]: row for row in rows if row["floor"] is None}
@@ -319,7 +322,7 @@ def test_floor_projection_probe_moves_the_slow_modes_of_the_committed_model():
             assert row[k] == pytest.approx(table[nu][k], rel=1e-3), (nu, k)
         assert proj[nu]["moved"] == 13
         assert proj[nu]["l2T"] < 0.2 * row["l2T"], nu
-    bad = _script("floor_projection.py", d, "--rates", 1e4)
-    assert bad.returncode != 0 and "positive rate below 2000 s^-1" in bad.stderr
-    bad = _script("floor_projection.py", PRE / "paper-05ms-mod")
-    assert bad.returncode != 0 and "error:" in bad.stderr
+    with pytest.raises(UserError, match="positive rate below 2000 s\\^-1"):
+        _main("floor_projection.py", d, "--rates", 1e4)
+    with pytest.raises(UserError):
+        _main("floor_projection.py", PRE / "paper-05ms-mod")

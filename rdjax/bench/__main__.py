@@ -1,3 +1,5 @@
+"""``python -m rdjax.bench``."""
+
 from rdjax.bench import main
 
 raise SystemExit(main())

@@ -13,6 +13,9 @@ import importlib
 import sys
 from pathlib import Path
 
+import jax
+
+import rdjax
 from rdjax.errors import UserError
 
 # each exposes ``register(subparsers)``, in the order of the pipeline
@@ -29,6 +32,8 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="rdjax", description=__doc__.splitlines()[0])
+    ap.add_argument("--version", action="version",
+                    version=f"rdjax {rdjax.__version__} (jax {jax.__version__})")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     for mod in _STAGE_MODULES:

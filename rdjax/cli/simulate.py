@@ -25,6 +25,8 @@ def cmd_kernels(args) -> None:
     atomic_save_npz(
         args.out, x=Grid(args.nx).x, lam=lam, k1=np.asarray(k1), g1=np.asarray(g1)
     )
+    print(f"wrote {args.out}: k1 = k(1, y) and g1 on {args.nx} points; k(1, 1) = "
+          f"{float(k1[-1]):.6g}, max |g1| = {float(np.max(np.abs(g1))):.6g}")
 
 
 def cmd_simulate(args) -> None:
@@ -44,15 +46,18 @@ def cmd_simulate(args) -> None:
             raise UserError(f"--checkpoint is for neural controllers, not {args.controller}")
         controller = BUILTIN_CONTROLLERS[args.controller]
         dt = 1e-3 if dt is None else dt
-        nx, n_cheb = args.nx, args.n_cheb
+        nx, n_cheb = args.nx or 101, args.n_cheb
     else:
         if args.checkpoint is None:
             raise UserError(f"--controller {args.controller} needs --checkpoint DIR")
-
         loaded = load_neural_controller(args.checkpoint, kind=args.controller)
         controller, params = loaded.controller, loaded.params
-        dt = 1e-3 if dt is None else dt
+        # the model's own period; --dt-sample only asks for a finer output grid
+        dt = loaded.dt_sample if dt is None else dt
         every = loaded.control_every(dt)
+        if args.nx is not None and args.nx != loaded.nx:
+            raise UserError(f"--nx {args.nx}: the model in {args.checkpoint} reads lam on its "
+                            f"own grid of {loaded.nx} points; leave --nx out")
         nx, n_cheb = loaded.nx, args.n_cheb
     try:
         cfg = SimConfig(nx=nx, n_cheb=n_cheb, T=args.T, dt_sample=dt, control_every=every)
@@ -78,6 +83,8 @@ def cmd_simulate(args) -> None:
     if not all(np.all(np.isfinite(v)) for v in out.values()):
         raise UserError("the simulation produced non-finite values (overflow); no file written")
     atomic_save_npz(args.out, **out)
+    print(f"wrote {args.out}: {args.controller}, T = {args.T:g} s at {dt:g} s: norm u(T) = "
+          f"{float(out['l2'][-1]):.3e}, max |U| = {float(np.max(np.abs(out['U']))):.4g}")
 
 
 def register(sub) -> None:
@@ -126,10 +133,11 @@ def register(sub) -> None:
         "--dt-sample",
         type=finite_float,
         default=None,
-        help="sample period of the outputs (default 0.001); a neural controller keeps its "
-        "checkpoint's control period, which must be a multiple of it (zero-order hold)",
+        help="sample period of the outputs (default 0.001, or a neural model's own control "
+        "period, which must be a multiple of it: the model's input is held in between)",
     )
-    p.add_argument("--nx", type=int, default=101, help="output grid points (default 101)")
+    p.add_argument("--nx", type=int, default=None,
+                   help="output grid points (default 101; a neural model uses its own grid)")
     p.add_argument("--n-cheb", type=int, default=32, help="Chebyshev intervals of the solver")
     p.add_argument(
         "--save-fields", action="store_true", help="also write u_xt and uhat_xt (time x space)"

@@ -1,4 +1,25 @@
-"""
+"""Trained networks as closed-loop controllers (the ``Controller`` protocol of
+``rdjax.numerics.simulate``).
+
+    ctrl, params = neural_controller(graphdef, params, normaliser)
+    traj = simulate_with_gains(lam, k1, g1, u0, cfg=SimConfig(dt_sample=dt), controller=ctrl,
+                               params=params)
+
+``ctrl`` is a frozen, hashable dataclass (a static argument of ``jit``); ``params`` is a pure
+pytree ``{"net": nnx.State, "norm": Normaliser}``, so ``jax.grad`` with respect to the network
+weights through the whole closed-loop scan works like for any JAX function.
+
+At each sample t_j the controller reads p_j, normalises it (float64, ``Normaliser.p``), steps
+the network in float32 and returns U_j in physical units as float64, held by the simulator
+over [t_j, t_{j+1}).  The memory (LSTM carry, or the DeepONet-LTI's filter states) starts from
+zero and z_lam is computed once, in ``init``.
+The memoryless DeepONet uses the same adapter (its state is the branch output).
+
+The controller's sample period is the one it was trained at, ``stride * dt_sample`` of the
+data (``LoadedController.dt_sample``); run the simulator with that period.
+
+``predict`` runs the same network over whole sequences (the training path) in physical
+units; ``load_neural_controller(path)`` reads a model directory written by any stage.
 """
 
 from __future__ import annotations

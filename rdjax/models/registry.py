@@ -1,4 +1,7 @@
-"""
+"""What a model is: its kind (``ModelKind``: DeepONet-LSTM, memoryless DeepONet, DeepONet-LTI)
+and training loss (``LossKind``), the class of each kind, initialisation (``build_model``,
+``init_params`` compiled once per (config, kind)), the abstract parameter tree a checkpoint is
+restored into, and parameter counts.
 """
 
 from __future__ import annotations

@@ -175,12 +175,22 @@ def test_cli_simulate_with_a_neural_checkpoint(trained, tmp_path, capsys):
     out = tmp_path / "s.npz"
     args = ["simulate", "--nu", "6.5", "--u0-sine", "1", "--T", "0.3", "--controller", "neural",
             "--checkpoint", str(trained["deeponet-lstm"]), "--out", str(out)]
-    assert main(args) == 0
+    assert main(args) == 0  # no period flag: the model's own 10 ms period
+    coarse = np.load(out)["U"]
+    assert coarse.shape == (31,)
+    assert f"wrote {out}" in capsys.readouterr().out
+    fine = args + ["--dt-sample", "1e-3"]  # a finer output grid on request
+    assert main(fine) == 0
     z = np.load(out)
     assert z["U"].shape == (301,) and np.all(np.isfinite(z["U"]))  # 1e-3 output grid
     held = z["U"][:300].reshape(30, 10)  # the controller's value held for 10 output samples
     np.testing.assert_array_equal(held, np.repeat(held[:, :1], 10, axis=1))
-    capsys.readouterr()
+    np.testing.assert_allclose(held[:, 0], coarse[:30], rtol=1e-5, atol=1e-7 * np.abs(coarse).max())
+    out_line = capsys.readouterr().out.strip()
+    assert out_line.startswith(f"wrote {out}") and "norm u(T) = " in out_line
+    # --nx other than the model's grid is refused, not ignored
+    assert main(args + ["--nx", "51"]) == 2
+    assert "own grid of" in capsys.readouterr().err
     # wrong kind of model for the controller: one line, exit 2, no file
     bad = args.copy()
     bad[bad.index("neural")] = "deeponet"

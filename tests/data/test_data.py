@@ -22,7 +22,7 @@ from rdjax.errors import UserError
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_jit
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = get_config("tiny")
 DATA_FILES = tuple(f"{s}.npz" for s in SPLITS) + ("meta.json",)
 
@@ -51,10 +51,8 @@ def stop_after(n_calls):
 
 
 @pytest.fixture(scope="module")
-def ref(tmp_path_factory):
-    wd = tmp_path_factory.mktemp("ref")
-    summary = make_dataset(TINY, seed=0, workdir=wd)
-    return wd, summary
+def ref(tiny_dataset):
+    return tiny_dataset
 
 
 def test_summary_and_layout(ref):

@@ -16,9 +16,23 @@ def run(argv):
         return e.code
 
 
-def test_kernels_writes_arrays(tmp_path):
+def test_version_and_what_a_command_wrote(tmp_path, capsys):
+    import rdjax
+
+    assert run(["--version"]) == 0
+    assert capsys.readouterr().out.strip().startswith(f"rdjax {rdjax.__version__}")
+    out = tmp_path / "s.npz"
+    assert run(["simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "backstepping",
+                "--T", "0.2", "--out", str(out)]) == 0
+    line = capsys.readouterr().out.strip()
+    l2 = float(np.load(out)["l2"][-1])
+    assert line.startswith(f"wrote {out}") and f"norm u(T) = {l2:.3e}" in line, line
+
+
+def test_kernels_writes_arrays(tmp_path, capsys):
     out = tmp_path / "k.npz"
     assert run(["kernels", "--nu", "6.5", "--nx", "51", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.startswith(f"wrote {out}")
     z = np.load(out, allow_pickle=False)
     assert set(z.files) == {"x", "lam", "k1", "g1"}
     assert z["k1"].shape == (51,)

@@ -16,7 +16,7 @@ import pytest
 
 from rdjax.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def rdjax(*args, check=True):
@@ -239,7 +239,7 @@ def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
     assert meta["finetune"]["config"]["lr_decay_scale"] == 10.0
 
 
-@pytest.mark.slow  # 50 s; rdjax.dagger's pieces are tested in tests/test_dagger.py
+@pytest.mark.slow  # 50 s; rdjax.dagger's pieces are tested in tests/learn/test_dagger.py
 def test_dagger_writes_the_best_of_source_and_rounds(run_dir, tmp_path):
     wd, _ = run_dir
     out = tmp_path / "dg"

@@ -45,7 +45,7 @@ from rdjax.numerics.families import chebyshev_lam, sine_series
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_batch_jit, simulate_with_gains
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def tiny_cfg(**train):

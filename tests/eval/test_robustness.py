@@ -17,7 +17,7 @@ from rdjax.numerics.kernels import gains
 from rdjax.numerics.propagator import Feedback
 from rdjax.numerics.simulate import SimConfig, simulate_with_gains
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from rdjax.config import DaggerConfig, get_config, replace
-from rdjax.data.generate import make_dataset
 from rdjax.data.sequences import map_chunks, subsample
 from rdjax.data.store import load_split
 from rdjax.learn.dagger import make_labeller, on_policy_sequences
@@ -17,10 +16,8 @@ CFG = get_config("tiny")
 
 
 @pytest.fixture(scope="module")
-def split(tmp_path_factory):
-    wd = tmp_path_factory.mktemp("dagger")
-    make_dataset(CFG, seed=0, workdir=wd)
-    return load_split(wd, CFG, "train")
+def split(tiny_dataset):
+    return load_split(tiny_dataset[0], CFG, "train")
 
 
 def test_labels_of_backstepping_histories_are_backstepping_U(split):
