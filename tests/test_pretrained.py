@@ -182,7 +182,8 @@ def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
         pytest.skip("pretrained/table1-1ms.json is not in this checkout")
     rows = _main("hold_floors.py", "--periods", "1e-3", "5e-4", "--nus", "6.5")
     assert {row["nu"] for row in rows} == {6.5}
-    got = {(row["period"] * 1e3, row["controller"]): (row["E_U"], row["E_u"]) for row in rows}
+    got = {(round(row["period"] * 1e3, 6), row["controller"]): (row["E_U"], row["E_u"])
+           for row in rows}
     rows = {row["controller"]: row for row in json.loads(table.read_text()) if row["nu"] == 6.5}
     for name in ("sampled-backstepping", "digital-backstepping"):
         E_U, E_u = got[(1.0, name)]
@@ -260,7 +261,7 @@ def test_compensator_poles_script_stable_compensator_and_the_known_plant_rates(t
     r = _script("compensator_poles.py", "--check", "--nus", 4.3, 6.5, 8.8, "--json", out)
     assert r.returncode == 0, r.stderr[-2000:]
     written = json.loads(out.read_text())
-    assert written == [json.loads(line) for line in r.stdout.splitlines()]
+    assert written == [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
     rows = {row["nu"]: row for row in written}
     assert set(rows) == {4.3, 6.5, 8.8}
     for nu, row in rows.items():

@@ -89,6 +89,10 @@ def build_controllers(cfg, sim, workdir: Path, specs: list[str] | None, log):
         log("note: no trained models found; evaluating backstepping and open loop only")
     controllers, params, sources = {}, {}, {}
     for role, (path, ld) in loaded.items():
+        if ld.config.name != cfg.name:  # the model says which config it belongs to
+            raise UserError(f"model {path} was trained with config {ld.config.name} (a "
+                            f"{ld.dt_sample * 1e3:g} ms controller), not {cfg.name}; evaluate "
+                            f"it with --config {ld.config.name}")
         if ld.nx != sim.nx:
             raise UserError(f"model {path} (nx={ld.nx}) does not fit the {cfg.name} simulator "
                             f"(nx={sim.nx})")

@@ -100,3 +100,25 @@ def test_checkpoint_roles_from_names_and_a_repeated_role_is_refused(tmp_path):
         load_controllers(tmp_path, ["a/paper-mod", "b/paper-05ms-mod-long"])
     with pytest.raises(UserError, match="role kernel-operator is already given"):
         load_controllers(tmp_path, ["kernel-operator=x", "kernel-operator=y"])
+
+
+def test_a_model_of_another_config_is_refused_with_its_config_named():
+    """The model says which config it was trained with: evaluating it under another one is
+    refused with a line naming both (not a dt message, not silently)."""
+    from pathlib import Path
+
+    from rdjax.config import get_config
+    from rdjax.data.sampling import sim_config
+    from rdjax.errors import UserError
+    from rdjax.eval.controllers import build_controllers
+
+    pre = Path(__file__).resolve().parents[2] / "pretrained"
+    if not (pre / "paper-05ms-lti-lead").exists():
+        pytest.skip("pretrained/paper-05ms-lti-lead is not in this checkout")
+    for name in ("paper", "paper-1ms"):
+        cfg = get_config(name)
+        with pytest.raises(UserError, match=r"trained with config paper-05ms \(a 0.5 ms "
+                                            rf"controller\), not {name}; evaluate it with "
+                                            r"--config paper-05ms"):
+            build_controllers(cfg, sim_config(cfg.data), Path("."),
+                              [f"lti={pre / 'paper-05ms-lti-lead'}"], lambda s: None)
