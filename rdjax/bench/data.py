@@ -24,7 +24,6 @@ N_CHUNKS = 3
 def _child(workdir: str, n_chunks: int) -> None:
     import resource
 
-
     paper = get_config("paper")
     cfg = replace(paper, data=replace(paper.data, n_lam=n_chunks * paper.data.chunk_lam))
     stamps = []

@@ -41,7 +41,6 @@ def cmd_data(args) -> None:
     # must happen before jax creates its CPU client (see rdjax.data.cpu_pool_env)
     os.environ.update(cpu_pool_env(_forced_cpu_devices()))
 
-
     if args.distributed:
         import jax
 

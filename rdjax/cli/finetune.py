@@ -8,6 +8,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from rdjax.cli.common import (
@@ -147,7 +148,6 @@ def _validation_cases(args, d, va):
     """(lams, sine coefficients, n_val): the first n_val val cases (--n-val; by default 32, or
     the whole split where it is smaller), plus --val-single-mode x as many single-mode ones (a
     fixed seed: every run selects on the same cases)."""
-    import numpy as np
 
     n = va.lam.shape[0]
     n_val = min(32, n) if args.n_val is None else args.n_val
@@ -170,9 +170,6 @@ def _sequences(loaded, d, split, rows):
 
 
 def cmd_blend(args) -> None:
-    import numpy as np
-
-
     cfg = get_config(args.config)
     workdir = workdir_of(args, cfg)
     out = Path(args.out)
@@ -183,7 +180,6 @@ def cmd_blend(args) -> None:
     b = load_neural_controller(args.b, kind="neural")
     if (a.config.model, a.stride) != (b.config.model, b.stride):
         raise UserError(f"{args.a} and {args.b} differ in network or control period")
-    import jax
 
     same_norm = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
                     zip(jax.tree.leaves(a.params["norm"]), jax.tree.leaves(b.params["norm"]),

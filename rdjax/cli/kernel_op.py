@@ -9,6 +9,7 @@ import json
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from rdjax.cli.common import add_run_args, refuse_overwrite, workdir_of
@@ -21,9 +22,6 @@ from rdjax.models.kernel_operator import DIRNAME, save_kernel_operator
 
 
 def cmd_kernel_operator(args) -> None:
-    import jax
-
-
     cfg = get_config(args.config)
     workdir = workdir_of(args, cfg)
     out = Path(args.out or workdir / "models" / DIRNAME)

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from rdjax.cli.common import add_lam_args, finite_float, float_list, lam_from_args, u0_from_args
@@ -15,9 +17,6 @@ from rdjax.numerics.simulate import BUILTIN_CONTROLLERS, SimConfig, simulate
 
 
 def cmd_kernels(args) -> None:
-    import jax
-
-
     if args.nx < 5:
         raise UserError(f"--nx must be >= 5, got {args.nx}")
     lam = lam_from_args(args, args.nx)
@@ -30,10 +29,6 @@ def cmd_kernels(args) -> None:
 
 
 def cmd_simulate(args) -> None:
-    import jax
-    import jax.numpy as jnp
-
-
     if args.T <= 0:
         raise UserError(f"--T must be positive, got {args.T}")
     if args.dt_sample is not None and args.dt_sample <= 0:

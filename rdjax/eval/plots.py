@@ -163,7 +163,6 @@ def plot_history(history_path, png_path, *, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-
     recs = [json.loads(s) for s in Path(history_path).read_text().splitlines() if s.strip()]
     if not recs:
         return
