@@ -196,7 +196,7 @@ def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
         assert got[(h, "digital-lead-0.5")][1] < 0.15 * got[(h, "digital-backstepping")][1], got
 
 
-@pytest.mark.slow  # three script runs, 17 s: the default tier is kept under its budget
+@pytest.mark.slow  # two main() runs, 13 s: the default tier is kept under its budget
 def test_error_budget_gain_is_linear_and_largest_at_nu_6_5():
     """experiments/error_budget.py: the closed loop's gain on an added controller error does
     not depend on its size (the loop is linear), exceeds 2 at nu = 6.5 over 0.1-0.5 s and is
