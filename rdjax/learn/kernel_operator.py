@@ -17,10 +17,9 @@ from rdjax.errors import UserError
 from rdjax.learn.optim import for_kernel_operator
 from rdjax.models.kernel_operator import (
     KernelDeepONet,
-    KernelNormaliser,
     TrainedKernelOperator,
-    _sensors,
 )
+from rdjax.models.normaliser import fit_kernel_normaliser
 
 
 def train_kernel_operator(
@@ -28,18 +27,14 @@ def train_kernel_operator(
 ) -> TrainedKernelOperator:
     """Fit on per-lam gains (arrays (L, nx), float64).  Relative L2 losses on both gains."""
     lam_tr, lam_va = np.asarray(lam_tr), np.asarray(lam_va)
-    s_tr = _sensors(lam_tr, cfg)
-    nrm = KernelNormaliser(
-        lam_mean=s_tr.mean(0), lam_std=s_tr.std(0) + 1e-6,
-        k_scale=float(np.std(k1_tr)) + 1e-12, g_scale=float(np.std(g1_tr)) + 1e-12,
-    )
+    nrm = fit_kernel_normaliser(lam_tr, k1_tr, g1_tr, n_sensors=cfg.n_sensors)
     key = jax.random.key(cfg.seed)
     k_init, k_shuf = jax.random.split(key)
     model = KernelDeepONet(cfg, rngs=nnx.Rngs(params=k_init))
     graphdef, params = nnx.split(model, nnx.Param)
 
     def prep(lam, k1, g1):
-        ln = ((_sensors(lam, cfg) - nrm.lam_mean) / nrm.lam_std).astype(np.float32)
+        ln = nrm.lam(lam, xp=np)
         return ln, (k1 / nrm.k_scale).astype(np.float32), (g1 / nrm.g_scale).astype(np.float32)
 
     tr = tuple(map(jnp.asarray, prep(lam_tr, np.asarray(k1_tr), np.asarray(g1_tr))))

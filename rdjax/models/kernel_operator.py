@@ -29,7 +29,8 @@ from rdjax.models.checkpoint import (
     restore_checkpoint,
     save_model,
 )
-from rdjax.models.layers import MLP, sensor_matrix
+from rdjax.models.layers import MLP
+from rdjax.models.normaliser import KernelNormaliser
 
 F32 = jnp.float32
 
@@ -50,23 +51,10 @@ class KernelDeepONet(nnx.Module):
         return bk @ t.T + self.bias[0], bg @ t.T + self.bias[1]
 
 
-class KernelNormaliser(NamedTuple):
-    lam_mean: np.ndarray  # (n_sensors,)
-    lam_std: np.ndarray
-    k_scale: float
-    g_scale: float
-
-
-def _sensors(lam, cfg: KernelOperatorConfig):
-    """lam on the nx grid -> at the n_sensors sensor points (the networks' sensor matrix)."""
-    return lam @ jnp.asarray(sensor_matrix(cfg.nx, cfg.n_sensors).T, lam.dtype)
-
-
 def predict_gains(graphdef, params, nrm: KernelNormaliser, lam, cfg: KernelOperatorConfig):
     """lam (..., nx) float64 -> (k1_hat, g1_hat) float64 on the nx grid (jittable)."""
     model = nnx.merge(graphdef, params)
-    ln = (_sensors(jnp.asarray(lam), cfg) - nrm.lam_mean) / nrm.lam_std
-    kn, gn = model(ln.astype(F32))
+    kn, gn = model(nrm.lam(lam))
     return kn.astype(jnp.float64) * nrm.k_scale, gn.astype(jnp.float64) * nrm.g_scale
 
 

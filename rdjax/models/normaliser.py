@@ -29,6 +29,15 @@ from rdjax.models.layers import sensor_matrix
 F32 = jnp.float32
 
 
+def standardise_lam(lam_grid, mean, std, *, xp=jnp):
+    """lam on the data grid (..., nx) -> (S lam - mean) / std at the len(mean) sensor points,
+    float32, with S = ``sensor_matrix``: the lam input of every network (the DeepONet
+    encoders and the kernel operator).  ``xp=np`` computes it in numpy."""
+    lam_grid = xp.asarray(lam_grid, xp.float64)
+    S = sensor_matrix(lam_grid.shape[-1], np.shape(mean)[-1])
+    return ((lam_grid @ xp.asarray(S.T) - mean) / std).astype(xp.float32)
+
+
 class Normaliser(NamedTuple):
     """Training-split statistics (float64 arrays); travels with the model as a pytree."""
 
@@ -41,10 +50,7 @@ class Normaliser(NamedTuple):
 
     def lam(self, lam_grid):
         """lam on the data grid (..., nx) -> normalised lam at the sensors (..., n_s), float32."""
-        lam_grid = jnp.asarray(lam_grid, jnp.float64)
-        S = sensor_matrix(lam_grid.shape[-1], self.lam_mean.shape[-1])
-        lam_s = lam_grid @ jnp.asarray(S.T)
-        return ((lam_s - self.lam_mean) / self.lam_std).astype(F32)
+        return standardise_lam(lam_grid, self.lam_mean, self.lam_std)
 
     def weight(self, j):
         """w_j at sample index j (float64; index clamped to the stored horizon)."""
@@ -119,3 +125,24 @@ def normalise(nrm: Normaliser, s: Sequences) -> NormSeq:
     return NormSeq(
         np.asarray(nrm.lam(s.lam)), np.asarray(nrm.p(s.p, j)), np.asarray(nrm.U(s.U, j))
     )
+
+
+class KernelNormaliser(NamedTuple):
+    """The kernel operator's statistics (training split): lam standardised as the networks'
+    is but with a per-sensor std, and k1, g1 scaled by their standard deviations."""
+
+    lam_mean: np.ndarray  # (n_sensors,)
+    lam_std: np.ndarray  # (n_sensors,)
+    k_scale: float
+    g_scale: float
+
+    def lam(self, lam_grid, *, xp=jnp):
+        return standardise_lam(lam_grid, self.lam_mean, self.lam_std, xp=xp)
+
+
+def fit_kernel_normaliser(lam, k1, g1, *, n_sensors: int) -> KernelNormaliser:
+    """KernelNormaliser of per-lam gains (arrays (L, nx), float64)."""
+    lam = np.asarray(lam, np.float64)
+    s = lam @ sensor_matrix(lam.shape[-1], n_sensors).T
+    return KernelNormaliser(lam_mean=s.mean(0), lam_std=s.std(0) + 1e-6,
+                            k_scale=float(np.std(k1)) + 1e-12, g_scale=float(np.std(g1)) + 1e-12)
