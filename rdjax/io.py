@@ -32,18 +32,25 @@ def _tmp_in(path: Path, suffix: str):
     return fd, Path(tmp)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    path = Path(path)
-    fd, tmp = _tmp_in(path, "")
+@contextlib.contextmanager
+def _atomic_file(path: Path, suffix: str = ""):
+    """A binary file handle on a temporary file beside ``path``; when the body succeeds the
+    file is flushed, synced and put at ``path``; on any error it is removed."""
+    fd, tmp = _tmp_in(path, suffix)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    with _atomic_file(Path(path)) as fh:
+        fh.write(data)
 
 
 @contextlib.contextmanager
@@ -93,25 +100,15 @@ def _json_default(o):
 
 def atomic_save_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
     """np.savez (uncompressed, deterministic bytes for the same arrays) written atomically."""
-    path = Path(path)
-    fd, tmp = _tmp_in(path, ".npz")
-    os.close(fd)
-    try:
-        clean = {}
-        for k, v in arrays.items():
-            a = np.asarray(v)
-            if a.dtype == object:
-                raise TypeError(f"array {k!r} has dtype object; refusing to pickle")
-            clean[k] = a
-        # np.savez writes zip entries with a fixed timestamp, so equal arrays give equal bytes
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **clean)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    clean = {}
+    for k, v in arrays.items():
+        a = np.asarray(v)
+        if a.dtype == object:
+            raise TypeError(f"array {k!r} has dtype object; refusing to pickle")
+        clean[k] = a
+    # np.savez writes zip entries with a fixed timestamp, so equal arrays give equal bytes
+    with _atomic_file(Path(path), ".npz") as fh:
+        np.savez(fh, **clean)
 
 
 def load_npz(path: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:

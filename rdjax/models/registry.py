@@ -25,14 +25,20 @@ class LossKind(enum.Enum):
     MOD = "mod"
 
 
-def loss_kind(name: str | LossKind) -> LossKind:
-    if isinstance(name, LossKind):
+def _parse(cls, name, what: str):
+    """``cls(name)`` for an enum member's value (members pass through); UserError naming the
+    choices otherwise."""
+    if isinstance(name, cls):
         return name
     try:
-        return LossKind(name)
+        return cls(name)
     except ValueError:
-        choices = [k.value for k in LossKind]
-        raise UserError(f"unknown loss {name!r}; choose one of {choices}") from None
+        raise UserError(f"unknown {what} {name!r}; choose one of "
+                        f"{[k.value for k in cls]}") from None
+
+
+def loss_kind(name: str | LossKind) -> LossKind:
+    return _parse(LossKind, name, "loss")
 
 
 class ModelKind(enum.Enum):
@@ -45,14 +51,7 @@ RECURRENT = frozenset({ModelKind.DEEPONET_LSTM, ModelKind.DEEPONET_LTI})
 
 
 def model_kind(name: str | ModelKind) -> ModelKind:
-    if isinstance(name, ModelKind):
-        return name
-    try:
-        return ModelKind(name)
-    except ValueError:
-        raise UserError(
-            f"unknown model {name!r}; choose one of {[k.value for k in ModelKind]}"
-        ) from None
+    return _parse(ModelKind, name, "model")
 
 
 _CLASSES = {ModelKind.DEEPONET_LSTM: DeepONetLSTM, ModelKind.DEEPONET: DeepONet,
