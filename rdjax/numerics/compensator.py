@@ -28,10 +28,10 @@ def observer_operator(lam, k1, g1, *, nx: int, n_cheb: int, dt: float, order: in
     o = operators_for(nx, n_cheb, order)
     c = collocate(lam, k1, g1, o)
     m = n_cheb - 1
-    Ap, row, g = c.Ap, c.row, c.g
-    cp_int, cp_N, D2iN = jnp.asarray(o.cp_int), o.cp_N, jnp.asarray(o.D2iN)
+    row, g = c.row, c.g
+    cp_N, D2iN = o.cp_N, jnp.asarray(o.D2iN)
     # uhat' = uhat_xx + lam uhat + g1 (p - uhat_x(0)),  uhat(1) = U = row . uhat
-    A = Ap - jnp.outer(g, cp_int) + jnp.outer(D2iN - g * cp_N, row)
+    A = c.Ap - c.inj + jnp.outer(D2iN - g * cp_N, row)
     M = jnp.zeros((m + 2, m + 2), A.dtype)
     M = M.at[:m, :m].set(A * dt).at[:m, m].set(g * dt).at[m, m + 1].set(1.0)
     E = jax.scipy.linalg.expm(M)

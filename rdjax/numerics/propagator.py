@@ -81,6 +81,7 @@ class Collocated(NamedTuple):
     row: jax.Array  # (m,) U = row . w: int_0^1 k1 w dy with the w(1) = U term folded in
     denom: jax.Array  # () 1 - w_N k1(1), the fold's divisor
     g: jax.Array  # (m,) the observer gain g1 on the interior nodes
+    inj: jax.Array  # (m, m) the observer's output injection: g (x) the row of p = u_x(0)
 
 
 def collocate(lam, k1, g1, o: Ops) -> Collocated:
@@ -90,9 +91,10 @@ def collocate(lam, k1, g1, o: Ops) -> Collocated:
     k1_c = f(o.to_cheb) @ k1
     g1_c = f(o.to_cheb) @ g1
     Ap = f(o.D2ii) + jnp.diag(lam_c[1:-1])
+    inj = jnp.outer(g1_c[1:-1], f(o.cp_int))
     # U = int_0^1 k1 w dy over [0, w_int, U]  =>  U (1 - w_N k1(1)) = sum w_int k1 w_int
     denom = 1.0 - o.w_N * k1_c[-1]
-    return Collocated(Ap, f(o.w_int) * k1_c[1:-1] / denom, denom, g1_c[1:-1])
+    return Collocated(Ap, f(o.w_int) * k1_c[1:-1] / denom, denom, g1_c[1:-1], inj)
 
 
 class Propagator(NamedTuple):
@@ -121,8 +123,7 @@ def build_propagator(
     m = cfg.n_cheb - 1
     f = lambda a: jnp.asarray(a, lam.dtype)
     c = collocate(lam, k1, g1, o)
-    Ap, denom, row = c.Ap, c.denom, c.row
-    inj = jnp.outer(c.g, f(o.cp_int))
+    Ap, denom, row, inj = c.Ap, c.denom, c.row, c.inj
     Z = jnp.zeros((m, m), lam.dtype)
     A = jnp.block([[Ap, Z], [inj, Ap - inj]])
     B = jnp.concatenate([f(o.D2iN), f(o.D2iN)])
