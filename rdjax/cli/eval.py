@@ -35,8 +35,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--checkpoint", action="append", metavar="[ROLE=]DIR",
         help="model directory to evaluate instead of <workdir>/models/*; ROLE is mse, mod, "
-        "deeponet, dagger, finetuned, lti, lti-finetuned or kernel-operator (guessed from the "
-        "folder name if left out); repeatable",
+        "deeponet, dagger, finetuned, lti, lti-finetuned or kernel-operator (read from the "
+        "model's own files if left out); repeatable",
     )
     p.add_argument("--no-test-split", action="store_true",
                    help="skip the held-out test-split statistics")

@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from rdjax.errors import UserError
+from rdjax.models.checkpoint import model_role
 from rdjax.models.controller import load_neural_controller
 from rdjax.models.kernel_operator import DIRNAME, load_checked, predict_gains
 from rdjax.numerics.digital import DigitalBackstepping
@@ -24,6 +25,7 @@ ROLES = {  # each role takes only its kind of model, so that tables and figures 
 
 
 def _role_of(spec: str) -> tuple[str, str]:
+    """(role, path) of a --checkpoint [ROLE=]DIR."""
     if "=" in spec:
         role, path = spec.split("=", 1)
         if role not in (*ROLES, "kernel-operator"):
@@ -32,22 +34,7 @@ def _role_of(spec: str) -> tuple[str, str]:
                 f"finetuned, lti, lti-finetuned or kernel-operator"
             )
         return role, path
-    name = Path(spec.rstrip("/")).name
-    if "kernel-operator" in name:
-        return "kernel-operator", spec
-    if "lti" in name.replace("_", "-").split("-"):  # a DeepONet-LTI (a word of the name)
-        return ("lti-finetuned" if "finetune" in name else "lti"), spec
-    if "finetune" in name:
-        return "finetuned", spec
-    if "dagger" in name:
-        return "dagger", spec
-    if "deeponet" in name and "deeponet-lstm" not in name:  # the memoryless ablation
-        return "deeponet", spec
-    if "mse" in name:
-        return "mse", spec
-    if "mod" in name:
-        return "mod", spec
-    raise UserError(f"--checkpoint {spec}: cannot tell its role from the name; write ROLE={spec}")
+    return model_role(spec), spec  # read from the model's own files, never its name
 
 
 def load_controllers(workdir: Path, specs: list[str] | None):

@@ -294,3 +294,31 @@ def init_from(path, cfg, *, kind: str):
                         "= 1) in both the source and the new config")
     dt = cfg.train.stride * cfg.data.dt_sample
     return params, nrm._replace(dt=jnp.asarray(dt, jnp.float64))
+
+
+def model_role(path) -> str:
+    """The role a model directory plays in an evaluation, read from its own files (never
+    from its name): "kernel-operator"; "deeponet" (the memoryless ablation); "lti" or
+    "lti-finetuned" (DeepONet-LTI); "finetuned" or "dagger" (DeepONet-LSTM after closed-loop
+    fine-tuning or DAgger), else "mse" or "mod" by its training loss."""
+    root = find_checkpoint_root(path)
+    got = read_meta(root, "best") or read_meta(root, "latest")
+    if got is None:
+        raise UserError(f"no checkpoint in {root}")
+    meta = got[0]
+    kind = meta.get("model")
+    if kind == "kernel-operator":
+        return kind
+    tuned = "finetune" in meta or "blend" in meta
+    if kind == "deeponet":
+        return "deeponet"
+    if kind == "deeponet-lti":
+        return "lti-finetuned" if tuned else "lti"
+    if kind != "deeponet-lstm":
+        raise UserError(f"{path}: unknown model kind {kind!r} in its checkpoint")
+    model_dir = root.parent if root.name == "checkpoints" else root
+    if tuned:
+        return "finetuned"
+    if any((model_dir / f).is_file() for f in ("dagger.json", "dagger_run.json")):
+        return "dagger"
+    return str(meta.get("loss", "mod"))

@@ -81,23 +81,31 @@ def test_eval_outputs_are_staged_stale_ones_removed_and_a_failure_changes_nothin
     assert [p.name for p in tmp_path.iterdir()] == ["eval"]
 
 
-def test_checkpoint_roles_from_names_and_a_repeated_role_is_refused(tmp_path):
+def test_checkpoint_roles_come_from_the_models_files_and_a_repeated_role_is_refused(tmp_path):
+    import shutil
+    from pathlib import Path
+
     from rdjax.errors import UserError
     from rdjax.eval.controllers import _role_of, load_controllers
 
-    assert _role_of("runs/quick/models/deeponet-lstm-mse")[0] == "mse"
-    assert _role_of("runs/quick/models/deeponet-mse")[0] == "deeponet"  # the ablation, mse
-    assert _role_of("runs/quick/models/deeponet-mod/")[0] == "deeponet"
-    assert _role_of("pretrained/paper-deeponet")[0] == "deeponet"
-    assert _role_of("pretrained/paper-05ms-mod-long")[0] == "mod"
-    assert _role_of("runs/paper-05ms/models/deeponet-lti-mod")[0] == "lti"
-    assert _role_of("pretrained/paper-05ms-lti")[0] == "lti"
-    assert _role_of("pretrained/paper-05ms-lti-finetuned")[0] == "lti-finetuned"
-    assert _role_of("pretrained/paper-05ms-finetuned-sm2")[0] == "finetuned"
-    assert _role_of("runs/multi-mod")[0] == "mod"  # "lti" only as a word of the name
-    assert _role_of("finetuned=pretrained/paper-mod") == ("finetuned", "pretrained/paper-mod")
-    with pytest.raises(UserError, match="role mod is already given to a/paper-mod"):
-        load_controllers(tmp_path, ["a/paper-mod", "b/paper-05ms-mod-long"])
+    pre = Path(__file__).resolve().parents[2] / "pretrained"
+    if not (pre / "paper-mod").exists():
+        pytest.skip("the committed models are not in this checkout")
+    for name, role in (("paper-mod", "mod"), ("paper-mse", "mse"), ("paper-deeponet", "deeponet"),
+                       ("paper-dagger", "dagger"), ("paper-finetuned", "finetuned"),
+                       ("paper-05ms-lti-lead", "lti"),
+                       ("paper-05ms-lti-floor-finetuned", "lti-finetuned"),
+                       ("paper-kernel-operator", "kernel-operator")):
+        assert _role_of(str(pre / name)) == (role, str(pre / name)), name
+    # a folder's name says nothing: a copy of the supervised LSTM named like a fine-tuned LTI
+    fake = tmp_path / "deeponet-lti-finetuned"
+    shutil.copytree(pre / "paper-mod", fake)
+    assert _role_of(str(fake))[0] == "mod"
+    assert _role_of(f"finetuned={pre / 'paper-mod'}") == ("finetuned", f"{pre / 'paper-mod'}")
+    with pytest.raises(UserError, match="not found"):
+        _role_of(str(tmp_path / "nothing"))
+    with pytest.raises(UserError, match="role mod is already given to"):
+        load_controllers(tmp_path, [str(pre / "paper-mod"), str(fake)])
     with pytest.raises(UserError, match="role kernel-operator is already given"):
         load_controllers(tmp_path, ["kernel-operator=x", "kernel-operator=y"])
 
