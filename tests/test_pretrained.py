@@ -16,81 +16,38 @@ from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
+from rdjax.models.checkpoint import model_role
 from rdjax.models.controller import load_neural_controller
 from rdjax.models.kernel_operator import load_checked, predict_gains
 from rdjax.numerics.simulate import BACKSTEPPING
 
 PRE = Path(__file__).resolve().parents[1] / "pretrained"
 
-# (config, table, {role: (model directory, kind)}); the first (paper-mod) runs in the default
-# tier, the rest are marked slow
-GROUPS = [
-    ("paper", "table1.json", {
-        "mod": ("paper-mod", "neural"),
-        "dagger": ("paper-dagger", "neural"),
-        "finetuned": ("paper-finetuned", "neural"),
-        "mse": ("paper-mse", "neural"),
-        "deeponet": ("paper-deeponet", "deeponet"),
-    }),
-    ("paper-1ms", "table1-1ms.json", {
-        "dagger": ("paper-1ms-dagger", "neural"),
-        "finetuned": ("paper-1ms-finetuned", "neural"),
-        "mod": ("paper-1ms-mod", "neural"),
-    }),
-    ("paper-1ms", "table1-1ms-scaled.json", {
-        "dagger": ("paper-1ms-scaled", "neural"),
-        "finetuned": ("paper-1ms-scaled-finetuned", "neural"),
-    }),
-    ("paper-1ms", "table1-1ms-scaled-eu.json", {
-        "finetuned": ("paper-1ms-scaled-finetuned-eu", "neural"),
-    }),
-    ("paper-1ms", "table1-1ms-scaled-eu2.json", {
-        "finetuned": ("paper-1ms-scaled-finetuned-eu2", "neural"),
-    }),
-    ("paper-1ms", "table1-1ms-scaled-log.json", {
-        "finetuned": ("paper-1ms-scaled-finetuned-log", "neural"),
-    }),
-    ("paper-05ms", "table1-05ms.json", {
-        "mod": ("paper-05ms-mod", "neural"),
-        "finetuned": ("paper-05ms-finetuned", "neural"),
-    }),
-    ("paper-05ms", "table1-05ms-long.json", {
-        "mod": ("paper-05ms-mod-long", "neural"),
-    }),
-    ("paper-05ms", "table1-05ms-sm.json", {
-        "finetuned": ("paper-05ms-finetuned-sm", "neural"),
-    }),
-    ("paper-05ms", "table1-05ms-sm2.json", {
-        "finetuned": ("paper-05ms-finetuned-sm2", "neural"),
-    }),
-    ("paper-05ms", "table1-05ms-lti.json", {
-        "lti": ("paper-05ms-lti", "deeponet-lti"),
-    }),
-    ("paper-05ms", "table1-05ms-lti-long.json", {
-        "lti": ("paper-05ms-lti-long", "deeponet-lti"),
-    }),
-    ("paper-05ms", "table1-05ms-lti-long-finetuned.json", {
-        "lti-finetuned": ("paper-05ms-lti-long-finetuned", "deeponet-lti"),
-    }),
-    ("paper-05ms", "table1-05ms-lti-finetuned.json", {
-        "lti-finetuned": ("paper-05ms-lti-finetuned", "deeponet-lti"),
-    }),
-    ("paper-05ms", "table1-05ms-lti-lead.json", {
-        "lti": ("paper-05ms-lti-lead", "deeponet-lti"),
-    }),
-    ("paper-05ms", "table1-05ms-lti-lead-finetuned.json", {
-        "lti-finetuned": ("paper-05ms-lti-lead-finetuned", "deeponet-lti"),
-    }),
-    ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", {
-        "lti-finetuned": ("paper-05ms-lti-floor-finetuned", "deeponet-lti"),
-    }),
-]
+# the model index (pretrained/index.json, written by experiments/model_cards.py from the models'
+# own files): every network reproduces its committed Table 1; paper-mod in the default tier,
+# the rest in the slow one
+INDEX = json.loads((PRE / "index.json").read_text())["models"] if (PRE / "index.json").is_file() \
+    else []
+KINDS = {"deeponet-lstm": "neural", "deeponet-lti": "deeponet-lti", "deeponet": "deeponet"}
 CASES = [
-    pytest.param(cfg, table, role, d, kind,
-                 marks=() if (g, i) == (0, 0) else pytest.mark.slow, id=d)
-    for g, (cfg, table, roles) in enumerate(GROUPS)
-    for i, (role, (d, kind)) in enumerate(roles.items())
+    pytest.param(m["config"], m["table1"], m["role"], m["name"], KINDS[m["kind"]],
+                 marks=() if m["name"] == "paper-mod" else pytest.mark.slow, id=m["name"])
+    for m in INDEX if m["kind"] != "kernel-operator"
 ]
+
+
+def test_the_index_describes_every_committed_model_and_blesses_eight():
+    names = {m["name"] for m in INDEX}
+    folders = {d.name for d in PRE.iterdir() if (d / "checkpoints").is_dir()}
+    assert names == folders
+    blessed = {m["name"] for m in INDEX if m["blessed"]}
+    assert blessed == {"paper-mod", "paper-mse", "paper-deeponet", "paper-finetuned",
+                       "paper-kernel-operator", "paper-05ms-finetuned-sm2",
+                       "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned"}
+    for m in INDEX:
+        assert (PRE / m["name"] / "README.md").is_file(), m["name"]
+        assert (PRE / m["table1"]).is_file(), m["name"]
+        assert model_role(PRE / m["name"]) == m["role"], m["name"]
 
 
 def _script(name, *args):
@@ -327,3 +284,17 @@ def test_floor_projection_probe_moves_the_slow_modes_of_the_committed_model():
         _main("floor_projection.py", d, "--rates", 1e4)
     with pytest.raises(UserError):
         _main("floor_projection.py", PRE / "paper-05ms-mod")
+
+
+@pytest.mark.slow
+def test_a_committed_model_runs_by_its_index_name_at_its_own_period(tmp_path, capsys):
+    """`rdjax simulate` needs no period flag for a model, and takes the index name as well as
+    the path: the committed Table 1 cell at nu = 6.5, printed."""
+    from rdjax.cli import main
+
+    out = tmp_path / "o.npz"
+    for spec in ("paper-05ms-lti-floor-finetuned", str(PRE / "paper-05ms-lti-floor-finetuned")):
+        assert main(["simulate", "--controller", "neural", "--checkpoint", spec, "--nu", "6.5",
+                     "--u0-sine", "1", "--out", str(out)]) == 0
+        line = capsys.readouterr().out
+        assert "at 0.0005 s: norm u(T) = 5.61" in line, line

@@ -25,7 +25,7 @@ from flax import nnx
 
 from rdjax.config import Config, check_matches, from_dict, to_dict
 from rdjax.errors import UserError
-from rdjax.io import atomic_write_json
+from rdjax.io import atomic_write_json, load_json
 from rdjax.models.normaliser import Normaliser
 from rdjax.models.registry import LossKind, ModelKind, abstract_split, loss_kind, model_kind
 
@@ -133,9 +133,29 @@ class Restored(NamedTuple):
     path: Path
 
 
+PRETRAINED = Path(__file__).resolve().parents[2] / "pretrained"  # in a source checkout
+
+
+def pretrained_index() -> list[dict]:
+    """The committed models (pretrained/index.json), or [] where there is none."""
+    path = PRETRAINED / "index.json"
+    return load_json(path)["models"] if path.is_file() else []
+
+
+def resolve_model(path_or_name) -> Path:
+    """A model directory, or the name of a committed model in the index
+    (``paper-05ms-lti-floor-finetuned`` for ``pretrained/paper-05ms-lti-floor-finetuned``)."""
+    p = Path(path_or_name)
+    if p.exists() or len(p.parts) != 1:
+        return p
+    names = {m["name"] for m in pretrained_index()}
+    return PRETRAINED / p.name if p.name in names else p
+
+
 def find_checkpoint_root(path) -> Path:
-    """Accept a model directory (holding checkpoints/) or its checkpoints/ folder."""
-    p = Path(path)
+    """Accept a model directory (holding checkpoints/), its checkpoints/ folder, or the index
+    name of a committed model."""
+    p = resolve_model(path)
     if not p.exists():
         raise UserError(f"checkpoint directory not found: {p}")
     if (p / "checkpoints").is_dir():

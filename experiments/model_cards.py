@@ -1,0 +1,181 @@
+"""Write pretrained/index.json, pretrained/README.md and one model card (README.md) per
+committed model, from the models' own files (config, checkpoint record, provenance.json) and
+their committed tables; the index's groups are what tests/test_pretrained.py checks.
+
+    python experiments/model_cards.py            # rewrites the index and every card
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import rdjax  # noqa: F401
+from rdjax.io import atomic_write_json, atomic_write_text
+from rdjax.models.checkpoint import model_role
+from rdjax.models.controller import load_neural_controller
+from rdjax.models.kernel_operator import load_kernel_operator
+from rdjax.models.registry import param_counts
+
+PRE = Path(__file__).resolve().parents[1] / "pretrained"
+
+# (config, committed Table 1, models it holds); test_stats-*.json is its test split
+TABLES = [
+    ("paper", "table1.json", ["paper-mod", "paper-dagger", "paper-finetuned", "paper-mse",
+                              "paper-deeponet", "paper-kernel-operator"]),
+    ("paper-1ms", "table1-1ms.json", ["paper-1ms-dagger", "paper-1ms-finetuned", "paper-1ms-mod"]),
+    ("paper-1ms", "table1-1ms-scaled.json", ["paper-1ms-scaled", "paper-1ms-scaled-finetuned"]),
+    ("paper-1ms", "table1-1ms-scaled-eu.json", ["paper-1ms-scaled-finetuned-eu"]),
+    ("paper-1ms", "table1-1ms-scaled-eu2.json", ["paper-1ms-scaled-finetuned-eu2"]),
+    ("paper-1ms", "table1-1ms-scaled-log.json", ["paper-1ms-scaled-finetuned-log"]),
+    ("paper-05ms", "table1-05ms.json", ["paper-05ms-mod", "paper-05ms-finetuned"]),
+    ("paper-05ms", "table1-05ms-long.json", ["paper-05ms-mod-long"]),
+    ("paper-05ms", "table1-05ms-sm.json", ["paper-05ms-finetuned-sm"]),
+    ("paper-05ms", "table1-05ms-sm2.json", ["paper-05ms-finetuned-sm2"]),
+    ("paper-05ms", "table1-05ms-lti.json", ["paper-05ms-lti"]),
+    ("paper-05ms", "table1-05ms-lti-long.json", ["paper-05ms-lti-long"]),
+    ("paper-05ms", "table1-05ms-lti-long-finetuned.json", ["paper-05ms-lti-long-finetuned"]),
+    ("paper-05ms", "table1-05ms-lti-finetuned.json", ["paper-05ms-lti-finetuned"]),
+    ("paper-05ms", "table1-05ms-lti-lead.json", ["paper-05ms-lti-lead"]),
+    ("paper-05ms", "table1-05ms-lti-lead-finetuned.json", ["paper-05ms-lti-lead-finetuned"]),
+    ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", ["paper-05ms-lti-floor-finetuned"]),
+]
+BLESSED = ("paper-mod", "paper-mse", "paper-deeponet", "paper-finetuned", "paper-kernel-operator",
+           "paper-05ms-finetuned-sm2", "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned")
+STUDY = {  # the docs/results page that tells how each family of models was made
+    "paper-mod": "paper-configuration.md", "paper-mse": "paper-configuration.md",
+    "paper-deeponet": "paper-configuration.md", "paper-dagger": "dagger.md",
+    "paper-finetuned": "closed-loop-finetuning.md", "paper-kernel-operator":
+    "paper-configuration.md", "paper-1ms": "paper-configuration.md",
+    "paper-05ms-lti-floor": "decay-floor-finetuning.md", "paper-05ms-lti-lead":
+    "lead-and-first-sample.md", "paper-05ms-lti": "deeponet-lti.md",
+    "paper-05ms": "controller-05ms.md",
+}
+KIND_TEXT = {
+    "deeponet-lstm": "DeepONet-LSTM: a DeepONet encoder of lam (branch and trunk nets), an "
+                     "embedding z_lam, an LSTM over [z_lam, p_j] and an output net (paper "
+                     "section IV)",
+    "deeponet-lti": "DeepONet-LTI: the same DeepONet encoder of lam, and in place of the LSTM a "
+                    "bank of stable complex modes filtering p, with lam-dependent residues: "
+                    "linear and time invariant in p for each lam",
+    "deeponet": "memoryless DeepONet (the paper's ablation): U_j = DeepONet(lam, p_j)",
+    "kernel-operator": "kernel operator (Krstic, Bhan & Shi 2024): a DeepONet lam -> (k1, g1) "
+                       "inside the exact observer and backstepping law",
+}
+
+
+def study_of(name: str) -> str:
+    key = max((k for k in STUDY if name.startswith(k)), key=len)
+    return STUDY[key]
+
+
+def describe(name: str, config: str, table: str) -> dict:
+    path = PRE / name
+    role = model_role(path)
+    if role == "kernel-operator":
+        op = load_kernel_operator(path)
+        kind, period, params, nx = "kernel-operator", None, op.n_params, op.cfg.nx
+    else:
+        ld = load_neural_controller(path, kind=None)
+        kind, period, nx = ld.kind.value, ld.dt_sample, ld.nx
+        params = param_counts(ld.config.model, ld.kind)["total"]
+        if ld.config.name != config:
+            raise SystemExit(f"{name}: stored config {ld.config.name}, table says {config}")
+    stats = table.replace("table1", "test_stats")
+    bands = table.replace("table1", "test_bands")
+    return {"name": name, "config": config, "role": role, "kind": kind, "period_s": period,
+            "nx": nx, "params": params, "blessed": name in BLESSED, "table1": table,
+            "test_stats": stats if (PRE / stats).is_file() else None,
+            "test_bands": bands if (PRE / bands).is_file() else None,
+            "study": f"docs/results/{study_of(name)}", "card": f"pretrained/{name}/README.md"}
+
+
+def _e(v) -> str:
+    return "-" if v is None else f"{v:.3e}"
+
+
+def card(rec: dict) -> str:
+    name, role = rec["name"], rec["role"]
+    prov_path = PRE / name / "provenance.json"
+    prov = json.loads(prov_path.read_text()) if prov_path.is_file() else None
+    rows = [r for r in json.loads((PRE / rec["table1"]).read_text()) if r["controller"] == role]
+    period = "held over each sample of p (the exact law)" if rec["period_s"] is None else \
+        f"{rec['period_s'] * 1e3:g} ms (zero-order hold)"
+    out = [f"# {name}\n"]
+    out.append((prov or {}).get("what", KIND_TEXT[rec["kind"]]) + "\n")
+    out += ["| | |", "|---|---|", f"| model | {KIND_TEXT[rec['kind']]} |",
+            f"| parameters | {rec['params']:,} |", f"| control period | {period} |",
+            f"| config | `{rec['config']}` (lam and u0 on {rec['nx']} points) |",
+            f"| role in `rdjax eval` | `{role}` (read from the model's files) |",
+            f"| blessed | {'yes' if rec['blessed'] else 'no: kept for the record of its study'} |",
+            ""]
+    out.append(f"## Table 1 (`pretrained/{rec['table1']}`, checked by "
+               f"`tests/test_pretrained.py`)\n")
+    out += ["| nu | norm u(T) | E_u | E_U |", "|---|---|---|---|"]
+    out += [f"| {r['nu']} | {_e(r['l2T'])} | {_e(r['E_u'])} | {_e(r['E_U'])} |" for r in rows]
+    out.append("\nTargets: norm u(T) <= 1e-4, E_u and E_U <= 1e-2 (definitions: "
+               "`docs/numerics.md`).\n")
+    if rec["test_stats"]:
+        s = json.loads((PRE / rec["test_stats"]).read_text()).get(role)
+        if s:
+            out.append(f"## Test split ({s['n']} held-out trajectories, "
+                       f"`pretrained/{rec['test_stats']}`)\n")
+            out += ["| E_U median / p90 / max | E_u median | norm u(T) median / max | "
+                    "stabilised (<= 1e-2) | norm u(T) <= 1e-4 |", "|---|---|---|---|---|",
+                    f"| {_e(s['E_U_median'])} / {_e(s['E_U_p90'])} / {_e(s['E_U_max'])} | "
+                    f"{_e(s['E_u_median'])} | {_e(s['l2T_median'])} / {_e(s['l2T_max'])} | "
+                    f"{100 * s['frac_stabilised']:.1f} % | {100 * s['frac_l2T_le_1e-4']:.1f} % |",
+                    ""]
+    out.append("## How it was made\n")
+    if prov and prov.get("commands"):
+        out.append("```bash\n" + "\n".join(prov["commands"]) + "\n```\n")
+        if prov.get("wall_time_s"):
+            walls = ", ".join(f"{w:.0f} s" for w in prov["wall_time_s"])
+            out.append(f"Wall time: {walls}" + (f" ({prov['wall_time_note']})"
+                                                if prov.get("wall_time_note") else "") + ".\n")
+    else:
+        out.append("Its commands were not recorded beside it (it predates `provenance.json`); "
+                   "the study page below gives the recipe and the runs around it.\n")
+    out.append(f"The study, with every run that did not win: `{rec['study']}`.\n")
+    out.append("## Use\n")
+    out.append("```bash")
+    out.append(f"rdjax eval --config {rec['config']} --checkpoint {role}=pretrained/{name}")
+    if rec["kind"] != "kernel-operator":
+        ctl = "deeponet" if rec["kind"] == "deeponet" else "neural"
+        out.append(f"rdjax simulate --controller {ctl} --checkpoint pretrained/{name} --nu 6.5 "
+                   f"--u0-sine 1 --out o.npz")
+    out.append("```\n")
+    return "\n".join(out)
+
+
+def index_markdown(recs: list[dict]) -> str:
+    out = ["# Pretrained models\n",
+           "Every model here was trained on the 2-core CPU this project is developed on; each "
+           "folder has its card (`README.md`: what it is, the recipe, its Table 1 and test "
+           "split). `index.json` is the machine-readable list that the tests read. **Blessed** "
+           "models are the ones to use; the others are kept for the record of their study.\n",
+           "| model | role | period | config | Table 1 norm u(T) at nu = 4.3 / 6.5 / 8.8 | "
+           "blessed |", "|---|---|---|---|---|---|"]
+    for r in recs:
+        rows = [x for x in json.loads((PRE / r["table1"]).read_text())
+                if x["controller"] == r["role"]]
+        cells = " / ".join(f"{x['l2T']:.1e}" for x in rows)
+        per = "-" if r["period_s"] is None else f"{r['period_s'] * 1e3:g} ms"
+        out.append(f"| [`{r['name']}`]({r['name']}/README.md) | {r['role']} | {per} | "
+                   f"`{r['config']}` | {cells} | {'**yes**' if r['blessed'] else ''} |")
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None) -> list[dict]:
+    recs = [describe(n, cfg, table) for cfg, table, names in TABLES for n in names]
+    for r in recs:
+        atomic_write_text(PRE / r["name"] / "README.md", card(r))
+    atomic_write_json(PRE / "index.json", {"models": recs})
+    atomic_write_text(PRE / "README.md", index_markdown(recs))
+    return recs
+
+
+if __name__ == "__main__":
+    recs = main(sys.argv[1:])
+    print(f"wrote pretrained/index.json, pretrained/README.md and {len(recs)} model cards")
