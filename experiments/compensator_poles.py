@@ -23,15 +23,13 @@
 
 # %%
 import argparse
-import json
-import sys
 
 import jax.numpy as jnp
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.cli.common import run_experiment, write_rows
 from rdjax.errors import UserError
-from rdjax.io import atomic_write_json
 from rdjax.numerics.compensator import apply_operator, observer_operator
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.grid import Chebyshev, lagrange_matrix
@@ -87,17 +85,9 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
     cfg = SimConfig()
     rows = [poles_row(nu, cfg=cfg, dt=args.dt, n_poles=args.n_poles, check=args.check)
             for nu in args.nus]
-    path = out if out is not None else args.json
-    if path is not None:
-        atomic_write_json(path, rows)
-    return rows
+    return write_rows(rows, out if out is not None else args.json)
 
 
 # %%
 if __name__ == "__main__":
-    try:
-        for rec in main():
-            print(json.dumps(rec))
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    sys.exit(0)
+    run_experiment(main)

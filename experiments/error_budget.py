@@ -27,18 +27,16 @@
 # %%
 import argparse
 import dataclasses
-import json
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.cli.common import run_experiment, write_rows
 from rdjax.errors import UserError
 from rdjax.eval.cases import table1_cases
 from rdjax.eval.metrics import rel_error as E_U_of
-from rdjax.io import atomic_write_json
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.propagator import Feedback
 from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
@@ -155,17 +153,9 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
     loaded, cfg, windows = setup(args)
     rows = budget_rows(args.nus, cfg=cfg, windows=windows, v=args.v, loaded=loaded,
                        checkpoint=args.checkpoint)
-    path = out if out is not None else args.json
-    if path is not None:
-        atomic_write_json(path, rows)
-    return rows
+    return write_rows(rows, out if out is not None else args.json)
 
 
 # %%
 if __name__ == "__main__":
-    try:
-        for rec in main():
-            print(json.dumps(rec))
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    sys.exit(0)
+    run_experiment(main)

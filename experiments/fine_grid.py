@@ -15,16 +15,15 @@
 
 # %%
 import argparse
-import sys
 
 import jax
 import jax.numpy as jnp
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.cli.common import run_experiment, write_rows
 from rdjax.errors import UserError
 from rdjax.eval.cases import table1_cases
 from rdjax.eval.metrics import compare
-from rdjax.io import atomic_write_json
 from rdjax.models.controller import load_neural_controller
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
@@ -74,17 +73,9 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
         raise UserError(f"--dt: {e}") from None
     loaded = [(model, load_neural_controller(model, kind="neural")) for model in args.models]
     rows = [r for model, ld in loaded for r in model_rows(model, ld, dt=args.dt, fine=fine)]
-    path = out if out is not None else args.json
-    if path is not None:
-        atomic_write_json(path, rows)
-    return rows
+    return write_rows(rows, out if out is not None else args.json)
 
 
 # %%
 if __name__ == "__main__":
-    try:
-        for row in main():
-            print(line(row))
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    sys.exit(0)
+    run_experiment(main, lines=lambda rows: map(line, rows))

@@ -20,17 +20,14 @@
 # %%
 import argparse
 import dataclasses
-import json
-import sys
 from typing import Any
 
 import jax.numpy as jnp
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.cli.common import run_experiment, write_rows
 from rdjax.data.sampling import sim_config
-from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
-from rdjax.io import atomic_write_json
 from rdjax.models.controller import load_neural_controller
 from rdjax.numerics.propagator import Feedback
 
@@ -78,17 +75,9 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
     """One row per (c, nu) (see the module docstring); `out` or --json also writes them."""
     args = parse_args(argv)
     rows = first_sample_rows(load_neural_controller(args.checkpoint), args.c)
-    path = out if out is not None else args.json
-    if path is not None:
-        atomic_write_json(path, rows)
-    return rows
+    return write_rows(rows, out if out is not None else args.json)
 
 
 # %%
 if __name__ == "__main__":
-    try:
-        for rec in main():
-            print(json.dumps(rec))
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    sys.exit(0)
+    run_experiment(main)

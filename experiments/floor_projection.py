@@ -18,17 +18,14 @@
 
 # %%
 import argparse
-import json
 import math
-import sys
 
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.cli.common import run_experiment, write_rows
 from rdjax.data.sampling import sim_config
-from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
-from rdjax.io import atomic_write_json
 from rdjax.learn.finetune import project_decay_floor
 from rdjax.models.controller import load_neural_controller
 from rdjax.models.registry import merge, min_decay_of_rate
@@ -79,17 +76,9 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
     args = parse_args(argv)
     ld = load_neural_controller(args.checkpoint, kind="deeponet-lti")
     rows = floor_rows(ld, args.rates)
-    path = out if out is not None else args.json
-    if path is not None:
-        atomic_write_json(path, rows)
-    return rows
+    return write_rows(rows, out if out is not None else args.json)
 
 
 # %%
 if __name__ == "__main__":
-    try:
-        for rec in main():
-            print(json.dumps(rec))
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    sys.exit(0)
+    run_experiment(main)

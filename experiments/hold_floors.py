@@ -28,14 +28,13 @@
 # %%
 import argparse
 import itertools
-import sys
 
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.cli.common import run_experiment, write_rows
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
-from rdjax.io import atomic_write_json
 from rdjax.numerics.digital import DigitalBackstepping
 from rdjax.numerics.simulate import SAMPLED_BACKSTEPPING, SimConfig
 
@@ -81,17 +80,9 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
     except ValueError as e:
         raise UserError(str(e)) from None
     rows = [r for h, cfg in cfgs.items() for r in period_rows(h, cfg, nus)]
-    path = out if out is not None else args.json
-    if path is not None:
-        atomic_write_json(path, rows)
-    return rows
+    return write_rows(rows, out if out is not None else args.json)
 
 
 # %%
 if __name__ == "__main__":
-    try:
-        for text in lines(main()):
-            print(text)
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    sys.exit(0)
+    run_experiment(main, lines=lines)

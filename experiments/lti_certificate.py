@@ -21,8 +21,6 @@
 
 # %%
 import argparse
-import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -32,11 +30,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.cli.common import run_experiment, write_rows
 from rdjax.data.sampling import sim_config
 from rdjax.data.store import load_split
 from rdjax.errors import UserError
 from rdjax.eval.certify import closed_loop_matrix, decay_rate, plant_rate
-from rdjax.io import atomic_write_json
 from rdjax.models.controller import load_neural_controller
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains
@@ -106,18 +104,9 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
     rows = nu_rows(loaded, sim, args.nus)
     if split is not None:
         rows.append(split_row(loaded, sim, split, args.split))
-    path = out if out is not None else args.json
-    if path is not None:
-        atomic_write_json(path, rows)
-    return rows
+    return write_rows(rows, out if out is not None else args.json)
 
 
 # %%
 if __name__ == "__main__":
-    try:
-        for rec in main():
-            print(json.dumps(rec))
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    sys.exit(0)
+    run_experiment(main, code=2)

@@ -8,10 +8,10 @@ their committed tables; the index's groups are what tests/test_pretrained.py che
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import rdjax  # noqa: F401
+from rdjax.cli.common import run_experiment
 from rdjax.io import atomic_write_json, atomic_write_text
 from rdjax.models.checkpoint import model_role
 from rdjax.models.controller import load_neural_controller
@@ -177,5 +177,5 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    recs = main(sys.argv[1:])
-    print(f"wrote pretrained/index.json, pretrained/README.md and {len(recs)} model cards")
+    run_experiment(main, lines=lambda recs: [f"wrote pretrained/index.json, pretrained/README.md "
+                                             f"and {len(recs)} model cards"])

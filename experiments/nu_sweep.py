@@ -18,18 +18,16 @@
 
 # %%
 import argparse
-import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
+from rdjax.cli.common import run_experiment, write_rows
 from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
-from rdjax.io import atomic_write_json
 from rdjax.models.controller import load_neural_controller
 
 NAMES = ("l2T", "E_u", "E_U")
@@ -111,9 +109,7 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
     window = dict(centres=args.centres, half_width=args.half_width, n=args.n)
     nus, metrics = sweep(args.models, config=args.config, **window)
     rows = sweep_rows(args.models, nus, metrics, **window)
-    path = out if out is not None else args.json
-    if path is not None:
-        atomic_write_json(path, rows)
+    write_rows(rows, out if out is not None else args.json)
     if args.plot:
         plot_sweep(args.plot, args.models, nus, metrics, centres=args.centres, n=args.n)
     return rows
@@ -121,9 +117,4 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
 
 # %%
 if __name__ == "__main__":
-    try:
-        for rec in main():
-            print(json.dumps(rec))
-    except UserError as e:
-        sys.exit(f"error: {e}")
-    sys.exit(0)
+    run_experiment(main)

@@ -5,15 +5,17 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from rdjax.config import PRESETS, default_workdir
 from rdjax.errors import UserError
-from rdjax.io import load_npy
+from rdjax.io import atomic_write_json, load_npy
 from rdjax.numerics.families import chebyshev_lam, sine_series
 from rdjax.numerics.grid import Grid, lagrange_matrix
 
@@ -124,3 +126,23 @@ def config_from_flags(cls, section: str, **fields):
         msg = re.sub(rf"\b{section}\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"),
                      str(e))
         raise UserError(msg) from None
+
+
+def write_rows(rows: list[dict], path) -> list[dict]:
+    """``rows`` written as JSON to ``path`` (atomically) where a path is given; returns them."""
+    if path is not None:
+        atomic_write_json(path, rows)
+    return rows
+
+
+def run_experiment(main, *, lines=None, code: int = 1):
+    """The command line of an ``experiments/`` script: ``main()``'s rows printed as JSON lines
+    (or as ``lines(rows)``), exit 0; a UserError is one line on stderr and exit ``code``."""
+    try:
+        rows = main()
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(code) from None
+    for text in (lines(rows) if lines else map(json.dumps, rows)):
+        print(text)
+    raise SystemExit(0)
