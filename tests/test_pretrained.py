@@ -206,6 +206,7 @@ def test_nu_sweep_centres_are_table1_and_the_window_brackets_them():
         _main("nu_sweep.py", d, "--n", 4)
 
 
+@pytest.mark.slow  # default-tier budget: ~20-35 s of its own
 def test_compensator_poles_script_stable_compensator_and_the_known_plant_rates(tmp_path):
     """experiments/compensator_poles.py: the observer-based compensator p -> U is stable at
     every Table 1 nu (a damped pair is its slowest mode), the plant's open-loop growth rate

@@ -91,6 +91,7 @@ def test_notebook_example_runs(run_dir, tmp_path):
     assert "E_U" in r.stdout and fig.stat().st_size > 5000
 
 
+@pytest.mark.slow  # default-tier budget: ~20-35 s of its own
 def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     wd, _ = run_dir
     out = tmp_path / "ft"

@@ -52,6 +52,7 @@ def test_runaway_rollouts_are_left_out(split):
         assert seq.p.shape[0] == int(keep.sum())
 
 
+@pytest.mark.slow  # default-tier budget: ~20-35 s of its own
 def test_digital_backstepping_converges_to_backstepping_at_first_order():
     """The observer driven by samples of p (rdjax.digital): E_U against the continuous law
     halves with the period (nu = 6.5: 6.3e-2 at 2 ms, 3.0e-2 at 1 ms measured), and

@@ -251,6 +251,7 @@ def _finetune_untrained(sup=False, kind=ModelKind.DEEPONET_LSTM, **objective):
     return hist
 
 
+@pytest.mark.slow  # default-tier budget: ~20-35 s of its own
 def test_finetune_stops_on_a_non_finite_objective_and_hands_back_the_best_network(
         monkeypatch):
     """An update that makes the weights NaN: the validation after it is NaN (never the best),
@@ -314,6 +315,7 @@ def test_decay_floor_projection_keeps_faster_poles_and_lifts_slower_ones():
         project_decay_floor(_loaded(*_controller()), floor)
 
 
+@pytest.mark.slow  # default-tier budget: ~20-35 s of its own
 def test_decay_scale_multiplies_only_the_bank_log_decay_steps():
     """With lr_decay_scale = 10 the optimiser's updates of bank.log_decay are exactly 10 x
     those with 1 (same gradients, every step), and every other weight's are the same; an LSTM
@@ -446,6 +448,7 @@ def test_blend_interpolates_every_weight_and_refuses_other_networks():
         blend(a, pd["net"], 0.5)
 
 
+@pytest.mark.slow  # default-tier budget: ~20-35 s of its own
 def test_supervised_finetune_lowers_the_teacher_forced_error():
     """With the supervised term alone, the fine-tuning loop fits the recorded sequences:
     the validation E_tf of an untrained network falls."""
