@@ -298,4 +298,6 @@ def test_a_committed_model_runs_by_its_index_name_at_its_own_period(tmp_path, ca
         assert main(["simulate", "--controller", "neural", "--checkpoint", spec, "--nu", "6.5",
                      "--u0-sine", "1", "--out", str(out)]) == 0
         line = capsys.readouterr().out
-        assert "at 0.0005 s: norm u(T) = 5.61" in line, line
+        assert "at 0.0005 s: norm u(T) = " in line, line
+        l2T = float(line.split("norm u(T) = ")[1].split(",")[0])
+        assert l2T == pytest.approx(5.610e-08, rel=1e-2), line  # Table 1, nu = 6.5
