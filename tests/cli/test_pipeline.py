@@ -204,7 +204,8 @@ def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
     for args, msg in (  # tiny's period is 10 ms: rates below 100 s^-1
         (("--lti-min-rate", "8"), "applies to --model deeponet-lti only"),
         (("--model", "deeponet-lti", "--lti-min-rate", "1e4"), "positive rate below 100 s^-1"),
-        (("--model", "deeponet-lti", "--lti-first-weight", "2"), "must be in [0, 1]"),
+        (("--model", "deeponet-lti", "--lti-first-weight", "2"),
+         "--lti-first-weight must be a number in [0, 1]"),
     ):
         r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, *args, check=False)
         assert r.returncode == 2 and msg in r.stderr, r.stderr

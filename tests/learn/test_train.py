@@ -442,7 +442,9 @@ def test_closed_loop_validation_selects_the_best_checkpoint(tmp_path, tiny_data)
                     control_every=cfg.train.stride)
     tr = simulate_with_gains(*(jnp.asarray(a[0]) for a in c[:4]), cfg=sim,
                              controller=ld.controller, params=ld.params)
-    E_U = float(jnp.linalg.norm(tr.U - c.U[0]) / np.linalg.norm(c.U[0]))
+    # the evaluation's E_U: the trapezoid rule in t (rdjax.eval.metrics), here by numpy
+    U, U_ref = np.asarray(tr.U), np.asarray(c.U[0])
+    E_U = float(np.sqrt(np.trapezoid((U - U_ref) ** 2) / np.trapezoid(U_ref**2)))
     ev = make_closed_loop_eval(ld.controller.graphdef, cfg, ld.params["norm"],
                                  ModelKind.DEEPONET_LSTM)
     got, _ = ev(ld.params["net"], ClosedLoopCases(*(jnp.asarray(a) for a in c)))
