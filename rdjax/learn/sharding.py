@@ -19,7 +19,7 @@ def data_mesh(devices=None) -> jax.sharding.Mesh:
     )
 
 
-def _effective_batch(batch_size: int, n_train: int, n_dev: int) -> int:
+def effective_batch(batch_size: int, n_train: int, n_dev: int) -> int:
     b = min(batch_size, n_train)
     b = (b // n_dev) * n_dev
     if b < 1:
@@ -29,6 +29,6 @@ def _effective_batch(batch_size: int, n_train: int, n_dev: int) -> int:
     return b
 
 
-def _put(mesh, *arrays):
+def put_sharded(mesh, *arrays):
     sh = NamedSharding(mesh, P("data"))
     return tuple(jax.device_put(jnp.asarray(a), sh) for a in arrays)

@@ -15,7 +15,7 @@ from jax.sharding import PartitionSpec as P
 
 from rdjax.learn.losses import early_weight, late_weight, loss_terms
 from rdjax.learn.optim import for_training
-from rdjax.learn.sharding import _put, data_mesh
+from rdjax.learn.sharding import data_mesh, put_sharded
 from rdjax.models.normaliser import NormSeq
 
 
@@ -56,7 +56,7 @@ def make_steps(graphdef, tx, *, alpha: float, beta: float, mesh, rel_weight: flo
 
 
 @functools.lru_cache(maxsize=16)
-def _steps_for(graphdef, train_cfg, spe, n_epochs, alpha, beta, devices, loss_fn, dt, n_t):
+def steps_for(graphdef, train_cfg, spe, n_epochs, alpha, beta, devices, loss_fn, dt, n_t):
     """Optimiser and jitted steps, reused by later calls with the same setting (one
     compilation per shape); ``loss_fn`` is part of the key so that a replaced
     ``loss_terms`` (tests) is picked up."""
@@ -74,7 +74,7 @@ def _steps_for(graphdef, train_cfg, spe, n_epochs, alpha, beta, devices, loss_fn
 
 
 @functools.lru_cache(maxsize=16)
-def _jit_init(tx):
+def jit_init(tx):
     return jax.jit(tx.init)
 
 
@@ -87,7 +87,7 @@ def evaluate(eval_step, params, data: NormSeq, *, batch: int, mesh) -> dict:
         pad = batch - len(idx)
         sel = np.concatenate([idx, np.zeros(pad, int)])
         w = np.concatenate([np.ones(len(idx)), np.zeros(pad)]).astype(np.float32)
-        terms = eval_step(params, *_put(mesh, data.lam[sel], data.p[sel], data.U[sel], w))
+        terms = eval_step(params, *put_sharded(mesh, data.lam[sel], data.p[sel], data.U[sel], w))
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v) * len(idx)
     return {k: v / n for k, v in sums.items()}

@@ -52,12 +52,12 @@ from rdjax.io import atomic_write_text
 from rdjax.learn.augment import mix_batch, scale_batch
 from rdjax.learn.losses import loss_terms, loss_weights, seq_weights
 from rdjax.learn.optim import steps_per_epoch
-from rdjax.learn.sharding import _effective_batch, _put, data_mesh
-from rdjax.learn.steps import _jit_init, _steps_for, evaluate
+from rdjax.learn.sharding import data_mesh, effective_batch, put_sharded
+from rdjax.learn.steps import evaluate, jit_init, steps_for
 from rdjax.models.checkpoint import (
     CHECKPOINT_FORMAT,
-    _manager,
     check_config,
+    checkpoint_manager,
     model_dir,
     read_meta,
     restore_checkpoint,
@@ -234,7 +234,7 @@ def _train_epoch(ctx: _Context, st: _State, epoch: int) -> dict:
         if not full:  # a prefix from t = 0 is a valid causal example, and cheaper
             p_b, U_b = p_b[:, : ctx.n_prefix], U_b[:, : ctx.n_prefix]
         st.params, st.opt_state, terms = ctx.train_step(
-            st.params, st.opt_state, *_put(ctx.mesh, lam_b, p_b, U_b, w))
+            st.params, st.opt_state, *put_sharded(ctx.mesh, lam_b, p_b, U_b, w))
         if full:  # the reported training loss is over whole sequences
             acc = terms if acc is None else jax.tree.map(jnp.add, acc, terms)
             n_acc += 1
@@ -264,7 +264,7 @@ class _Checkpoints:
     ``ckpt_seconds`` of training."""
 
     def __init__(self, root: Path, every: float):
-        self.mngr = {w: _manager(root / w, create=True) for w in ("latest", "best")}
+        self.mngr = {w: checkpoint_manager(root / w, create=True) for w in ("latest", "best")}
         self.pending = {"latest": None, "best": None}
         self.every, self.last = every, time.perf_counter()
 
@@ -372,17 +372,17 @@ def _setup(cfg, workdir, kind, loss, n_epochs, data, cb, devices, init):
     k_init, k_shuffle, k_excite = jax.random.split(jax.random.key(t.seed), 3)
     tr_bs, tr = tr, _with_excitation(cfg, tr, k_excite, cb)
     mesh = data_mesh(devices)
-    B = _effective_batch(t.batch_size, tr.p.shape[0], mesh.devices.size)
+    B = effective_batch(t.batch_size, tr.p.shape[0], mesh.devices.size)
     spe = steps_per_epoch(tr.p.shape[0], B)
     alpha, beta = loss_weights(cfg, loss)
     graphdef, params = init_params(cfg.model, kind, key=k_init)
-    tx, sched, train_step, eval_step = _steps_for(
+    tx, sched, train_step, eval_step = steps_for(
         graphdef, dataclasses.replace(t, epochs=n_epochs), spe, n_epochs, alpha, beta,
         tuple(mesh.devices.flat), loss_terms, dt, n_t)
-    st = _initial_state(cfg, kind, loss, root, params, _jit_init(tx)(params), init=init,
+    st = _initial_state(cfg, kind, loss, root, params, jit_init(tx)(params), init=init,
                         tr_bs=tr_bs, dt=dt, n_t=n_t, hist_path=hist_path)
     if init is not None and st.start_epoch == 0:
-        st.opt_state = _jit_init(tx)(st.params)
+        st.opt_state = jit_init(tx)(st.params)
     mdir.mkdir(parents=True, exist_ok=True)
     write_model_config(mdir, kind, loss, cfg)
     _write_history(hist_path, st.history)

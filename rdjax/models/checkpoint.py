@@ -77,7 +77,7 @@ def _ocp():
     return ocp
 
 
-def _manager(path: Path, *, create: bool):
+def checkpoint_manager(path: Path, *, create: bool):
     ocp = _ocp()
     opts = ocp.CheckpointManagerOptions(
         max_to_keep=1, create=create, enable_async_checkpointing=False
@@ -119,7 +119,7 @@ def save_model(model_dir, step: int, params, meta: dict) -> Path:
     kernel operator).  Returns the checkpoint root."""
     root = Path(model_dir) / "checkpoints"
     for which in ("best", "latest"):
-        mngr = _manager(root / which, create=True)
+        mngr = checkpoint_manager(root / which, create=True)
         save_checkpoint(mngr, step, params, np.zeros(1), meta)
         mngr.close()
     return root
@@ -176,7 +176,7 @@ def read_meta(root: Path, which: str) -> tuple[dict, int] | None:
         return None
     ocp = _ocp()
     try:
-        mngr = _manager(d, create=False)
+        mngr = checkpoint_manager(d, create=False)
         step = mngr.latest_step()
         if step is None:
             return None
@@ -227,7 +227,8 @@ def restore_checkpoint(root: Path, which: str, *, opt_template=None, template=No
         items["opt_state"] = ocp.args.StandardRestore(abstract_opt)
     bad = f"checkpoint {root / which} does not match its model or is corrupt"
     try:
-        r = _manager(root / which, create=False).restore(step, args=ocp.args.Composite(**items))
+        mngr = checkpoint_manager(root / which, create=False)
+        r = mngr.restore(step, args=ocp.args.Composite(**items))
     except Exception as e:
         raise UserError(f"{bad}: {_one_line(e)}") from None
     params = _state_from_pure(template, r["params"], bad)

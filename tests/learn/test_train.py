@@ -29,8 +29,8 @@ from rdjax.learn.steps import make_steps
 from rdjax.learn.supervised import train_model
 from rdjax.models.checkpoint import (
     CHECKPOINT_FORMAT,
-    _manager,
     check_config,
+    checkpoint_manager,
     find_checkpoint_root,
     model_dir,
     read_meta,
@@ -363,7 +363,7 @@ def test_checkpoint_round_trip(tmp_path):
     meta = {"format": CHECKPOINT_FORMAT, "model": "deeponet-lstm", "loss": "mse", "epoch": 5,
             "step": 17, "normaliser": nrm.to_json(), "config": to_dict(cfg)}
     root = tmp_path / "checkpoints"
-    mngr = _manager(root / "best", create=True)
+    mngr = checkpoint_manager(root / "best", create=True)
     save_checkpoint(mngr, 5, params, opt, meta)
     mngr.close()
     r = restore_checkpoint(root, "best", opt_template=opt)
