@@ -21,7 +21,7 @@ from rdjax.errors import UserError
 # each exposes ``register(subparsers)``, in the order of the pipeline
 _STAGE_MODULES = ("rdjax.cli.simulate", "rdjax.cli.data", "rdjax.cli.train", "rdjax.cli.eval",
                   "rdjax.cli.finetune", "rdjax.cli.kernel_op", "rdjax.cli.robust",
-                  "rdjax.cli.dagger")
+                  "rdjax.cli.dagger", "rdjax.cli.reproduce")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -38,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     for mod in _STAGE_MODULES:
         importlib.import_module(mod).register(sub)
+    # reproduce runs the other commands: it is handed this module's main (no import cycle)
+    sub.choices["reproduce"].set_defaults(run_command=main)
     return ap
 
 

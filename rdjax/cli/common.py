@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rdjax.config import PRESETS, default_workdir
+from rdjax.config import PRESETS, Config, apply_overrides, default_workdir, load_config, parse_set
 from rdjax.errors import UserError
 from rdjax.io import atomic_write_json, load_npy
 from rdjax.numerics.families import chebyshev_lam, sine_series
@@ -22,15 +22,38 @@ from rdjax.numerics.grid import Grid, lagrange_matrix
 
 def config_help() -> str:
     """The --config help text of every command."""
-    return "config preset: " + ", ".join(
+    return ("config preset (" + ", ".join(
         f"{n} (default)" if n == "quick" else n for n in sorted(PRESETS))
+        + ") or a .toml / .json config file (docs/cli.md, 'Configs')")
 
 
-def add_run_args(parser, *, workdir: bool = True) -> None:
-    """The --config (and --workdir) options every stage command shares."""
-    parser.add_argument("--config", default="quick", help=config_help())
+def add_run_args(parser, *, workdir: bool = True, required: bool = False) -> None:
+    """The --config, --set (and --workdir) options every stage command shares."""
+    parser.add_argument("--config", default=None if required else "quick",
+                        required=required, metavar="NAME|FILE", help=config_help())
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="change one config field (typed by the field), e.g. --set "
+                        "train.lr=3e-4; repeatable, applied after --config")
     if workdir:
         parser.add_argument("--workdir", default=None, help="run folder (default runs/<config>)")
+
+
+def config_of(args, flags: dict[str, str] | None = None) -> Config:
+    """The run's config: --config (a preset or a file), then each --set, then the command's own
+    flags that set a field (``flags``: argument name -> "section.field"; a flag left at None is
+    not given). A bad flag value is reported under the flag's name (--w-sup, not
+    finetune.w_sup); the checks are the config's own (rdjax.config)."""
+    cfg = apply_overrides(load_config(args.config), parse_set(args.set))
+    given = {f: getattr(args, a) for a, f in (flags or {}).items() if getattr(args, a) is not None}
+    if not given:
+        return cfg
+    try:
+        return apply_overrides(cfg, given, what="option")
+    except UserError as e:
+        msg = str(e).replace("option: ", "")
+        for a, f in flags.items():
+            msg = re.sub(rf"(?<![\w.]){re.escape(f)}\b", "--" + a.replace("_", "-"), msg)
+        raise UserError(msg) from None
 
 
 def finite_float(s: str) -> float:

@@ -6,17 +6,19 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from rdjax.cli.common import add_run_args, refuse_overwrite, workdir_of
-from rdjax.config import DaggerConfig, get_config, replace
+from rdjax.cli.common import add_run_args, config_of, refuse_overwrite, workdir_of
+from rdjax.config import DaggerConfig
 from rdjax.errors import UserError
 from rdjax.learn.dagger import dagger
 from rdjax.models.controller import load_neural_controller
 
+# the flags that set a config field (the rest: --set dagger.FIELD=VALUE)
+FLAGS = {"rounds": "dagger.rounds", "epochs": "dagger.epochs", "lr": "dagger.lr",
+         "cl_cases": "dagger.cl_cases", "scale_max": "train.scale_max"}
+
 
 def cmd_dagger(args) -> None:
-    cfg = get_config(args.config)
-    if args.scale_max is not None:  # amplitude augmentation of the rounds' training
-        cfg = replace(cfg, train=replace(cfg.train, scale_max=args.scale_max))
+    cfg = config_of(args, FLAGS)
     workdir = workdir_of(args, cfg)
     src = Path(args.source or workdir / "models" / "deeponet-lstm-mod")
     if args.out is None:  # named after the source's kind (deeponet-lstm or deeponet-lti)
@@ -29,8 +31,7 @@ def cmd_dagger(args) -> None:
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "
                         f"{args.config} --workdir {workdir}` first")
-    dc = DaggerConfig(rounds=args.rounds, epochs=args.epochs, lr=args.lr,
-                      cl_cases=args.cl_cases)
+    dc = cfg.dagger
     rec = dagger(cfg, workdir=workdir, source=src, out=out, dc=dc,
                  log=lambda s: print(s, file=sys.stderr, flush=True))
     r0, rb = rec["rounds"][0], rec["rounds"][rec["best_round"]]
@@ -57,11 +58,11 @@ def register(subparsers) -> None:
     p.add_argument("--out", default=None,
                    help="output model (default <workdir>/models/<kind>-dagger, kind the "
                    "source's: deeponet-lstm or deeponet-lti)")
-    p.add_argument("--rounds", type=int, default=d.rounds, help=f"default {d.rounds}")
-    p.add_argument("--epochs", type=int, default=d.epochs,
+    p.add_argument("--rounds", type=int, default=None, help=f"default {d.rounds}")
+    p.add_argument("--epochs", type=int, default=None,
                    help=f"training epochs per round (default {d.epochs})")
-    p.add_argument("--lr", type=float, default=d.lr, help=f"peak learning rate (default {d.lr})")
-    p.add_argument("--cl-cases", type=int, default=d.cl_cases,
+    p.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default {d.lr})")
+    p.add_argument("--cl-cases", type=int, default=None,
                    help=f"validation closed loops for the selection (default {d.cl_cases})")
     p.add_argument("--scale-max", type=float, default=None,
                    help="scale each training sequence by c, log c ~ U[-log S, log S] (exact: "

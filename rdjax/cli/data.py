@@ -1,4 +1,4 @@
-"""CLI of the data stage: ``rdjax data --config {quick,paper,tiny} [--seed S] [--workdir DIR]``."""
+"""CLI of the data stage: ``rdjax data --config NAME|FILE [--set F=V] [--seed S] [--workdir D]``."""
 
 from __future__ import annotations
 
@@ -6,8 +6,7 @@ import os
 import re
 import sys
 
-from rdjax.cli.common import workdir_of
-from rdjax.config import PRESETS, get_config, replace
+from rdjax.cli.common import add_run_args, config_of, workdir_of
 from rdjax.data.devices import cpu_pool_env
 from rdjax.data.generate import make_dataset, summary_lines
 from rdjax.errors import UserError
@@ -48,11 +47,7 @@ def cmd_data(args) -> None:
             jax.distributed.initialize()
         except Exception as e:  # any failure to join the cluster is reported as one line
             raise UserError(f"jax.distributed.initialize() failed: {e}".splitlines()[0]) from None
-    cfg = get_config(args.config)
-    if args.chunk_lam is not None:
-        if args.chunk_lam < 1:
-            raise UserError(f"--chunk-lam must be >= 1, got {args.chunk_lam}")
-        cfg = replace(cfg, data=replace(cfg.data, chunk_lam=args.chunk_lam))
+    cfg = config_of(args, {"chunk_lam": "data.chunk_lam"})
     seed = cfg.seed if args.seed is None else args.seed
     workdir = workdir_of(args, cfg)
     if (workdir / "data").exists() and not (workdir / "data").is_dir():
@@ -90,8 +85,7 @@ def register(subparsers) -> None:
             "Resumes an interrupted run; a complete, matching data set is kept."
         ),
     )
-    p.add_argument("--config", required=True, metavar="NAME",
-                   help=f"preset: {', '.join(sorted(PRESETS))}")
+    add_run_args(p, workdir=False, required=True)
     p.add_argument("--seed", type=_seed, default=None,
                    help="generating seed (default: the config's seed)")
     p.add_argument("--workdir", default=None, metavar="DIR",

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import sys
 
-from rdjax.cli.common import add_run_args, workdir_of
-from rdjax.config import get_config
+from rdjax.cli.common import add_run_args, config_of, workdir_of
 from rdjax.eval.report import run_eval, stats_markdown, table_markdown
 
 
 def cmd_eval(args) -> None:
-    cfg = get_config(args.config)
+    cfg = config_of(args)
     workdir = workdir_of(args, cfg)
     res = run_eval(cfg, workdir, args.checkpoint, test_split=not args.no_test_split,
                    log=lambda s: print(s, file=sys.stderr))

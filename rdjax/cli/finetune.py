@@ -13,12 +13,12 @@ import numpy as np
 
 from rdjax.cli.common import (
     add_run_args,
-    config_from_flags,
+    config_of,
     float_list,
     refuse_overwrite,
     workdir_of,
 )
-from rdjax.config import IMIT, TAIL_REF, FinetuneConfig, get_config
+from rdjax.config import IMIT, TAIL_REF, FinetuneConfig
 from rdjax.data.sampling import initial_condition, sim_config
 from rdjax.data.sequences import subsample, target_options
 from rdjax.data.store import load_split
@@ -40,14 +40,22 @@ from rdjax.models.registry import min_decay_of_rate
 VAL_SEED = 1_000_003  # the single-mode validation cases' seed, independent of --seed
 
 
+# the flags that set a finetune field (the rest: --set finetune.FIELD=VALUE)
+OBJECTIVE_FLAGS = {f: f"finetune.{f}" for f in (
+    "n_val", "val_single_mode", "w_imit", "imit", "w_track", "w_tail", "tail_ref", "tail_from",
+    "w_effort", "w_sup")}
+FLAGS = {**OBJECTIVE_FLAGS, **{f: f"finetune.{f}" for f in (
+    "steps", "batch", "lr", "lr_decay_scale", "T", "detach_plant", "single_mode", "nu_range",
+    "seed")}}
+
+
 def cmd_finetune(args) -> None:
-    cfg = get_config(args.config)
+    # every option is a config field, checked by the config before anything is loaded
+    cfg = config_of(args, FLAGS)
+    fc = cfg.finetune
     workdir = workdir_of(args, cfg)
-    # every option is checked here, by the config it sets, before anything is loaded
-    fc = _objective_config(args, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                           detach_plant=args.detach_plant, lr_decay_scale=args.lr_decay_scale)
-    T = min(1.0, cfg.data.T) if args.T is None else args.T
-    if not (0 < T <= cfg.data.T):
+    T = min(1.0, cfg.data.T) if fc.T is None else fc.T
+    if T > cfg.data.T:
         raise UserError(f"--T must be in (0, {cfg.data.T}], got {T}")
     src = _source(args, workdir)
     loaded = load_neural_controller(src, kind="neural")
@@ -59,9 +67,9 @@ def cmd_finetune(args) -> None:
         raise UserError(f"--T {T} is not a whole number of control periods "
                         f"({loaded.dt_sample:g} s)")
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
-    lam_t, u0_t, keep = _training_cases(args, tr, cfg.data)
-    lam_v, u0_v, n_val = _validation_cases(args, cfg.data, va)
-    loaded, projected = _projected(args, loaded)
+    lam_t, u0_t, keep = _training_cases(fc, tr, cfg.data)
+    lam_v, u0_v, n_val = _validation_cases(fc, cfg.data, va)
+    loaded, projected = _projected(args.lti_min_rate, fc.lr_decay_scale, loaded)
     fc = replace(fc, n_val=lam_v.shape[0], val_every=max(1, min(fc.val_every, fc.steps)))
     sup_data = None
     if fc.w_sup > 0:
@@ -88,7 +96,7 @@ def cmd_finetune(args) -> None:
         raise UserError(f"{e}; stopped, and wrote the best network so far (validation at step "
                         f"{k}) to {out}") from None
     write(net, hist)
-    print(f"fine-tuned {args.steps} steps in {sec:.0f} s; best validation objective "
+    print(f"fine-tuned {fc.steps} steps in {sec:.0f} s; best validation objective "
           f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
 
 
@@ -100,62 +108,50 @@ def _source(args, workdir: Path) -> Path:
     return src if src.is_dir() else workdir / "models" / "deeponet-lstm-mod"
 
 
-def _training_cases(args, tr, d):
+def _training_cases(fc, tr, d):
     """(lams, sine coefficients, mask of the split's cases kept): the training split within
-    --nu-range, plus --single-mode x as many single-mode cases."""
+    finetune.nu_range, plus finetune.single_mode x as many single-mode cases."""
     lam_t, u0_t = tr.lam, tr.u0_coeffs
     keep = np.ones(lam_t.shape[0], bool)
-    if args.nu_range is not None:
-        lo, hi = args.nu_range
-        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-            raise UserError(f"--nu-range needs LO < HI, got {lo} {hi}")
+    if fc.nu_range is not None:
+        lo, hi = fc.nu_range
         keep = (tr.nu >= lo) & (tr.nu <= hi)
-        if keep.sum() < args.batch:
+        if keep.sum() < fc.batch:
             raise UserError(f"--nu-range {lo:g} {hi:g} leaves {int(keep.sum())} training "
-                            f"cases, fewer than --batch {args.batch}")
+                            f"cases, fewer than --batch {fc.batch}")
         lam_t, u0_t = lam_t[keep], u0_t[keep]
-    if args.single_mode:
-        lam_1, u0_1 = single_mode_cases(lam_t, u0_t, args.single_mode,
-                                        decay=d.ic_decay, seed=args.seed)
+    if fc.single_mode:
+        lam_1, u0_1 = single_mode_cases(lam_t, u0_t, fc.single_mode,
+                                        decay=d.ic_decay, seed=fc.seed)
         lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
-    if lam_t.shape[0] < args.batch or (args.w_sup > 0 and int(keep.sum()) < args.batch):
-        raise UserError(f"--batch {args.batch} exceeds the {int(keep.sum())} training cases")
+    if lam_t.shape[0] < fc.batch or (fc.w_sup > 0 and int(keep.sum()) < fc.batch):
+        raise UserError(f"--batch {fc.batch} exceeds the {int(keep.sum())} training cases")
     return lam_t, u0_t, keep
 
 
-def _projected(args, loaded):
+def _projected(lti_min_rate, lr_decay_scale, loaded):
     """(the model, whether it was projected onto --lti-min-rate's decay floor)."""
-    if loaded.kind.value != "deeponet-lti" and (args.lr_decay_scale != 1.0
-                                                  or args.lti_min_rate is not None):
+    if loaded.kind.value != "deeponet-lti" and (lr_decay_scale != 1.0
+                                                  or lti_min_rate is not None):
         raise UserError("--lr-decay-scale and --lti-min-rate apply to a deeponet-lti model "
                         f"(its filter bank), not {loaded.kind.value}")
-    if args.lti_min_rate is None:
+    if lti_min_rate is None:
         return loaded, False
-    return project_decay_floor(loaded, min_decay_of_rate(args.lti_min_rate,
+    return project_decay_floor(loaded, min_decay_of_rate(lti_min_rate,
                                                          loaded.dt_sample)), True
 
 
-def _objective_config(args, **kw):
-    """The FinetuneConfig of the objective options plus ``kw``, checked by the config itself
-    (an error names the flag: finetune.w_sup -> --w-sup)."""
-    return config_from_flags(FinetuneConfig, "finetune", w_imit=args.w_imit, imit=args.imit,
-                             w_track=args.w_track, w_tail=args.w_tail, w_effort=args.w_effort,
-                             w_sup=args.w_sup, tail_ref=args.tail_ref, tail_from=args.tail_from,
-                             **kw)
-
-
-def _validation_cases(args, d, va):
-    """(lams, sine coefficients, n_val): the first n_val val cases (--n-val; by default 32, or
-    the whole split where it is smaller), plus --val-single-mode x as many single-mode ones (a
-    fixed seed: every run selects on the same cases)."""
-
+def _validation_cases(fc, d, va):
+    """(lams, sine coefficients, n_val): the first finetune.n_val val cases (at most the
+    whole split), plus finetune.val_single_mode x as many single-mode ones (a fixed seed: every
+    run selects on the same cases)."""
     n = va.lam.shape[0]
-    n_val = min(32, n) if args.n_val is None else args.n_val
-    if not 1 <= n_val <= n:
+    n_val = min(fc.n_val, n) if fc.n_val == FinetuneConfig.n_val else fc.n_val
+    if n_val > n:
         raise UserError(f"--n-val must be in [1, {n}] (the validation split), got {n_val}")
     lam_v, u0_v = va.lam[:n_val], va.u0_coeffs[:n_val]
-    if args.val_single_mode:
-        lam_1, u0_1 = single_mode_cases(lam_v, u0_v, args.val_single_mode,
+    if fc.val_single_mode:
+        lam_1, u0_1 = single_mode_cases(lam_v, u0_v, fc.val_single_mode,
                                         decay=d.ic_decay, seed=VAL_SEED)
         lam_v, u0_v = np.concatenate([lam_v, lam_1]), np.concatenate([u0_v, u0_1])
     return lam_v, u0_v, n_val
@@ -170,7 +166,7 @@ def _sequences(loaded, d, split, rows):
 
 
 def cmd_blend(args) -> None:
-    cfg = get_config(args.config)
+    cfg = config_of(args, OBJECTIVE_FLAGS)
     workdir = workdir_of(args, cfg)
     out = Path(args.out)
     refuse_overwrite(out, args.overwrite)
@@ -189,8 +185,8 @@ def cmd_blend(args) -> None:
     d = cfg.data
     sim = sim_config(d)
     va = load_split(workdir, cfg, "val")
-    lam_v, u0_v, n_val = _validation_cases(args, d, va)
-    fc = _objective_config(args, n_val=lam_v.shape[0])
+    lam_v, u0_v, n_val = _validation_cases(cfg.finetune, d, va)
+    fc = replace(cfg.finetune, n_val=lam_v.shape[0])
     validate = make_validator(a, (lam_v, np.asarray(initial_condition(u0_v, sim.x))), sim=sim,
                               fc=fc, sup_val=_sequences(a, d, va, n_val)
                               if fc.w_sup > 0 else None)
@@ -218,35 +214,35 @@ def cmd_blend(args) -> None:
 def _add_objective_args(p) -> None:
     """The objective's options, shared by finetune and blend."""
     p.add_argument("--n-val", type=int, default=None,
-                   help="validation closed loops (default 32, or the whole validation split "
-                   "where it is smaller)")
-    p.add_argument("--val-single-mode", type=float, default=0.0, metavar="F",
+                   help=f"validation closed loops (default {FinetuneConfig.n_val}, or the whole "
+                   "validation split where it is smaller)")
+    p.add_argument("--val-single-mode", type=float, default=None, metavar="F",
                    help="add F x --n-val single-mode cases (as --single-mode, from the val "
                    "split's lams, a fixed seed) to the validation set that picks the best "
                    "checkpoint (default 0)")
-    p.add_argument("--w-imit", type=float, default=FinetuneConfig.w_imit,
+    p.add_argument("--w-imit", type=float, default=None,
                    help=f"weight of the closed-loop imitation term I(E_U) against the backstepping "
                    f"run (default {FinetuneConfig.w_imit})")
-    p.add_argument("--imit", choices=IMIT, default=FinetuneConfig.imit,
+    p.add_argument("--imit", choices=IMIT, default=None,
                    help="imitation term per closed loop: sq = E_U^2 (default; led by the worst "
                    "cases), abs = E_U, log = log10 E_U^2 (led by the typical case)")
-    p.add_argument("--w-track", type=float, default=FinetuneConfig.w_track,
+    p.add_argument("--w-track", type=float, default=None,
                    help=f"weight of the on-policy expert term, U against the backstepping law "
                    f"on the network's own observer state (default {FinetuneConfig.w_track})")
-    p.add_argument("--w-tail", type=float, default=FinetuneConfig.w_tail,
+    p.add_argument("--w-tail", type=float, default=None,
                    help=f"weight of the log late-state penalty (default {FinetuneConfig.w_tail}; "
                    "0: closed-loop imitation only)")
-    p.add_argument("--tail-ref", choices=TAIL_REF, default=FinetuneConfig.tail_ref,
+    p.add_argument("--tail-ref", choices=TAIL_REF, default=None,
                    help="late state energy against: total = all of backstepping's energy "
                    "(log, pushes without end), bs = backstepping's own late energy, "
                    "log10(ratio + 1) (no push below backstepping's final state)")
-    p.add_argument("--tail-from", type=float, default=FinetuneConfig.tail_from, metavar="F",
+    p.add_argument("--tail-from", type=float, default=None, metavar="F",
                    help="the late window is [F T, T] (default 0.5; its energy is mostly that "
                    "at F T, so a larger F weighs the slowest closed-loop modes, which set "
                    "norm u(T))")
-    p.add_argument("--w-effort", type=float, default=FinetuneConfig.w_effort,
+    p.add_argument("--w-effort", type=float, default=None,
                    help=f"weight of the control-effort term (default {FinetuneConfig.w_effort})")
-    p.add_argument("--w-sup", type=float, default=FinetuneConfig.w_sup,
+    p.add_argument("--w-sup", type=float, default=None,
                    help="weight of the supervised term I(E_tf): the network fed the recorded "
                    "p of --batch training sequences (teacher-forced) against their U; keeps "
                    f"the supervised fit (default {FinetuneConfig.w_sup})")
@@ -270,11 +266,13 @@ def register(subparsers) -> None:
     p.add_argument("--out", default=None,
                    help="output model (default <workdir>/models/<kind>-finetuned, kind the "
                    "source's: deeponet-lstm or deeponet-lti)")
-    p.add_argument("--steps", type=int, default=200, help="optimiser steps (default 200)")
-    p.add_argument("--batch", type=int, default=8, help="closed loops per step (default 8)")
-    p.add_argument("--lr", type=float, default=3e-5,
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"optimiser steps (default {FinetuneConfig.steps})")
+    p.add_argument("--batch", type=int, default=None,
+                   help=f"closed loops per step (default {FinetuneConfig.batch})")
+    p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate (default 3e-5; 2e-4 destabilised the quick model)")
-    p.add_argument("--lr-decay-scale", type=float, default=1.0, metavar="S",
+    p.add_argument("--lr-decay-scale", type=float, default=None, metavar="S",
                    help="deeponet-lti: the filter bank's log decay rates step at S x --lr "
                    "(default 1; a log-rate moves a pole's decay by the fraction lr per step, "
                    "too little for fine-tuning to move the slow closed-loop modes)")
@@ -286,17 +284,17 @@ def register(subparsers) -> None:
                    help="horizon of the training closed loops in s (default 1, or the data "
                    "horizon where that is shorter; truncation bounds cost and memory)")
     _add_objective_args(p)
-    p.add_argument("--detach-plant", action="store_true",
+    p.add_argument("--detach-plant", action="store_true", default=None,
                    help="no gradient through the plant: the network sees stop_gradient(p) "
                    "(with --w-imit 0 --w-track 1: DAgger on the network's own closed loop)")
-    p.add_argument("--single-mode", type=float, default=0.0, metavar="F",
+    p.add_argument("--single-mode", type=float, default=None, metavar="F",
                    help="add F x N training cases whose u0 is a single sine mode of the same "
                    "norm (a random training lam; mode k with probability ~ k^-ic_decay): the "
                    "mixtures of the data alone let mode errors cancel (default 0)")
     p.add_argument("--nu-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="train on the training-split cases with nu in [LO, HI] only "
                    "(validation keeps the whole split)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="default finetune.seed (0)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_finetune)
 

@@ -12,8 +12,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rdjax.cli.common import add_run_args, refuse_overwrite, workdir_of
-from rdjax.config import get_config
+from rdjax.cli.common import add_run_args, config_of, refuse_overwrite, workdir_of
 from rdjax.data.store import load_split
 from rdjax.errors import UserError
 from rdjax.io import atomic_dir
@@ -22,7 +21,7 @@ from rdjax.models.kernel_operator import DIRNAME, save_kernel_operator
 
 
 def cmd_kernel_operator(args) -> None:
-    cfg = get_config(args.config)
+    cfg = config_of(args)
     workdir = workdir_of(args, cfg)
     out = Path(args.out or workdir / "models" / DIRNAME)
     if args.epochs is not None and args.epochs < 1:

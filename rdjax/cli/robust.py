@@ -6,8 +6,7 @@ from __future__ import annotations
 import sys
 import time
 
-from rdjax.cli.common import add_run_args, workdir_of
-from rdjax.config import get_config
+from rdjax.cli.common import add_run_args, config_of, workdir_of
 from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
 from rdjax.eval import plots
@@ -19,7 +18,7 @@ MARK = "<!-- robustness -->"
 
 
 def cmd_robustness(args) -> None:
-    cfg = get_config(args.config)
+    cfg = config_of(args)
     workdir = workdir_of(args, cfg)
     if not args.T > 0:
         raise UserError(f"--T must be > 0, got {args.T}")

@@ -6,8 +6,8 @@ from __future__ import annotations
 import json
 import sys
 
-from rdjax.cli.common import add_run_args, config_from_flags, workdir_of
-from rdjax.config import get_config, replace
+from rdjax.cli.common import add_run_args, config_of, workdir_of
+from rdjax.config import replace
 from rdjax.errors import UserError
 from rdjax.eval.plots import plot_history
 from rdjax.learn.supervised import train_model
@@ -34,8 +34,8 @@ def register(subparsers) -> None:
                    help="deeponet-lstm (default), deeponet-lti (lam-conditioned linear "
                    "time-invariant memory, rdjax.models.networks.DeepONetLTI) or deeponet "
                    "(memoryless ablation)")
-    p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
-    p.add_argument("--lr", type=float, default=None, help="override train.lr (peak)")
+    p.add_argument("--epochs", type=int, default=None, help="set train.epochs")
+    p.add_argument("--lr", type=float, default=None, help="set train.lr (peak)")
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="start from the weights and normaliser scales of a trained model with "
                    "the same network config (e.g. a 1 ms model for the 0.5 ms config) instead "
@@ -69,31 +69,24 @@ def register(subparsers) -> None:
 
 
 def cmd_model_info(args) -> None:
-    cfg = get_config(args.config)
+    cfg = config_of(args)
     print(json.dumps(param_counts(cfg.model, model_kind(args.model))))
 
 
+# the flags that set a config field (the rest of the config: --set SECTION.FIELD=VALUE)
+FLAGS = {"epochs": "train.epochs", "lr": "train.lr", "lead": "train.lead",
+         "late_rate": "train.late_rate", "lti_first_weight": "model.lti_first_weight"}
+
+
 def cmd_train(args) -> None:
-    cfg = get_config(args.config)
-    if args.epochs is not None and args.epochs < 1:
-        raise UserError(f"--epochs must be >= 1, got {args.epochs}")
-    # each flag sets a config field; the config's own construction checks it (rdjax.config)
-    over = {k: v for k in ("lr", "lead", "late_rate") if (v := getattr(args, k)) is not None}
-    if over:
-        cfg = replace(cfg, train=config_from_flags(lambda **kw: replace(cfg.train, **kw),
-                                                   "train", **over))
-    model = {}
+    cfg = config_of(args, FLAGS)
     if args.lti_min_rate is not None:
-        model["lti_min_decay"] = min_decay_of_rate(args.lti_min_rate,
-                                                   cfg.train.stride * cfg.data.dt_sample)
-    if args.lti_first_weight is not None:
-        model["lti_first_weight"] = args.lti_first_weight
-    if model and args.model != "deeponet-lti":
+        cfg = replace(cfg, model=replace(cfg.model, lti_min_decay=min_decay_of_rate(
+            args.lti_min_rate, cfg.train.stride * cfg.data.dt_sample)))
+    if args.model != "deeponet-lti" and (args.lti_min_rate is not None
+                                         or args.lti_first_weight is not None):
         flag = "--lti-min-rate" if args.lti_min_rate is not None else "--lti-first-weight"
         raise UserError(f"{flag} applies to --model deeponet-lti only")
-    if model:
-        cfg = replace(cfg, model=config_from_flags(lambda **kw: replace(cfg.model, **kw),
-                                                   "model", **model))
     workdir = workdir_of(args, cfg)
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "
@@ -104,8 +97,7 @@ def cmd_train(args) -> None:
     bar = _ProgressBar(enabled=not args.no_progress)
     try:
         res = train_model(
-            cfg, workdir=workdir, kind=args.model, loss=args.loss, epochs=args.epochs,
-            callback=bar, init=init,
+            cfg, workdir=workdir, kind=args.model, loss=args.loss, callback=bar, init=init,
         )
     finally:
         bar.close()
@@ -117,7 +109,7 @@ def cmd_train(args) -> None:
         msg = f"already trained to epoch {res.epochs_done}"
     else:
         msg = f"epochs {res.resumed_from + 1}-{res.epochs_done} in {res.seconds:.0f} s"
-    what = ("closed-loop validation score" if get_config(args.config).train.cl_val_every > 0
+    what = ("closed-loop validation score" if cfg.train.cl_val_every > 0
             else "validation loss")
     print(f"{res.model_dir}: {msg}; best {what} {res.best_val:.4g} at epoch "
           f"{res.best_epoch} ({res.n_params} parameters)")

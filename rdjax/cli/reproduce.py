@@ -1,0 +1,256 @@
+"""`rdjax reproduce NAME`: rebuild a blessed model from nothing by its recipe, and compare.
+
+A recipe (``rdjax/cli/recipes/<NAME>.toml``) is the config preset and the list of rdjax
+commands that made the model: data, every training and fine-tuning stage, the evaluation.
+Each stage after ``data`` runs in its own folder ``<workdir>/<stage>`` (``data`` linked to the
+shared data set), so a stage that continues another names it as ``{stage}``; its config
+fields are set with ``--set`` (or a ``[stage.set]`` table), never with a hidden default.
+
+The run records each finished stage in ``<workdir>/reproduce.json``; run again, it skips
+them and resumes the unfinished one (training resumes from its latest checkpoint).  At the
+end the evaluation's Table 1 and test split are checked against the recipe's targets and set
+beside the committed model's card (``pretrained/index.json``).
+
+``--tiny`` runs the same stages on the ``tiny`` config with the recipe's ``[tiny]`` settings
+(a few epochs and steps): the check that the recipe runs, in the test suite.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from rdjax.errors import UserError
+from rdjax.io import atomic_write_json, atomic_write_text
+from rdjax.models.checkpoint import pretrained_index
+
+RECIPES = "rdjax.cli.recipes"
+STATE = "reproduce.json"
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    argv: tuple[str, ...]  # the rdjax command, placeholders filled, without --config/--workdir
+
+    def command(self, config: str, workdir: Path, sets: list[str]) -> list[str]:
+        """The full argv: the stage's command in its own folder under ``config``, then
+        ``sets`` (the tiny scale's settings) after the stage's own ``--set``s."""
+        extra = [a for s in sets for a in ("--set", s)]
+        return [*self.argv, "--config", config, "--workdir", str(workdir), *extra]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    about: str
+    config: str
+    result: str  # the rebuilt model, relative to the workdir
+    stages: tuple[Stage, ...]
+    targets: dict
+    tiny_sets: tuple[str, ...]
+
+
+def recipe_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files(RECIPES).iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def _text(v) -> str:
+    """A TOML value as the text of --set SECTION.FIELD=VALUE."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return ",".join(_text(x) for x in v)
+    return str(v)
+
+
+def _sets(table: dict) -> list[str]:
+    """``{"finetune": {"steps": 1500}}`` -> ``["finetune.steps=1500"]``."""
+    return [f"{sec}.{k}={_text(v)}" for sec, fields in table.items() for k, v in fields.items()]
+
+
+def load_recipe(name: str, workdir: Path) -> Recipe:
+    """The recipe ``name`` with its ``{stage}`` placeholders pointing into ``workdir``."""
+    if name not in recipe_names():
+        raise UserError(f"no recipe {name!r}; recipes: {', '.join(recipe_names())}")
+    d = tomllib.loads(resources.files(RECIPES).joinpath(f"{name}.toml").read_text())
+    names = [s["name"] for s in d["stage"]]
+    where = {n: str(workdir if n == "data" else workdir / n) for n in names}
+    stages = []
+    for s in d["stage"]:
+        argv = [a.format(**where) for a in shlex.split(s["run"])]
+        argv += [a for item in _sets(s.get("set", {})) for a in ("--set", item)]
+        stages.append(Stage(s["name"], tuple(argv)))
+    return Recipe(name=name, about=d["about"], config=d["config"],
+                  result=d["result"].format(**where), stages=tuple(stages),
+                  targets=d.get("targets", {}), tiny_sets=tuple(_sets(d.get("tiny", {}))))
+
+
+def _read_state(path: Path, key: dict) -> dict:
+    if not path.is_file():
+        return {**key, "stages": {}}
+    st = json.loads(path.read_text())
+    for k, v in key.items():
+        if st.get(k) != v:
+            raise UserError(f"{path.parent} holds a reproduce run with {k}={st.get(k)!r}, not "
+                            f"{v!r}; use another --workdir")
+    return st
+
+
+def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
+    """Run every unfinished stage of ``rec`` with ``run(argv) -> exit code``; return the state
+    (per stage: argv and seconds)."""
+    config = "tiny" if tiny else rec.config
+    sets = list(rec.tiny_sets) if tiny else []
+    workdir.mkdir(parents=True, exist_ok=True)
+    state_path = workdir / STATE
+    state = _read_state(state_path, {"recipe": rec.name, "config": config})
+    for i, stage in enumerate(rec.stages, 1):
+        wd = workdir if stage.name == "data" else workdir / stage.name
+        argv = stage.command(config, wd, sets)
+        if stage.name in state["stages"]:
+            log(f"[{i}/{len(rec.stages)}] {stage.name}: done before "
+                f"({state['stages'][stage.name]['seconds']:.0f} s)")
+            continue
+        if stage.name != "data":
+            wd.mkdir(parents=True, exist_ok=True)
+            link = wd / "data"
+            if not link.exists():
+                os.symlink(os.path.relpath(workdir / "data", wd), link)
+        log(f"[{i}/{len(rec.stages)}] {stage.name}: rdjax {shlex.join(argv)}")
+        t0 = time.perf_counter()
+        code = run(argv)
+        if code == 130:
+            raise KeyboardInterrupt
+        if code != 0:
+            raise UserError(f"stage {stage.name} failed (exit {code}); fix it and rerun: the "
+                            f"finished stages are kept")
+        state["stages"][stage.name] = {"argv": argv, "seconds": time.perf_counter() - t0}
+        atomic_write_json(state_path, state)
+    return state
+
+
+def _row(rows, role, nu):
+    for r in rows:
+        if r["controller"] == role and abs(r["nu"] - nu) < 1e-9:
+            return r
+    raise UserError(f"the evaluation has no {role} row at nu = {nu}")
+
+
+def check_targets(rows: list[dict], stats: dict, targets: dict) -> list[tuple[str, bool]]:
+    """(what, met) for each target of the recipe, on the evaluation's Table 1 and test split."""
+    role = targets["role"]
+    out = []
+    nus = sorted({r["nu"] for r in rows})
+    for nu in nus:
+        r = _row(rows, role, nu)
+        out.append((f"nu {nu:g}: norm u(T) {r['l2T']:.3g} <= {targets['norm_uT']:g}",
+                    r["l2T"] <= targets["norm_uT"]))
+        out.append((f"nu {nu:g}: E_u {r['E_u']:.3g}, E_U {r['E_U']:.3g} <= {targets['E_U']:g}",
+                    max(r["E_u"], r["E_U"]) <= targets["E_U"]))
+    s = stats[role]
+    if "test_E_U_median" in targets:
+        lim = targets["test_E_U_median"]
+        out.append((f"test split: median E_U {s['E_U_median']:.3g} <= {lim:g}",
+                    s["E_U_median"] <= lim))
+    if "test_stabilised" in targets:
+        out.append((f"test split: stabilised {100 * s['frac_stabilised']:.1f} % >= "
+                    f"{100 * targets['test_stabilised']:g} %",
+                    s["frac_stabilised"] >= targets["test_stabilised"]))
+    vs = targets.get("versus")
+    if vs:
+        for nu in nus:
+            r, b = _row(rows, role, nu), _row(rows, vs["role"], nu)
+            k = vs["norm_uT_ratio"]
+            out.append((f"nu {nu:g}: norm u(T) {r['l2T']:.3g} <= {k:g} x {vs['role']}'s "
+                        f"{b['l2T']:.3g}", r["l2T"] <= k * b["l2T"]))
+            out.append((f"nu {nu:g}: E_U {r['E_U']:.3g} <= {vs['E_U_ratio']:g} x {vs['role']}'s "
+                        f"{b['E_U']:.3g}", r["E_U"] <= vs["E_U_ratio"] * b["E_U"]))
+    return out
+
+
+def comparison_markdown(rec: Recipe, rows, stats, state, checks) -> str:
+    """The rebuilt model's Table 1 and test split beside the committed card's, the targets
+    and every stage's wall time."""
+    role = rec.targets["role"]
+    entry = {m["name"]: m for m in pretrained_index()}.get(rec.name)
+    ref_rows = ref_stats = None
+    if entry is not None:
+        base = Path(entry["card"]).parent.parent
+        ref_rows = json.loads((base / entry["table1"]).read_text())
+        ref_stats = json.loads((base / entry["test_stats"]).read_text())
+    lines = [f"# rdjax reproduce {rec.name}", "", rec.about, "",
+             "| nu | norm u(T) rebuilt / committed | E_u rebuilt / committed | "
+             "E_U rebuilt / committed |", "|---|---|---|---|"]
+
+    def pair(a, b, k):
+        return f"{a[k]:.3e} / {b[k]:.3e}" if b is not None else f"{a[k]:.3e} / -"
+
+    for nu in sorted({r["nu"] for r in rows}):
+        r = _row(rows, role, nu)
+        c = _row(ref_rows, role, nu) if ref_rows else None
+        lines.append(f"| {nu:g} | {pair(r, c, 'l2T')} | {pair(r, c, 'E_u')} | "
+                     f"{pair(r, c, 'E_U')} |")
+    if stats and role in stats:
+        s, c = stats[role], (ref_stats or {}).get(role)
+        lines += ["", "| test split | rebuilt | committed |", "|---|---|---|"]
+        for k in ("E_U_median", "E_U_p90", "E_U_max", "l2T_median", "l2T_max",
+                  "frac_stabilised"):
+            lines.append(f"| {k} | {s[k]:.3e} | {c[k]:.3e} |" if c else f"| {k} | {s[k]:.3e} | - |")
+    lines += ["", "Targets:", ""] + [f"- [{'x' if ok else ' '}] {w}" for w, ok in checks]
+    total = sum(v["seconds"] for v in state["stages"].values())
+    lines += ["", f"Stages (wall time, {total / 60:.1f} min in all):", ""]
+    lines += [f"- {n}: {v['seconds']:.0f} s: `rdjax {shlex.join(v['argv'])}`"
+              for n, v in state["stages"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def cmd_reproduce(args) -> None:
+    if args.list:
+        for n in recipe_names():
+            print(n)
+        return
+    if args.name is None:
+        raise UserError(f"name a recipe: {', '.join(recipe_names())} (or --list)")
+    workdir = Path(args.workdir or Path("runs") / "reproduce" / (
+        args.name + ("-tiny" if args.tiny else "")))
+    rec = load_recipe(args.name, workdir)
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    state = run_recipe(rec, workdir, tiny=args.tiny, run=args.run_command, log=log)
+    ev = workdir / rec.stages[-1].name / "eval"
+    rows = json.loads((ev / "table1.json").read_text())
+    stats = json.loads((ev / "test_stats.json").read_text())
+    checks = check_targets(rows, stats, rec.targets)
+    text = comparison_markdown(rec, rows, stats, state, checks)
+    atomic_write_text(workdir / "reproduce.md", text)
+    print(text, end="")
+    met = sum(ok for _, ok in checks)
+    print(f"{rec.name}: rebuilt model {rec.result}; {met} of {len(checks)} targets met; "
+          f"wrote {workdir / 'reproduce.md'}")
+    if met < len(checks) and not args.tiny:
+        raise UserError(f"the rebuilt model misses {len(checks) - met} target(s)")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "reproduce",
+        help="rebuild a blessed model from nothing (data, training, fine-tuning, evaluation) "
+        "and compare it with its card",
+        description=__doc__.split("\n\n")[1].replace("\n", " "),
+    )
+    p.add_argument("name", nargs="?", help="the model's index name (--list: the recipes)")
+    p.add_argument("--workdir", default=None,
+                   help="run folder (default runs/reproduce/NAME, or NAME-tiny)")
+    p.add_argument("--tiny", action="store_true",
+                   help="the recipe's stages at the tiny scale (seconds to minutes): checks it "
+                   "runs; the targets are reported, not required")
+    p.add_argument("--list", action="store_true", help="list the recipes")
+    p.set_defaults(func=cmd_reproduce)
