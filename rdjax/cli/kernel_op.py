@@ -14,25 +14,20 @@ import numpy as np
 
 from rdjax.cli.common import add_run_args, config_of, refuse_overwrite, workdir_of
 from rdjax.data.store import load_split
-from rdjax.errors import UserError
 from rdjax.io import atomic_dir
 from rdjax.learn.kernel_operator import relative_errors, train_kernel_operator, unique_lams
 from rdjax.models.kernel_operator import DIRNAME, save_kernel_operator
 
 
 def cmd_kernel_operator(args) -> None:
-    cfg = config_of(args)
+    cfg = config_of(args, {"epochs": "kernel_op.epochs", "seed": "kernel_op.seed"})
     workdir = workdir_of(args, cfg)
     out = Path(args.out or workdir / "models" / DIRNAME)
-    if args.epochs is not None and args.epochs < 1:
-        raise UserError(f"--epochs must be >= 1, got {args.epochs}")
     refuse_overwrite(out, args.overwrite)
     tr, va = load_split(workdir, cfg, "train"), load_split(workdir, cfg, "val")
     lt, kt, gt = unique_lams(tr)
     lv, kv, gv = unique_lams(va)
-    kc = replace(cfg.kernel_op, nx=cfg.data.nx, n_sensors=cfg.model.n_sensors, seed=args.seed)
-    if args.epochs is not None:
-        kc = replace(kc, epochs=args.epochs)
+    kc = replace(cfg.kernel_op, nx=cfg.data.nx, n_sensors=cfg.model.n_sensors)
 
     def progress(rec):
         print(json.dumps(rec), flush=True)
@@ -65,6 +60,6 @@ def register(subparsers) -> None:
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default 3000)")
     p.add_argument("--out", default=None,
                    help=f"output directory (default <workdir>/models/{DIRNAME})")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="kernel_op.seed (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_kernel_operator)

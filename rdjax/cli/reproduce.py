@@ -29,7 +29,7 @@ from pathlib import Path
 
 from rdjax.errors import UserError
 from rdjax.io import atomic_write_json, atomic_write_text
-from rdjax.models.checkpoint import pretrained_index
+from rdjax.models.checkpoint import PRETRAINED, pretrained_index
 
 RECIPES = "rdjax.cli.recipes"
 STATE = "reproduce.json"
@@ -145,17 +145,44 @@ def _row(rows, role, nu):
     raise UserError(f"the evaluation has no {role} row at nu = {nu}")
 
 
-def check_targets(rows: list[dict], stats: dict, targets: dict) -> list[tuple[str, bool]]:
-    """(what, met) for each target of the recipe, on the evaluation's Table 1 and test split."""
+def committed_tables(name: str):
+    """(Table 1 rows, test-split stats) on the committed model's card, or (None, None)."""
+    entry = {m["name"]: m for m in pretrained_index()}.get(name)
+    if entry is None:
+        return None, None
+    base = Path(entry["card"]).parent.parent
+    if not base.is_absolute():
+        base = PRETRAINED.parent / base
+    return (json.loads((base / entry["table1"]).read_text()),
+            json.loads((base / entry["test_stats"]).read_text()))
+
+
+def check_targets(rows: list[dict], stats: dict, targets: dict,
+                  committed=(None, None)) -> list[tuple[str, bool]]:
+    """(what, met) for each target of the recipe, on the evaluation's Table 1 and test split
+    (``committed``: the card's tables, for a ``committed`` target)."""
     role = targets["role"]
     out = []
     nus = sorted({r["nu"] for r in rows})
     for nu in nus:
         r = _row(rows, role, nu)
-        out.append((f"nu {nu:g}: norm u(T) {r['l2T']:.3g} <= {targets['norm_uT']:g}",
-                    r["l2T"] <= targets["norm_uT"]))
-        out.append((f"nu {nu:g}: E_u {r['E_u']:.3g}, E_U {r['E_U']:.3g} <= {targets['E_U']:g}",
-                    max(r["E_u"], r["E_U"]) <= targets["E_U"]))
+        if "norm_uT" in targets:
+            out.append((f"nu {nu:g}: norm u(T) {r['l2T']:.3g} <= {targets['norm_uT']:g}",
+                        r["l2T"] <= targets["norm_uT"]))
+        if "E_U" in targets:
+            out.append((f"nu {nu:g}: E_u {r['E_u']:.3g}, E_U {r['E_U']:.3g} <= "
+                        f"{targets['E_U']:g}", max(r["E_u"], r["E_U"]) <= targets["E_U"]))
+    cm = targets.get("committed")
+    if cm and committed[0] is not None:
+        for nu in nus:
+            r, c = _row(rows, role, nu), _row(committed[0], role, nu)
+            fu, fe = cm["norm_uT_factor"], cm["E_U_factor"]
+            out.append((f"nu {nu:g}: norm u(T) {r['l2T']:.3g} <= {fu:g} x the committed "
+                        f"{c['l2T']:.3g}", r["l2T"] <= fu * c["l2T"]))
+            out.append((f"nu {nu:g}: E_U {r['E_U']:.3g} <= {fe:g} x the committed "
+                        f"{c['E_U']:.3g}", r["E_U"] <= fe * c["E_U"]))
+    elif cm:
+        out.append(("the committed card's tables (none in pretrained/index.json)", False))
     s = stats[role]
     if "test_E_U_median" in targets:
         lim = targets["test_E_U_median"]
@@ -181,12 +208,7 @@ def comparison_markdown(rec: Recipe, rows, stats, state, checks) -> str:
     """The rebuilt model's Table 1 and test split beside the committed card's, the targets
     and every stage's wall time."""
     role = rec.targets["role"]
-    entry = {m["name"]: m for m in pretrained_index()}.get(rec.name)
-    ref_rows = ref_stats = None
-    if entry is not None:
-        base = Path(entry["card"]).parent.parent
-        ref_rows = json.loads((base / entry["table1"]).read_text())
-        ref_stats = json.loads((base / entry["test_stats"]).read_text())
+    ref_rows, ref_stats = committed_tables(rec.name)
     lines = [f"# rdjax reproduce {rec.name}", "", rec.about, "",
              "| nu | norm u(T) rebuilt / committed | E_u rebuilt / committed | "
              "E_U rebuilt / committed |", "|---|---|---|---|"]
@@ -228,7 +250,7 @@ def cmd_reproduce(args) -> None:
     ev = workdir / rec.stages[-1].name / "eval"
     rows = json.loads((ev / "table1.json").read_text())
     stats = json.loads((ev / "test_stats.json").read_text())
-    checks = check_targets(rows, stats, rec.targets)
+    checks = check_targets(rows, stats, rec.targets, committed_tables(rec.name))
     text = comparison_markdown(rec, rows, stats, state, checks)
     atomic_write_text(workdir / "reproduce.md", text)
     print(text, end="")

@@ -1,0 +1,83 @@
+"""`rdjax reproduce`: every recipe parses into valid rdjax commands, the targets are checked
+as written, and (slow tier) every recipe runs end to end at the tiny scale and resumes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rdjax.cli import build_parser, main
+from rdjax.cli.reproduce import check_targets, load_recipe, recipe_names
+from rdjax.models.checkpoint import pretrained_index
+
+BLESSED = {m["name"] for m in pretrained_index() if m.get("blessed")}
+
+
+def test_every_recipe_is_a_blessed_model_and_most_blessed_models_have_one():
+    names = set(recipe_names())
+    assert names <= BLESSED
+    # paper-05ms-finetuned-sm2 descends from a chain of 1 ms models no longer in HEAD; its
+    # card gives the commands that made it (docs/results/controller-05ms.md)
+    assert BLESSED - names == {"paper-05ms-finetuned-sm2"}
+
+
+@pytest.mark.parametrize("name", recipe_names())
+def test_recipe_stages_are_valid_commands(name, tmp_path):
+    rec = load_recipe(name, tmp_path)
+    ap = build_parser()
+    assert rec.stages[0].name == "data" and rec.stages[-1].argv[0] == "eval"
+    assert len({s.name for s in rec.stages}) == len(rec.stages)
+    for tiny in (False, True):
+        sets = list(rec.tiny_sets) if tiny else []
+        for s in rec.stages:
+            argv = s.command("tiny" if tiny else rec.config, tmp_path / s.name, sets)
+            assert not any("{" in a for a in argv), argv  # every placeholder filled
+            args = ap.parse_args(argv)  # SystemExit on an unknown flag
+            assert args.command == s.argv[0]
+    # the model it rebuilds is an output of one of its stages
+    assert str(tmp_path) in rec.result and rec.targets["role"]
+
+
+def _rows(role, vals):
+    return [{"controller": role, "nu": nu, "l2T": a, "E_u": b, "E_U": c}
+            for nu, (a, b, c) in vals.items()]
+
+
+def test_check_targets_counts_each_cell():
+    rows = _rows("x", {4.3: (1e-5, 5e-3, 5e-3), 6.5: (2e-4, 5e-3, 2e-2)})
+    rows += _rows("ref", {4.3: (1e-3, 0, 4e-3), 6.5: (1e-4, 0, 1e-2)})
+    stats = {"x": {"E_U_median": 0.015, "frac_stabilised": 0.99}}
+    t = {"role": "x", "norm_uT": 1e-4, "E_U": 1e-2, "test_E_U_median": 2e-2,
+         "test_stabilised": 1.0, "versus": {"role": "ref", "norm_uT_ratio": 0.1, "E_U_ratio": 2}}
+    got = [ok for _, ok in check_targets(rows, stats, t)]
+    # 4.3: norm ok, E ok; 6.5: norm no, E no; median ok, stabilised no;
+    # versus 4.3: 1e-5 <= 1e-4 ok, 5e-3 <= 8e-3 ok; 6.5: 2e-4 <= 1e-5 no, 2e-2 <= 2e-2 ok
+    assert got == [True, True, False, False, True, False, True, True, False, True]
+    committed = (_rows("x", {4.3: (5e-7, 0, 4e-3), 6.5: (1e-4, 0, 1e-2)}), None)
+    t = {"role": "x", "committed": {"E_U_factor": 1.5, "norm_uT_factor": 10}}
+    got = [ok for _, ok in check_targets(rows, stats, t, committed)]
+    assert got == [False, True, True, False]
+
+
+def test_unknown_recipe_is_one_line(capsys):
+    assert main(["reproduce", "paper-nope"]) == 2
+    err = capsys.readouterr().err
+    assert "no recipe 'paper-nope'; recipes: paper-05ms-lti-floor-finetuned" in err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", recipe_names())
+def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
+    wd = tmp_path / "r"
+    assert main(["reproduce", name, "--tiny", "--workdir", str(wd)]) == 0
+    out = capsys.readouterr().out
+    rec = load_recipe(name, wd)
+    assert Path(rec.result).is_dir()
+    state = json.loads((wd / "reproduce.json").read_text())
+    assert list(state["stages"]) == [s.name for s in rec.stages]
+    assert "targets met" in out and (wd / "reproduce.md").is_file()
+    # a second run finds every stage done and only re-checks
+    assert main(["reproduce", name, "--tiny", "--workdir", str(wd)]) == 0
+    assert capsys.readouterr().err.count("done before") == len(rec.stages)
