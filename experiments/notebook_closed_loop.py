@@ -3,11 +3,13 @@
 #
 # A script with cells (`# %%`): open it in VS Code / Jupyter (jupytext) or run it whole:
 #
-#     python experiments/notebook_closed_loop.py [MODEL_DIR] [--out FIG.png]
+#     python experiments/notebook_closed_loop.py [MODEL] [--out FIG.png]
 #
-# MODEL_DIR is a trained DeepONet-LSTM (or DeepONet-LTI) model directory (default
-# runs/quick/models/deeponet-lstm-mod, made by `make data train`; or pretrained/paper-mod).
-# The tests run this file on a tiny model.
+# MODEL is a trained DeepONet-LSTM (or DeepONet-LTI) model directory, or the index name of a
+# committed one (pretrained/index.json); the default, paper-05ms-lti-floor-finetuned, is in
+# every clone. Without a display and without --out the figure goes to
+# runs/notebook_closed_loop.png (the script says so). The tests run this file on a tiny model;
+# experiments/tour.ipynb is the same tour as a Jupyter notebook, executed by the tests.
 
 # %%
 import argparse
@@ -25,10 +27,14 @@ from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
 
+DEFAULT_OUT = "runs/notebook_closed_loop.png"
 ap = argparse.ArgumentParser()
-ap.add_argument("model", nargs="?", default="runs/quick/models/deeponet-lstm-mod")
+ap.add_argument("model", nargs="?", default="paper-05ms-lti-floor-finetuned",
+                help="model directory or committed model name (default: %(default)s)")
 ap.add_argument("--nu", type=float, default=6.5)
-ap.add_argument("--out", default=None, help="save the figure here (PNG)")
+ap.add_argument("--out", default=None,
+                help="save the figure here (PNG); without a display the default is "
+                     f"{DEFAULT_OUT}")
 args = ap.parse_args(sys.argv[1:] if "ipykernel" not in sys.modules else [])
 
 # %% Load the trained model (a missing or mismatched one is a one-line error)
@@ -79,6 +85,14 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg" if args.out else matplotlib.get_backend())
 import matplotlib.pyplot as plt  # noqa: E402
 
+# headless (no display, matplotlib fell back to a file backend) and no --out: plt.show() would
+# draw nothing, so save to the default file instead
+NON_INTERACTIVE = {"agg", "cairo", "pdf", "pgf", "ps", "svg", "template"}
+out = args.out
+if out is None and "ipykernel" not in sys.modules \
+        and matplotlib.get_backend().lower() in NON_INTERACTIVE:
+    out = DEFAULT_OUT
+
 fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
 t = np.asarray(bs.t)
 ax[0].plot(t, bs.U, "k--", label="backstepping")
@@ -91,9 +105,10 @@ ax[1].semilogy(t, bs.l2, "k--", t, nn.l2, "r")
 ax[1].set_xlabel("t")
 ax[1].set_ylabel("||u(t)||")
 fig.tight_layout()
-if args.out:
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=100)
-    print("figure:", args.out)
+if out:
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    print("figure:", out if args.out else f"{Path(out).resolve()} (no display; --out FILE to "
+          "choose the file)")
 else:
     plt.show()
