@@ -15,7 +15,7 @@
 # `--json PATH` also writes the list of rows):
 #
 #     python experiments/error_budget.py --period 5e-4 \
-#         --checkpoint pretrained/paper-05ms-finetuned
+#         --checkpoint pretrained/paper-05ms-finetuned-sm2
 #
 # Without --checkpoint only the gains are given.  The period is the controller's (its
 # checkpoint's when given), and the output grid equals it, as in `rdjax eval`.

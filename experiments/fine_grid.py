@@ -8,7 +8,7 @@
 # sampling of U, p and u changes) and prints norm u(T), E_u and E_U for each model, one line
 # per (model, nu) (`--json PATH` also writes the rows):
 #
-#     python experiments/fine_grid.py pretrained/paper-1ms-finetuned pretrained/paper-finetuned
+#     python experiments/fine_grid.py pretrained/paper-finetuned pretrained/paper-05ms-finetuned-sm2
 #
 # From Python, `main(argv, out=None)` returns one row per (model, nu) with keys model,
 # hold_s (the controller's sample period), grid_s (the output grid), nu, l2T, E_u, E_U.

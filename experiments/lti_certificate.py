@@ -10,7 +10,7 @@
 # on the same collocation, and with `--split test` a summary row over a data split's lam;
 # each row is printed as one JSON line (`--json PATH` also writes the list of rows):
 #
-#     python experiments/lti_certificate.py pretrained/paper-05ms-lti --split test
+#     python experiments/lti_certificate.py pretrained/paper-05ms-lti-floor-finetuned --split test
 #
 # (`--workdir` holds the data set; default runs/<the model's config>.)
 #

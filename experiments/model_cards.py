@@ -8,6 +8,7 @@ their committed tables; the index's groups are what tests/test_pretrained.py che
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import rdjax  # noqa: F401
@@ -20,37 +21,33 @@ from rdjax.models.registry import param_counts
 
 PRE = Path(__file__).resolve().parents[1] / "pretrained"
 
-# (config, committed Table 1, models it holds); test_stats-*.json is its test split
+# (config, committed Table 1, models it holds); test_stats-*.json is its test split.  Only the
+# eight blessed models are committed (issue #21): this list is the source of truth of the index
 TABLES = [
-    ("paper", "table1.json", ["paper-mod", "paper-dagger", "paper-finetuned", "paper-mse",
-                              "paper-deeponet", "paper-kernel-operator"]),
-    ("paper-1ms", "table1-1ms.json", ["paper-1ms-dagger", "paper-1ms-finetuned", "paper-1ms-mod"]),
-    ("paper-1ms", "table1-1ms-scaled.json", ["paper-1ms-scaled", "paper-1ms-scaled-finetuned"]),
-    ("paper-1ms", "table1-1ms-scaled-eu.json", ["paper-1ms-scaled-finetuned-eu"]),
-    ("paper-1ms", "table1-1ms-scaled-eu2.json", ["paper-1ms-scaled-finetuned-eu2"]),
-    ("paper-1ms", "table1-1ms-scaled-log.json", ["paper-1ms-scaled-finetuned-log"]),
-    ("paper-05ms", "table1-05ms.json", ["paper-05ms-mod", "paper-05ms-finetuned"]),
-    ("paper-05ms", "table1-05ms-long.json", ["paper-05ms-mod-long"]),
-    ("paper-05ms", "table1-05ms-sm.json", ["paper-05ms-finetuned-sm"]),
+    ("paper", "table1.json", ["paper-mod", "paper-finetuned", "paper-mse", "paper-deeponet",
+                              "paper-kernel-operator"]),
     ("paper-05ms", "table1-05ms-sm2.json", ["paper-05ms-finetuned-sm2"]),
-    ("paper-05ms", "table1-05ms-lti.json", ["paper-05ms-lti"]),
-    ("paper-05ms", "table1-05ms-lti-long.json", ["paper-05ms-lti-long"]),
-    ("paper-05ms", "table1-05ms-lti-long-finetuned.json", ["paper-05ms-lti-long-finetuned"]),
-    ("paper-05ms", "table1-05ms-lti-finetuned.json", ["paper-05ms-lti-finetuned"]),
     ("paper-05ms", "table1-05ms-lti-lead.json", ["paper-05ms-lti-lead"]),
-    ("paper-05ms", "table1-05ms-lti-lead-finetuned.json", ["paper-05ms-lti-lead-finetuned"]),
     ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", ["paper-05ms-lti-floor-finetuned"]),
 ]
 BLESSED = ("paper-mod", "paper-mse", "paper-deeponet", "paper-finetuned", "paper-kernel-operator",
            "paper-05ms-finetuned-sm2", "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned")
+# the models of the studies that left HEAD (issue #21), their tables moved to docs/results/tables/;
+# RETIRED_AT is the last commit that holds them: git checkout RETIRED_AT -- pretrained/<name>
+RETIRED_AT = "66a5245e1b14fd91aa15414728b25da40b7c80ae"
+RETIRED_TABLES = "docs/results/tables"
+RETIRED = ("paper-dagger", "paper-1ms-mod", "paper-1ms-dagger", "paper-1ms-finetuned",
+           "paper-1ms-scaled", "paper-1ms-scaled-finetuned", "paper-1ms-scaled-finetuned-eu",
+           "paper-1ms-scaled-finetuned-eu2", "paper-1ms-scaled-finetuned-log", "paper-05ms-mod",
+           "paper-05ms-mod-long", "paper-05ms-finetuned", "paper-05ms-finetuned-sm",
+           "paper-05ms-lti", "paper-05ms-lti-long", "paper-05ms-lti-finetuned",
+           "paper-05ms-lti-long-finetuned", "paper-05ms-lti-lead-finetuned")
 STUDY = {  # the docs/results page that tells how each family of models was made
     "paper-mod": "paper-configuration.md", "paper-mse": "paper-configuration.md",
-    "paper-deeponet": "paper-configuration.md", "paper-dagger": "dagger.md",
-    "paper-finetuned": "closed-loop-finetuning.md", "paper-kernel-operator":
-    "paper-configuration.md", "paper-1ms": "paper-configuration.md",
+    "paper-deeponet": "paper-configuration.md", "paper-finetuned": "closed-loop-finetuning.md",
+    "paper-kernel-operator": "paper-configuration.md",
     "paper-05ms-lti-floor": "decay-floor-finetuning.md", "paper-05ms-lti-lead":
-    "lead-and-first-sample.md", "paper-05ms-lti": "deeponet-lti.md",
-    "paper-05ms": "controller-05ms.md",
+    "lead-and-first-sample.md", "paper-05ms": "controller-05ms.md",
 }
 KIND_TEXT = {
     "deeponet-lstm": "DeepONet-LSTM: a DeepONet encoder of lam (branch and trunk nets), an "
@@ -63,6 +60,19 @@ KIND_TEXT = {
     "kernel-operator": "kernel operator (Krstic, Bhan & Shi 2024): a DeepONet lam -> (k1, g1) "
                        "inside the exact observer and backstepping law",
 }
+
+
+def retired_in(text: str) -> list[str]:
+    """The retired models that `text` names (a name, not the prefix of a longer one)."""
+    return [n for n in RETIRED if re.search(rf"(?<![\w-]){re.escape(n)}(?![\w-])", text)]
+
+
+def restore_text(names) -> str:
+    """One line: where the tables of these retired models are, and how to get one back."""
+    listed = ", ".join(f"`{n}`" for n in names)
+    return (f"Named above and no longer in HEAD (issue #21): {listed}; the tables are in "
+            f"`{RETIRED_TABLES}/`, and `git checkout {RETIRED_AT} -- pretrained/<name>` "
+            f"restores one.\n")
 
 
 def study_of(name: str) -> str:
@@ -108,7 +118,7 @@ def card(rec: dict) -> str:
             f"| parameters | {rec['params']:,} |", f"| control period | {period} |",
             f"| config | `{rec['config']}` (lam and u0 on {rec['nx']} points) |",
             f"| role in `rdjax eval` | `{role}` (read from the model's files) |",
-            f"| blessed | {'yes' if rec['blessed'] else 'no: kept for the record of its study'} |",
+            f"| blessed | {'yes' if rec['blessed'] else 'no'} |",
             ""]
     out.append(f"## Table 1 (`pretrained/{rec['table1']}`, checked by "
                f"`tests/test_pretrained.py`)\n")
@@ -138,6 +148,9 @@ def card(rec: dict) -> str:
         out.append("Its commands were not recorded beside it (it predates `provenance.json`); "
                    "the study page below gives the recipe and the runs around it.\n")
     out.append(f"The study, with every run that did not win: `{rec['study']}`.\n")
+    gone = retired_in("\n".join(out))
+    if gone:
+        out.append(restore_text(gone))
     out.append("## Use\n")
     out.append("```bash")
     out.append(f"rdjax eval --config {rec['config']} --checkpoint {role}=pretrained/{name}")
@@ -153,17 +166,24 @@ def index_markdown(recs: list[dict]) -> str:
     out = ["# Pretrained models\n",
            "Every model here was trained on the 2-core CPU this project is developed on; each "
            "folder has its card (`README.md`: what it is, the recipe, its Table 1 and test "
-           "split). `index.json` is the machine-readable list that the tests read. **Blessed** "
-           "models are the ones to use; the others are kept for the record of their study.\n",
-           "| model | role | period | config | Table 1 norm u(T) at nu = 4.3 / 6.5 / 8.8 | "
-           "blessed |", "|---|---|---|---|---|---|"]
+           f"split). `index.json` is the machine-readable list that the tests read. All "
+           f"{len(recs)} are **blessed**: the models to use.\n",
+           f"The {len(RETIRED)} earlier models of the studies (" +
+           ", ".join(f"`{n}`" for n in RETIRED) +
+           f") were removed from HEAD (issue #21). Their tables (Table 1, test split, bands, "
+           f"robustness) are in [`{RETIRED_TABLES}/`](../{RETIRED_TABLES}/), and the study "
+           "pages in [`docs/results/`](../docs/results/README.md) tell how each was made. Any "
+           f"of them comes back from the last commit that has them: `git checkout {RETIRED_AT} "
+           "-- pretrained/<name>` (e.g. `pretrained/paper-05ms-lti`).\n",
+           "| model | role | period | config | Table 1 norm u(T) at nu = 4.3 / 6.5 / 8.8 |",
+           "|---|---|---|---|---|"]
     for r in recs:
         rows = [x for x in json.loads((PRE / r["table1"]).read_text())
                 if x["controller"] == r["role"]]
         cells = " / ".join(f"{x['l2T']:.1e}" for x in rows)
         per = "-" if r["period_s"] is None else f"{r['period_s'] * 1e3:g} ms"
         out.append(f"| [`{r['name']}`]({r['name']}/README.md) | {r['role']} | {per} | "
-                   f"`{r['config']}` | {cells} | {'**yes**' if r['blessed'] else ''} |")
+                   f"`{r['config']}` | {cells} |")
     return "\n".join(out) + "\n"
 
 

@@ -8,8 +8,8 @@
 # sits far from its window's median is a point the window does not support: two models that
 # differ there may not differ nearby.
 #
-#     python experiments/nu_sweep.py --config paper-05ms pretrained/paper-05ms-mod-long \
-#         pretrained/paper-05ms-finetuned-sm [--half-width 0.2] [--n 9] [--plot sweep.png]
+#     python experiments/nu_sweep.py --config paper-05ms pretrained/paper-05ms-finetuned-sm2 \
+#         [--half-width 0.2] [--n 9] [--plot sweep.png]
 #
 # One row per (model, nu) case, then one per (model, window) summary, each printed as one
 # JSON line (`--json PATH` also writes the list of rows).  From Python, `main(argv, out=None)`

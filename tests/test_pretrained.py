@@ -22,6 +22,9 @@ from rdjax.models.kernel_operator import load_checked, predict_gains
 from rdjax.numerics.simulate import BACKSTEPPING
 
 PRE = Path(__file__).resolve().parents[1] / "pretrained"
+# the tables of the models that left HEAD (issue #21; pretrained/README.md says how to get one
+# back), among them the 1 ms Table 1 whose backstepping rows test_hold_floors_... checks
+TABLES = PRE.parent / "docs" / "results" / "tables"
 
 # the model index (pretrained/index.json, written by experiments/model_cards.py from the models'
 # own files): every network reproduces its committed Table 1; paper-mod in the default tier,
@@ -117,14 +120,15 @@ def test_pretrained_kernel_operator_reproduces_table1():
 
 @pytest.mark.slow
 def test_fine_grid_script_agrees_with_table1():
-    """experiments/fine_grid.py: on a 0.1 ms grid the hold shows between the samples, but a
-    1 ms controller's E_U stays within 2x of the 1 ms-grid Table 1 (README quotes both)."""
-    d, table = PRE / "paper-1ms-dagger", PRE / "table1-1ms.json"
+    """experiments/fine_grid.py: on a 0.1 ms grid the hold shows between the samples, but the
+    2 ms fine-tuned controller's E_U stays within 2x of its committed Table 1
+    (docs/results/paper-configuration.md: the 2 ms models change by at most 10 %)."""
+    d, table = PRE / "paper-finetuned", PRE / "table1.json"
     if not d.exists() or not table.exists():
-        pytest.skip("pretrained/paper-1ms-dagger is not in this checkout")
+        pytest.skip("pretrained/paper-finetuned is not in this checkout")
     got = {row["nu"]: row["E_U"] for row in _main("fine_grid.py", d)}
     ref = {row["nu"]: row["E_U"] for row in json.loads(table.read_text())
-           if row["controller"] == "dagger"}
+           if row["controller"] == "finetuned"}
     assert set(got) == set(ref) == {4.3, 6.5, 8.8}
     for nu in ref:
         assert 0.5 * ref[nu] <= got[nu] <= 2.0 * ref[nu], (nu, got[nu], ref[nu])
@@ -133,10 +137,11 @@ def test_fine_grid_script_agrees_with_table1():
 @pytest.mark.slow
 def test_hold_floors_script_reproduces_table1_and_halves_with_the_period():
     """experiments/hold_floors.py: at 1 ms it gives the sampled and digital backstepping rows
-    of the committed 1 ms Table 1; at 0.5 ms both floors are about half (first order)."""
-    table = PRE / "table1-1ms.json"
+    of the committed 1 ms Table 1 (docs/results/tables/); at 0.5 ms both floors are about half
+    (first order)."""
+    table = TABLES / "table1-1ms.json"
     if not table.exists():
-        pytest.skip("pretrained/table1-1ms.json is not in this checkout")
+        pytest.skip("docs/results/tables/table1-1ms.json is not in this checkout")
     rows = _main("hold_floors.py", "--periods", "1e-3", "5e-4", "--nus", "6.5")
     assert {row["nu"] for row in rows} == {6.5}
     got = {(round(row["period"] * 1e3, 6), row["controller"]): (row["E_U"], row["E_u"])
@@ -171,10 +176,11 @@ def test_error_budget_gain_is_linear_and_largest_at_nu_6_5():
 @pytest.mark.slow
 def test_error_budget_closed_loop_matches_table1_05ms():
     """With a checkpoint the script's closed-loop E_U is the committed Table 1 cell, and at
-    nu = 6.5 the network's own (teacher-forced) error is under half of it."""
-    d, table = PRE / "paper-05ms-finetuned", PRE / "table1-05ms.json"
+    nu = 6.5 the network's own (teacher-forced) error is under half of it (7.3e-3 against
+    1.94e-2 for paper-05ms-finetuned-sm2)."""
+    d, table = PRE / "paper-05ms-finetuned-sm2", PRE / "table1-05ms-sm2.json"
     if not d.exists() or not table.exists():
-        pytest.skip("pretrained/paper-05ms-finetuned is not in this checkout")
+        pytest.skip("pretrained/paper-05ms-finetuned-sm2 is not in this checkout")
     rows = _main("error_budget.py", "--nus", 6.5, "--windows", 0.1, 0.5, "--checkpoint", d)
     (row,) = [x for x in rows if "checkpoint" in x]
     ref = [x for x in json.loads(table.read_text())
@@ -186,13 +192,14 @@ def test_error_budget_closed_loop_matches_table1_05ms():
 def test_nu_sweep_centres_are_table1_and_the_window_brackets_them():
     """experiments/nu_sweep.py: the centre of each window is the committed Table 1 cell, and
     min <= centre, median <= max over the window."""
-    d, table = PRE / "paper-05ms-mod-long", PRE / "table1-05ms-long.json"
+    d, table = PRE / "paper-05ms-finetuned-sm2", PRE / "table1-05ms-sm2.json"
     if not d.exists() or not table.exists():
-        pytest.skip("pretrained/paper-05ms-mod-long is not in this checkout")
+        pytest.skip("pretrained/paper-05ms-finetuned-sm2 is not in this checkout")
     rows = _main("nu_sweep.py", "--config", "paper-05ms", d, "--n", 3, "--half-width", 0.1)
     windows = [w for w in rows if "window" in w]
     assert len(rows) == 9 + 3 and len(windows) == 3
-    ref = {row["nu"]: row for row in json.loads(table.read_text()) if row["controller"] == "mod"}
+    ref = {row["nu"]: row for row in json.loads(table.read_text())
+           if row["controller"] == "finetuned"}
     for w in windows:
         nu = round(sum(w["window"]) / 2, 6)
         for k in ("l2T", "E_u", "E_U"):
@@ -235,21 +242,22 @@ def test_compensator_poles_script_stable_compensator_and_the_known_plant_rates(t
 
 @pytest.mark.slow  # 22 s; the default tier checks the matrix against the simulator (test_certify)
 def test_lti_certificate_agrees_with_the_simulated_closed_loop():
-    """experiments/lti_certificate.py on the committed DeepONet-LTI: certified stable at
-    nu = 6.5 and 9.5, unstable at 10 (README), and at 10 the simulated closed loop grows at
-    the certified rate (the slowest mode dominates the second half of the 2 s horizon)."""
+    """experiments/lti_certificate.py on the blessed fine-tuned DeepONet-LTI: certified stable
+    at nu = 6.5 (at its 7 s^-1 decay floor) and 9.5, unstable at 10
+    (docs/results/decay-floor-finetuning.md), and at 10 the simulated closed loop grows at the
+    certified rate (the slowest mode dominates the second half of the 2 s horizon)."""
     import jax.numpy as jnp
 
     from rdjax.data.sampling import sim_config
     from rdjax.numerics.families import chebyshev_lam
     from rdjax.numerics.simulate import simulate_jit
 
-    d = PRE / "paper-05ms-lti"
+    d = PRE / "paper-05ms-lti-floor-finetuned"
     if not d.exists():
-        pytest.skip("pretrained/paper-05ms-lti is not in this checkout")
+        pytest.skip("pretrained/paper-05ms-lti-floor-finetuned is not in this checkout")
     rows = {row["nu"]: row for row in _main("lti_certificate.py", d, "--nus", 6.5, 9.5, 10)}
     assert rows[6.5]["stable"] and rows[9.5]["stable"] and not rows[10.0]["stable"]
-    assert rows[6.5]["rate_network"] == pytest.approx(-4.20, abs=0.02)
+    assert rows[6.5]["rate_network"] == pytest.approx(-7.00, abs=0.02)
     assert rows[6.5]["rate_backstepping"] == pytest.approx(-np.pi**2, abs=1e-3)
     ld = load_neural_controller(d, kind="deeponet-lti")
     sim = sim_config(get_config("paper-05ms").data)
@@ -284,7 +292,7 @@ def test_floor_projection_probe_moves_the_slow_modes_of_the_committed_model():
     with pytest.raises(UserError, match="positive rate below 2000 s\\^-1"):
         _main("floor_projection.py", d, "--rates", 1e4)
     with pytest.raises(UserError):
-        _main("floor_projection.py", PRE / "paper-05ms-mod")
+        _main("floor_projection.py", PRE / "paper-05ms-finetuned-sm2")
 
 
 @pytest.mark.slow

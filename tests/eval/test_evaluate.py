@@ -92,7 +92,7 @@ def test_checkpoint_roles_come_from_the_models_files_and_a_repeated_role_is_refu
     if not (pre / "paper-mod").exists():
         pytest.skip("the committed models are not in this checkout")
     for name, role in (("paper-mod", "mod"), ("paper-mse", "mse"), ("paper-deeponet", "deeponet"),
-                       ("paper-dagger", "dagger"), ("paper-finetuned", "finetuned"),
+                       ("paper-finetuned", "finetuned"),
                        ("paper-05ms-lti-lead", "lti"),
                        ("paper-05ms-lti-floor-finetuned", "lti-finetuned"),
                        ("paper-kernel-operator", "kernel-operator")):
