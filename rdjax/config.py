@@ -34,6 +34,8 @@ class DataConfig:
     nu_min: float = 4.0
     nu_max: float = 9.0
     amplitude: float = 50.0  # lam = amplitude * cos(nu arccos x)
+    lam_file: str = ""  # else: the user's own lam, a .npy of shape (n_lam, n >= 5), each row lam
+    #                     at n equispaced points of [0, 1] (interpolated to nx); nu is then NaN
     nx: int = 101  # equispaced grid: lam sensors, kernels, fields
     n_cheb: int = 32  # simulator resolution
     T: float = 2.0
@@ -56,6 +58,10 @@ class DataConfig:
         for name in ("nu_min", "nu_max", "amplitude", "ic_decay", "ic_norm_min", "ic_norm_max"):
             if not math.isfinite(getattr(self, name)):
                 raise UserError(f"data.{name} must be finite, got {getattr(self, name)!r}")
+        if self.lam_file and not (self.lam_file.endswith(".npy")
+                                  and Path(self.lam_file).is_file()):
+            raise UserError(f"data.lam_file must be an existing .npy file, got "
+                            f"{self.lam_file!r}")
         if self.nu_min > self.nu_max:
             raise UserError(f"data.nu_min={self.nu_min} exceeds data.nu_max={self.nu_max}")
         if not (0 < self.ic_norm_min <= self.ic_norm_max):

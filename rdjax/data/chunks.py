@@ -17,11 +17,10 @@ import numpy as np
 
 import rdjax
 from rdjax.config import Config, DataConfig, to_dict
-from rdjax.data.sampling import Samples, initial_condition
+from rdjax.data.sampling import Samples, initial_condition, lam_of
 from rdjax.data.store import FORMAT, SPLITS
 from rdjax.errors import UserError
-from rdjax.io import load_npz
-from rdjax.numerics.families import chebyshev_lam
+from rdjax.io import load_npz, sha256_file
 
 CHUNK_ARRAYS = ("fingerprint", "chunk", "lam_start", "nu", "lam", "k1", "g1", "u0_coeffs",
                  "U", "p", "l2T", "maxU")
@@ -37,6 +36,10 @@ def fingerprint(cfg: Config, seed: int) -> str:
         "seed": int(seed),
         "data": to_dict(cfg.data),
     }
+    if cfg.data.lam_file:  # the user's lam by content, not only by path
+        ident["lam_file_sha256"] = sha256_file(cfg.data.lam_file)
+    else:  # the data sets made before the field existed keep their fingerprint
+        del ident["data"]["lam_file"]
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
 
 
@@ -49,7 +52,7 @@ def chunk_inputs(dc: DataConfig, s: Samples, x: np.ndarray, i: int):
     c = dc.chunk_lam
     ids = np.arange(i * c, min((i + 1) * c, dc.n_lam))
     ids = np.concatenate([ids, np.full(c - len(ids), ids[-1])])
-    lam = np.asarray(chebyshev_lam(s.nu[ids], x, dc.amplitude))
+    lam = lam_of(dc, s.nu, ids, x)
     return lam, initial_condition(s.u0_coeffs[ids], x)
 
 
@@ -68,7 +71,7 @@ def load_chunk(path: Path, *, fp: str, i: int, dc: DataConfig, s: Samples, n_t: 
         and z["U"].shape == (n, dc.n_ic, n_t)
         and z["p"].shape == (n, dc.n_ic, n_t)
         and z["k1"].shape == (n, dc.nx)
-        and np.array_equal(z["nu"], s.nu[lo : lo + n])
+        and np.array_equal(z["nu"], s.nu[lo : lo + n], equal_nan=True)
         and np.array_equal(z["u0_coeffs"], s.u0_coeffs[lo : lo + n])
     )
     return z if ok else None

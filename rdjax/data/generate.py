@@ -232,7 +232,8 @@ def _assemble(cfg: Config, seed: int, fp: str, s: Samples, root: Path, *, n_chun
         "platform": jax.devices()[0].platform,
         "seed": seed,
         "config": to_dict(cfg),
-        "lam_family": LAM_FAMILY,
+        "lam_family": (f"lam from the rows of {dc.lam_file} (sha256 "
+                       f"{sha256_file(dc.lam_file)})" if dc.lam_file else LAM_FAMILY),
         "ic_family": IC_FAMILY,
         "controller": "backstepping output feedback (rdjax.simulate.BACKSTEPPING)",
         "split": {name: s.split[name].tolist() for name in SPLITS},

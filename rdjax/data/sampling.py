@@ -3,6 +3,7 @@
 Sampling (all from ``jax.random.key(seed)``, split into one key per purpose)::
 
     nu_l  ~ U[nu_min, nu_max],            lam_l(x) = amplitude cos(nu_l arccos x)
+                                          (or row l of data.lam_file, nu_l = NaN)
     a_lik ~ N(0, 1) / k**ic_decay,        u0_li(x) = sum_{k=1..ic_modes} a_lik sin(k pi x)
     a_li  <- a_li * r_li / ||u0_li||,     r_li ~ U[ic_norm_min, ic_norm_max]
     split:  a random permutation of the lam ids, cut at the fractions ``split``
@@ -22,7 +23,9 @@ import numpy as np
 
 from rdjax.config import DataConfig
 from rdjax.errors import UserError
-from rdjax.numerics.families import sample_sine_coeffs, sine_series
+from rdjax.io import load_npy
+from rdjax.numerics.families import chebyshev_lam, sample_sine_coeffs, sine_series
+from rdjax.numerics.grid import lagrange_matrix
 from rdjax.numerics.simulate import SimConfig
 
 
@@ -62,13 +65,43 @@ def split_counts(n_lam: int, fractions) -> tuple[int, int, int]:
     return n_train, n_val, n_test
 
 
+def lam_profiles(dc: DataConfig, x: np.ndarray) -> np.ndarray:
+    """The lam of ``data.lam_file`` on the points x: (n_lam, len(x)); UserError unless the file
+    holds n_lam rows of n >= 5 finite values at equispaced points of [0, 1]."""
+    a = load_npy(dc.lam_file)
+    if a.dtype.kind not in "fiu" or a.ndim != 2 or a.shape[1] < 5:
+        raise UserError(f"data.lam_file {dc.lam_file} must hold a 2-D array of real numbers, "
+                        f"one lam per row at n >= 5 equispaced points of [0, 1]; got "
+                        f"{a.dtype} of shape {a.shape}")
+    if a.shape[0] != dc.n_lam:
+        raise UserError(f"data.lam_file {dc.lam_file} holds {a.shape[0]} lam profiles; set "
+                        f"data.n_lam={a.shape[0]} (it is {dc.n_lam})")
+    a = np.asarray(a, np.float64)
+    if not np.all(np.isfinite(a)):
+        raise UserError(f"data.lam_file {dc.lam_file} contains NaN or inf")
+    return a @ lagrange_matrix(a.shape[1], np.asarray(x), min(7, a.shape[1] - 1)).T
+
+
+def lam_of(dc: DataConfig, nu: np.ndarray, ids: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """lam of the data set's lam ids on x: the paper family at nu[ids], or rows of
+    data.lam_file."""
+    if dc.lam_file:
+        return lam_profiles(dc, x)[ids]
+    return np.asarray(chebyshev_lam(nu[ids], x, dc.amplitude))
+
+
 def sample_inputs(dc: DataConfig, *, key: jax.Array) -> Samples:
-    """Draw nu, the initial-condition coefficients and the split from ``key`` (module doc)."""
+    """Draw nu, the initial-condition coefficients and the split from ``key`` (module doc).
+    With data.lam_file, nu is NaN (the lam are the file's rows, in order)."""
     k_nu, k_dir, k_norm, k_split = jax.random.split(key, 4)
     f64 = jnp.float64
+    if dc.lam_file:
+        lam_profiles(dc, np.linspace(0.0, 1.0, 5))  # checks the file now, in one line
     # on the CPU backend whatever the default device, so the inputs are the same everywhere
     with jax.default_device(jax.devices("cpu")[0]):
         nu = jax.random.uniform(k_nu, (dc.n_lam,), f64, dc.nu_min, dc.nu_max)
+        if dc.lam_file:
+            nu = jnp.full((dc.n_lam,), jnp.nan, f64)
         a = u0_coeffs(dc, k_dir, k_norm, (dc.n_lam, dc.n_ic))
         perm = np.asarray(jax.random.permutation(k_split, dc.n_lam))
     n_tr, n_va, _ = split_counts(dc.n_lam, dc.split)

@@ -49,6 +49,7 @@ MATCH_KEYS = (
     "nu_min",
     "nu_max",
     "amplitude",
+    "lam_file",
     "n_lam",
     "n_ic",
     "ic_modes",
@@ -134,6 +135,8 @@ def load_split(
         split_ids = np.asarray(meta["split"][split], dtype=np.int64)
     except (KeyError, TypeError):
         raise UserError(f"{root / 'meta.json'} is incomplete (no entry for {split!r})") from None
+    # a field added after the data set was written has its default's meaning there
+    stored = {"lam_file": "", **stored}
     check_matches(stored, to_dict(cfg.data), what=f"the data set in {root}", keys=MATCH_KEYS)
     if seed is not None and meta.get("seed") != seed:
         raise UserError(f"the data set in {root} was made with seed {meta.get('seed')}, "

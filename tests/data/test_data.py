@@ -298,3 +298,38 @@ def test_cli_bad_input_exit_2_one_line(argv, capsys, tmp_path):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error" in err[0]
     assert not (tmp_path / "w").exists()
+
+
+def test_lam_file_gives_the_same_data_as_the_family_it_samples(tiny_dataset, tmp_path):
+    """data.lam_file: the tiny data set's own lam written to a .npy (one row per lam id)
+    and read back gives the same closed loops; a file of the wrong shape is one line."""
+    from rdjax.config import apply_overrides, get_config
+    from rdjax.data.generate import make_dataset
+    from rdjax.data.store import load_split
+
+    wd, _ = tiny_dataset
+    cfg = get_config("tiny")
+    splits = {s: load_split(wd, cfg, s) for s in ("train", "val", "test")}
+    n = cfg.data.n_lam
+    lam = np.zeros((n, cfg.data.nx))
+    for sp in splits.values():
+        lam[sp.lam_id] = sp.lam
+    path = tmp_path / "lams.npy"
+    np.save(path, lam)
+    cfg2 = apply_overrides(cfg, {"data.lam_file": str(path)})
+    make_dataset(cfg2, seed=0, workdir=tmp_path / "wd")
+    for s, sp in splits.items():
+        sp2 = load_split(tmp_path / "wd", cfg2, s)
+        assert np.all(np.isnan(sp2.nu))
+        np.testing.assert_allclose(sp2.lam, sp.lam, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(sp2.p, sp.p, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(sp2.U, sp.U, rtol=1e-9, atol=1e-12)
+    # the data set is checked against the config that reads it
+    with pytest.raises(UserError, match="lam_file"):
+        load_split(tmp_path / "wd", cfg, "train")
+    np.save(tmp_path / "bad.npy", lam[:3])
+    with pytest.raises(UserError, match=r"holds 3 lam profiles; set data.n_lam=3"):
+        make_dataset(apply_overrides(cfg, {"data.lam_file": str(tmp_path / "bad.npy")}),
+                     seed=0, workdir=tmp_path / "wd2")
+    with pytest.raises(UserError, match="data.lam_file must be an existing .npy file"):
+        apply_overrides(cfg, {"data.lam_file": str(tmp_path / "none.npy")})
