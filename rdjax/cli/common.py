@@ -9,6 +9,7 @@ import json
 import math
 import re
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -169,3 +170,45 @@ def run_experiment(main, *, lines=None, code: int = 1):
     for text in (lines(rows) if lines else map(json.dumps, rows)):
         print(text)
     raise SystemExit(0)
+
+
+class Progress:
+    """A tqdm bar on stderr, ``update(k, total)`` from the library's callbacks, redrawn every
+    second by a helper thread so that its clock moves during a long compile or chunk.  A
+    context manager; disabled, it does nothing."""
+
+    def __init__(self, desc: str, unit: str, *, enabled: bool = True):
+        self.desc, self.unit, self.enabled = desc, unit, enabled
+        self.bar = None
+        self._stop = threading.Event()
+        self._thread = None
+
+    def __enter__(self):
+        return self
+
+    def update(self, k: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit=self.unit, desc=self.desc, file=sys.stderr,
+                            dynamic_ncols=True)
+            self._thread = threading.Thread(target=self._beat, daemon=True)
+            self._thread.start()
+        self.bar.total = total
+        self.bar.update(k)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(1.0):
+            bar = self.bar
+            if bar is not None:
+                bar.refresh()
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        if self.bar is not None:
+            self.bar.close()
+        return False

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import os
 import re
-import sys
 
-from rdjax.cli.common import add_run_args, config_of, workdir_of
+from rdjax.cli.common import Progress, add_run_args, config_of, workdir_of
 from rdjax.data.devices import cpu_pool_env
 from rdjax.data.generate import make_dataset, summary_lines
 from rdjax.errors import UserError
@@ -52,24 +51,15 @@ def cmd_data(args) -> None:
     workdir = workdir_of(args, cfg)
     if (workdir / "data").exists() and not (workdir / "data").is_dir():
         raise UserError(f"{workdir / 'data'} exists and is not a directory")
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
+    with Progress("rdjax data", "traj", enabled=not args.no_progress) as bar:
+        done = [0]
 
-        bar = tqdm(total=cfg.data.n_lam * cfg.data.n_ic, unit="traj", desc="rdjax data",
-                   file=sys.stderr, dynamic_ncols=True)
+        def progress(n: int, total: int) -> None:  # make_dataset reports the running count
+            bar.update(n - done[0], total)
+            done[0] = n
 
-    def progress(done: int, total: int) -> None:
-        if bar is not None:
-            bar.total = total
-            bar.update(done - bar.n)
-
-    try:
         summary = make_dataset(cfg, seed=seed, workdir=workdir, progress=progress,
                                force=args.force)
-    finally:
-        if bar is not None:
-            bar.close()
     for line in summary_lines(summary):
         print(line)
 

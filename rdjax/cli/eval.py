@@ -5,15 +5,16 @@ from __future__ import annotations
 
 import sys
 
-from rdjax.cli.common import add_run_args, config_of, workdir_of
+from rdjax.cli.common import Progress, add_run_args, config_of, workdir_of
 from rdjax.eval.report import run_eval, stats_markdown, table_markdown
 
 
 def cmd_eval(args) -> None:
     cfg = config_of(args)
     workdir = workdir_of(args, cfg)
-    res = run_eval(cfg, workdir, args.checkpoint, test_split=not args.no_test_split,
-                   log=lambda s: print(s, file=sys.stderr))
+    with Progress("rdjax eval", "closed loop", enabled=not args.no_progress) as bar:
+        res = run_eval(cfg, workdir, args.checkpoint, test_split=not args.no_test_split,
+                       log=lambda s: print(s, file=sys.stderr), progress=bar.update)
     print(table_markdown(res["rows"]))
     if res["stats"] is not None:
         print(stats_markdown(res["stats"]))
@@ -39,4 +40,5 @@ def register(subparsers) -> None:
     )
     p.add_argument("--no-test-split", action="store_true",
                    help="skip the held-out test-split statistics")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)

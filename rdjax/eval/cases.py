@@ -93,12 +93,16 @@ def evaluate_cases(
 
     fields_for=K keeps the fields of the first K cases only, and returns the trajectories of
     those K: one compiled program serves a batch that mixes a few cases to plot with many to
-    score (rdjax eval runs Table 1 and the test split so, compiling each controller once)."""
+    score (rdjax eval runs Table 1 and the test split so, compiling each controller once).
+
+    ``progress(k)`` is called after each batch of k closed loops (the reference, then each
+    controller): N * (len(controllers) + 1) in all."""
     if fields_for is not None:
         if not 0 <= fields_for <= lams.shape[0]:
             raise ValueError(f"fields_for={fields_for} is outside 0..{lams.shape[0]}")
         keep_fields = True
     reference, runs = make_evaluator(cfg, controllers, keep_fields=keep_fields)
+    tick = progress if progress is not None else (lambda k: None)
     self_compare = jax.jit(jax.vmap(lambda r: compare(r, r, cfg)))
 
     n = lams.shape[0]
@@ -115,10 +119,12 @@ def evaluate_cases(
         k_tr = e - s if fields_for is None else max(0, min(e, fields_for) - s)
         cut_tr = lambda a, k=k_tr: np.asarray(a)[:k]
         k1, g1, ref = reference(lb, ub)
+        tick(e - s)
         ms, ts = {}, {}
         for name, run in runs.items():
             m, tr = run(lb, k1, g1, ub, params.get(name), ref)
             ms[name] = jax.tree.map(cut, m)
+            tick(e - s)
             if k_tr:
                 ts[name] = jax.tree.map(cut_tr, tr)
         ms["backstepping"] = jax.tree.map(cut, self_compare(ref))
@@ -126,7 +132,5 @@ def evaluate_cases(
         if k_tr:
             ts["backstepping"] = jax.tree.map(cut_tr, ref if keep_fields else _no_fields(ref))
             out_t.append(ts)
-        if progress is not None:
-            progress(e - s)
     cat = lambda *xs: np.concatenate(xs, axis=0)
     return jax.tree.map(cat, *out_m), (jax.tree.map(cat, *out_t) if out_t else {})

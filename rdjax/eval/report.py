@@ -120,17 +120,21 @@ def _staged(final: Path, names: tuple[str, ...]):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log) -> dict:
+def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log,
+             progress=None) -> dict:
     """Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split for every
     controller ``build_controllers`` finds; writes ``<workdir>/eval`` (tables, figures) and
-    ``<workdir>/report.md``.  Returns {"rows": Table 1 rows, "stats": test-split stats}."""
+    ``<workdir>/report.md``.  Returns {"rows": Table 1 rows, "stats": test-split stats}.
+    ``progress(k, total)``: k more of the total closed loops are done."""
     sim = sim_config(cfg.data)  # the simulator the data config implies
     controllers, params, sources = build_controllers(cfg, sim, workdir, specs, log)
     nus = tuple(float(v) for v in cfg.eval.nus)
     lams, u0s, nu_test = _cases(cfg, workdir, sim, nus, test_split=test_split, log=log)
     t0 = time.perf_counter()
+    total = len(lams) * (len(controllers) + 1)
+    tick = (lambda k: progress(k, total)) if progress is not None else None
     m, tr, m_test = _run_cases(lams, u0s, len(nus), sim=sim, controllers=controllers,
-                               params=params)
+                               params=params, progress=tick)
     log(f"table 1 ({len(nus)} cases) and test split ({len(lams) - len(nus)} trajectories) x "
         f"{len(controllers) + 1} controllers in {time.perf_counter() - t0:.1f} s")
     rows = _table_rows(nus, m)
@@ -170,14 +174,14 @@ def _cases(cfg, workdir: Path, sim, nus, *, test_split: bool, log):
             np.asarray(ts.nu[:n]))
 
 
-def _run_cases(lams, u0s, n_t1: int, *, sim, controllers, params):
+def _run_cases(lams, u0s, n_t1: int, *, sim, controllers, params, progress=None):
     """(Table 1 metrics, Table 1 trajectories with fields, test metrics).  When all cases fit
     one batch they run as one (each controller compiled once: the tiny and quick presets);
     otherwise Table 1 runs as its own batch of n_t1, as the committed pretrained tables were
     made: a float32 network's closed loop moves by a few ulps with the batch size, which shows
     in norm u(T) near 1e-8."""
     run = lambda a, b, **kw: evaluate_cases(a, b, cfg=sim, controllers=controllers,
-                                            params=params, **kw)
+                                            params=params, progress=progress, **kw)
     if len(lams) <= CHUNK:
         m_all, tr = run(lams, u0s, chunk=len(lams), fields_for=n_t1)
         return (jax.tree.map(lambda a: a[:n_t1], m_all), tr,
