@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/$(CONFIG)
 export XLA_PYTHON_CLIENT_PREALLOCATE := false
 
-.PHONY: setup test test-slow bench data train eval dagger finetune finetune-floor robustness all lint clean
+.PHONY: setup test test-slow bench data train eval dagger finetune finetune-floor reproduce robustness all lint clean
 
 setup: $(STAMP)
 
@@ -45,15 +45,18 @@ dagger: setup
 finetune: setup
 	$(BIN)/python -m rdjax finetune --config $(CONFIG) --workdir $(WORKDIR) --overwrite
 
-# issue #6's recipe: pretrained/paper-05ms-lti-lead fine-tuned in closed loop under a 7 s^-1
-# decay floor (README, "Fine-tuning under a decay floor"); needs make data CONFIG=paper-05ms
+# the fine-tuning stage of paper-05ms-lti-floor-finetuned, from the committed
+# paper-05ms-lti-lead (needs make data CONFIG=paper-05ms); settings in the config file
 FLOOR_OUT ?= runs/paper-05ms/models/deeponet-lti-floor-finetuned
 finetune-floor: setup
-	$(BIN)/python -m rdjax finetune --config paper-05ms --workdir runs/paper-05ms \
-	  --from pretrained/paper-05ms-lti-lead --out $(FLOOR_OUT) --overwrite \
-	  --n-val 32 --steps 1500 --batch 8 --T 2 --lr 3e-5 --imit log --w-sup 1 \
-	  --single-mode 0.5 --val-single-mode 0.5 --tail-ref total --seed 21 \
-	  --lti-min-rate 7 --tail-from 0.85 --w-tail 0.7
+	$(BIN)/python -m rdjax finetune --config experiments/configs/paper-05ms-floor-finetune.toml \
+	  --workdir runs/paper-05ms --from paper-05ms-lti-lead --lti-min-rate 7 \
+	  --out $(FLOOR_OUT) --overwrite
+
+# rebuild a blessed model from nothing and compare it with its card (rdjax reproduce --list)
+MODEL ?= paper-05ms-lti-floor-finetuned
+reproduce: setup
+	$(BIN)/python -m rdjax reproduce $(MODEL)
 
 robustness: setup
 	$(BIN)/python -m rdjax robustness --config $(CONFIG) --workdir $(WORKDIR)

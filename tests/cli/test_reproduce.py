@@ -81,3 +81,18 @@ def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
     # a second run finds every stage done and only re-checks
     assert main(["reproduce", name, "--tiny", "--workdir", str(wd)]) == 0
     assert capsys.readouterr().err.count("done before") == len(rec.stages)
+
+
+def test_floor_config_file_is_the_recipes_floor_stage(tmp_path):
+    """experiments/configs/paper-05ms-floor-finetune.toml (make finetune-floor) and the
+    recipe's fine-tuning stage set the same finetune fields."""
+    from rdjax.config import apply_overrides, load_config, parse_set
+
+    root = Path(__file__).resolve().parents[2]
+    from_file = load_config(str(root / "experiments/configs/paper-05ms-floor-finetune.toml"))
+    stage = {s.name: s for s in load_recipe("paper-05ms-lti-floor-finetuned", tmp_path).stages}
+    argv = list(stage["floor"].argv)
+    sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    from_recipe = apply_overrides(load_config("paper-05ms"), parse_set(sets))
+    assert from_file.finetune == from_recipe.finetune
+    assert from_file.finetune.steps == 1500 and from_file.name == "paper-05ms"
