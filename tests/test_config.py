@@ -3,6 +3,7 @@ round-tripped through the JSON written beside every artefact."""
 
 import dataclasses
 import json
+import re
 
 import pytest
 
@@ -79,3 +80,55 @@ def test_unknown_preset_and_the_default_workdir():
     with pytest.raises(UserError, match="unknown config 'nope'"):
         get_config("nope")
     assert str(default_workdir(get_config("quick"))) == "runs/quick"
+
+
+def test_overrides_are_typed_by_the_field_and_checked_by_the_section():
+    from rdjax.config import apply_overrides, get_config, parse_set
+
+    cfg = apply_overrides(get_config("quick"), parse_set([
+        "train.epochs=7", "train.lr=3e-4", "train.hold_mean=false", "eval.nus=4,6.5",
+        "data.split=0.7,0.2,0.1", "finetune.T=0.5", "finetune.nu_range=4,6", "seed=3",
+        "name=mine"]))
+    assert (cfg.train.epochs, cfg.train.lr, cfg.train.hold_mean) == (7, 3e-4, False)
+    assert cfg.eval.nus == (4.0, 6.5) and cfg.data.split == (0.7, 0.2, 0.1)
+    assert cfg.finetune.T == 0.5 and cfg.finetune.nu_range == (4.0, 6.0)
+    assert (cfg.seed, cfg.name) == (3, "mine")
+    assert apply_overrides(cfg, {"finetune.T": "none"}).finetune.T is None
+    assert cfg.model == get_config("quick").model  # nothing else moved
+    for item, msg in [("train.epochs=1.5", "train.epochs must be an integer, got '1.5'"),
+                      ("train.lr=-1", "train.lr must be a positive number"),
+                      ("data.split=0.5,0.5", "data.split must be a list of 3 values"),
+                      ("model.widht=3", "did you mean model.width?"),
+                      ("modle.width=3", "unknown section 'modle'"),
+                      ("train.hold_mean=maybe", "train.hold_mean must be true or false"),
+                      ("train.lr", "--set expects SECTION.FIELD=VALUE")]:
+        with pytest.raises(UserError, match=re.escape(msg)):
+            apply_overrides(get_config("quick"), parse_set([item]))
+
+
+@pytest.mark.parametrize("suffix", [".toml", ".json"])
+def test_config_file_names_its_base_and_changes(tmp_path, suffix):
+    from rdjax.config import get_config, load_config
+
+    body = {"base": "paper-05ms", "name": "mine", "data": {"nu_min": 3.0, "n_lam": 50},
+            "train": {"lr": 3e-4}, "seed": 2}
+    path = tmp_path / f"c{suffix}"
+    if suffix == ".json":
+        path.write_text(json.dumps(body))
+    else:
+        path.write_text('base = "paper-05ms"\nname = "mine"\nseed = 2\n[data]\nnu_min = 3.0\n'
+                        'n_lam = 50\n[train]\nlr = 3e-4\n')
+    cfg = load_config(str(path))
+    base = get_config("paper-05ms")
+    assert (cfg.name, cfg.seed, cfg.data.nu_min, cfg.data.n_lam, cfg.train.lr) == \
+        ("mine", 2, 3.0, 50, 3e-4)
+    assert cfg.data.dt_sample == base.data.dt_sample and cfg.model == base.model
+    bad = tmp_path / f"b{suffix}"
+    bad.write_text("[data\n" if suffix == ".toml" else "{")
+    with pytest.raises(UserError, match=f"config file {bad} is not valid"):
+        load_config(str(bad))
+    bad.write_text('[dta]\nnu_min = 1\n' if suffix == ".toml" else '{"dta": {"nu_min": 1}}')
+    with pytest.raises(UserError, match="unknown section 'dta'"):
+        load_config(str(bad))
+    with pytest.raises(UserError, match="does not exist"):
+        load_config(str(tmp_path / f"none{suffix}"))

@@ -9,6 +9,7 @@ the layer below (``rdjax.data``, ``rdjax.learn``, ``rdjax.eval``).
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import sys
 from pathlib import Path
@@ -43,8 +44,35 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _unknown_option(ap, argv: list[str]) -> str | None:
+    """The first --option of argv its command does not have, with the closest one it has
+    (argparse would first report a missing required option instead, which misleads)."""
+    sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    cmd = next((a for a in argv if not a.startswith("-")), None)
+    if cmd not in sub.choices:
+        return None
+    known = [o for o in sub.choices[cmd]._option_string_actions if o.startswith("--")]
+    for tok in argv[argv.index(cmd) + 1:]:
+        if tok == "--":
+            break
+        if not tok.startswith("--") or len(tok) < 3 or tok[2].isdigit():
+            continue
+        opt = tok.split("=", 1)[0]
+        if opt in known or any(k.startswith(opt) for k in known):  # argparse's abbreviations
+            continue
+        near = difflib.get_close_matches(opt, known, n=1)
+        return f"unknown option {opt}" + (f" (did you mean {near[0]}?)" if near else "")
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    bad = _unknown_option(ap, argv)
+    if bad is not None:
+        cmd = next(a for a in argv if not a.startswith("-"))
+        sys.stderr.write(f"rdjax {cmd}: error: {bad}\n")
+        return 2
     args = ap.parse_args(argv)
     out = getattr(args, "out", None)
     try:

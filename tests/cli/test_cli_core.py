@@ -176,3 +176,31 @@ def test_atomic_dir_replaces_on_success_and_keeps_the_old_output_on_failure(tmp_
         (d / "b.txt").write_text("second")
     assert sorted(p.name for p in out.iterdir()) == ["b.txt"]
     assert [p.name for p in tmp_path.iterdir()] == ["model"]  # no hidden leftovers
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["simulate", "--nuu", "6.5", "--u0-sine", "1", "--out", "o.npz"],
+     "rdjax simulate: error: unknown option --nuu (did you mean --nu?)"),
+    (["train", "--config", "tiny", "--epochz", "3"],
+     "rdjax train: error: unknown option --epochz (did you mean --epochs?)"),
+    (["eval", "--config", "tiny", "--zzz"], "rdjax eval: error: unknown option --zzz\n"),
+    (["train", "--config", "tiny", "--set", "train.epoch=3"],
+     "'train.epoch' is not a config field (did you mean train.epochs?)"),
+    (["train", "--config", "tiny", "--set", "train.epochs=three"],
+     "--set: train.epochs must be an integer, got 'three'"),
+    (["train", "--config", "nope.yaml"], "unknown config 'nope.yaml'"),
+])
+def test_unknown_options_and_fields_are_named(argv, needle, capsys, tmp_path, monkeypatch):
+    """An unknown option or config field is named, with the closest valid one, before any
+    other check (argparse alone reports a missing required option first)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert needle in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_abbreviated_options_still_work(capsys, tmp_path):
+    out = tmp_path / "o.npz"
+    assert main(["simulate", "--nu", "6.5", "--u0-sin", "1", "--controller", "backstepping",
+                 "--T", "0.1", "--out", str(out)]) == 0
+    assert out.is_file()
