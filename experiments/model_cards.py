@@ -13,13 +13,15 @@ from pathlib import Path
 
 import rdjax  # noqa: F401
 from rdjax.cli.common import run_experiment
+from rdjax.cli.reproduce import recipe_names
 from rdjax.io import atomic_write_json, atomic_write_text
 from rdjax.models.checkpoint import model_role
 from rdjax.models.controller import load_neural_controller
 from rdjax.models.kernel_operator import load_kernel_operator
 from rdjax.models.registry import param_counts
 
-PRE = Path(__file__).resolve().parents[1] / "pretrained"
+ROOT = Path(__file__).resolve().parents[1]
+PRE = ROOT / "pretrained"
 
 # (config, committed Table 1, models it holds); test_stats-*.json is its test split.  Only the
 # eight blessed models are committed (issue #21): this list is the source of truth of the index
@@ -105,6 +107,24 @@ def _e(v) -> str:
     return "-" if v is None else f"{v:.3e}"
 
 
+def reproduce_text(name: str) -> list[str]:
+    """The card's lines on rebuilding the model from nothing: its recipe, and the measured
+    run where one is committed (docs/results/reproduce/NAME.md, the run's reproduce.md)."""
+    if name not in recipe_names():
+        return []
+    out = [f"From nothing, in one command: `rdjax reproduce {name}` (`make reproduce "
+           f"MODEL={name}`; the recipe is `rdjax/cli/recipes/{name}.toml`).\n"]
+    run = ROOT / "docs" / "results" / "reproduce" / f"{name}.md"
+    if run.is_file():
+        text = run.read_text()
+        total = re.search(r"Stages \(wall time, ([\d.]+) min in all\)", text)
+        met = text.count("- [x]"), text.count("- [x]") + text.count("- [ ]")
+        out.append(f"Run here to the end: {total.group(1) if total else '?'} min on the 2-core "
+                   f"CPU, {met[0]} of {met[1]} targets met; the rebuilt model's tables beside "
+                   f"these: `docs/results/reproduce/{name}.md`.\n")
+    return out
+
+
 def card(rec: dict) -> str:
     name, role = rec["name"], rec["role"]
     prov_path = PRE / name / "provenance.json"
@@ -147,6 +167,7 @@ def card(rec: dict) -> str:
     else:
         out.append("Its commands were not recorded beside it (it predates `provenance.json`); "
                    "the study page below gives the recipe and the runs around it.\n")
+    out += reproduce_text(name)
     out.append(f"The study, with every run that did not win: `{rec['study']}`.\n")
     gone = retired_in("\n".join(out))
     if gone:
