@@ -128,12 +128,24 @@ def load_npz(path: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[st
 
 
 def load_npy(path: str | os.PathLike) -> np.ndarray:
+    """A numeric .npy array; UserError with the real diagnosis otherwise (never unpickles)."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"file not found: {path}")
+    with open(path, "rb") as f:
+        head = f.read(6)
+    if head != b"\x93NUMPY":
+        raise UserError(f"{path} is not a .npy file (it does not start with the .npy header; "
+                        f"a text file?): write the array with numpy.save")
     try:
         return np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as e:
+    except ValueError as e:
+        if "allow_pickle" in str(e) or "pickled" in str(e):
+            raise UserError(f"{path} holds Python objects (an object array), not numbers; "
+                            f"rdjax reads numeric arrays only: save a float array with "
+                            f"numpy.save") from None
+        raise UserError(f"cannot read {path}: {e}".splitlines()[0]) from None
+    except (OSError, EOFError) as e:
         raise UserError(f"cannot read {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
 
 

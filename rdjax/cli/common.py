@@ -96,9 +96,16 @@ def read_profile(path: str, what: str, nx: int) -> np.ndarray:
     return lagrange_matrix(a.shape[0], xq, min(7, a.shape[0] - 1)) @ a
 
 
+VALIDATED_NU = (3.0, 10.0)  # the nu range of the kernel solver's measured accuracy
+
+
 def lam_from_args(args, nx: int) -> np.ndarray:
     if args.lam is not None:
         return read_profile(args.lam, "lam", nx)
+    lo, hi = VALIDATED_NU
+    if not lo <= args.nu <= hi:
+        print(f"warning: nu = {args.nu:g} is outside [{lo:g}, {hi:g}], where the kernels' "
+              f"accuracy is measured (docs/numerics.md); check the result", file=sys.stderr)
     return np.asarray(chebyshev_lam(args.nu, Grid(nx).x))
 
 

@@ -166,6 +166,7 @@ def find_checkpoint_root(path) -> Path:
         return p.parent
     raise UserError(
         f"{p} holds no rdjax checkpoints (expected checkpoints/best or checkpoints/latest)"
+        + _what_instead(p)
     )
 
 
@@ -200,6 +201,22 @@ def stored_config(meta: dict) -> Config:
     return from_dict(d)
 
 
+def _what_instead(p: Path) -> str:
+    """What a folder that holds no model is, where rdjax wrote it ("" if nothing known)."""
+    meta = p / "meta.json"
+    if meta.is_file() and '"rdjax.data"' in meta.read_text()[:4000]:
+        return ": it is an rdjax data set (rdjax data), not a model"
+    models = sorted(d.name for d in (p / "models").glob("*") if (d / "checkpoints").is_dir()) \
+        if (p / "models").is_dir() else []
+    if models or (p / "data").is_dir():
+        where = ", ".join(f"{p / 'models' / m}" for m in models) or "none yet"
+        return f": it is a run folder; its models: {where}"
+    return ""
+
+
+KERNEL_OPERATOR = "kernel-operator"  # the model record of the kernel operator's checkpoints
+
+
 def restore_checkpoint(root: Path, which: str, *, opt_template=None, template=None) -> Restored:
     """Restore params (and the optimiser state if a template is given) of root/which.
     ``template``: the abstract parameters where they are not a network of the config tree
@@ -208,6 +225,10 @@ def restore_checkpoint(root: Path, which: str, *, opt_template=None, template=No
     if got is None:
         raise UserError(f"no checkpoint in {root / which}")
     meta, step = got
+    if template is None and meta.get("model") == KERNEL_OPERATOR:
+        raise UserError(f"{root.parent} is the kernel-operator baseline (learned kernels with "
+                        f"the classical observer), not a neural controller: evaluate it with "
+                        f"rdjax eval --checkpoint kernel-operator={root.parent}")
     if template is None:
         try:
             cfg = stored_config(meta)

@@ -24,6 +24,7 @@ from rdjax.config import KernelOperatorConfig
 from rdjax.errors import UserError
 from rdjax.models.checkpoint import (
     CHECKPOINT_FORMAT,
+    KERNEL_OPERATOR,
     find_checkpoint_root,
     read_meta,
     restore_checkpoint,
@@ -74,7 +75,7 @@ class TrainedKernelOperator(NamedTuple):
         return int(sum(np.prod(v.shape) for v in jax.tree.leaves(self.params)))
 
 
-KIND = "kernel-operator"  # the model record of its checkpoints
+KIND = KERNEL_OPERATOR  # the model record of its checkpoints
 DIRNAME = "kernel-operator"  # its default folder under <workdir>/models
 
 

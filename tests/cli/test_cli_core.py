@@ -204,3 +204,43 @@ def test_abbreviated_options_still_work(capsys, tmp_path):
     assert main(["simulate", "--nu", "6.5", "--u0-sin", "1", "--controller", "backstepping",
                  "--T", "0.1", "--out", str(out)]) == 0
     assert out.is_file()
+
+
+def test_wrong_files_get_their_real_diagnosis(tmp_path, capsys):
+    """A text file named .npy, an object array, the kernel operator or a data set given as a
+    neural model: each named for what it is; never advice to unpickle."""
+    txt = tmp_path / "u0.npy"
+    txt.write_text("0 1 2 3 4\n")
+    obj = tmp_path / "obj.npy"
+    np.save(obj, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    base = ["simulate", "--nu", "6.5", "--controller", "backstepping", "--out",
+            str(tmp_path / "o.npz")]
+    cases = [
+        (base + ["--u0", str(txt)], "is not a .npy file"),
+        (base + ["--u0", str(obj)], "holds Python objects (an object array), not numbers"),
+        (["simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "neural",
+          "--checkpoint", "paper-kernel-operator", "--out", str(tmp_path / "o.npz")],
+         "is the kernel-operator baseline"),
+    ]
+    data = tmp_path / "wd" / "data"
+    data.mkdir(parents=True)
+    (data / "meta.json").write_text('{"kind": "rdjax.data"}')
+    cases.append((["simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "neural",
+                   "--checkpoint", str(data), "--out", str(tmp_path / "o.npz")],
+                  "it is an rdjax data set"))
+    cases.append((["simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "neural",
+                   "--checkpoint", str(tmp_path / "wd"), "--out", str(tmp_path / "o.npz")],
+                  "it is a run folder; its models: none yet"))
+    for argv, needle in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert needle in err and "allow_pickle" not in err, err
+        assert not (tmp_path / "o.npz").exists()
+
+
+def test_nu_outside_the_validated_range_warns_once(tmp_path, capsys):
+    assert main(["kernels", "--nu", "100", "--out", str(tmp_path / "k.npz")]) == 0
+    err = capsys.readouterr().err
+    assert err.count("warning: nu = 100 is outside [3, 10]") == 1
+    assert main(["kernels", "--nu", "6.5", "--out", str(tmp_path / "k.npz")]) == 0
+    assert "warning" not in capsys.readouterr().err
