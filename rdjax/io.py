@@ -165,3 +165,62 @@ def sha256_file(path: str | os.PathLike) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+LOCK = ".rdjax.lock"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def workdir_lock(workdir: str | os.PathLike, command: str):
+    """One writer per workdir: ``<workdir>/.rdjax.lock`` holds the pid and command of the
+    process running a stage there.  A second process is refused at once with a line naming
+    the first; a lock whose process is dead is taken over; the same process may nest (rdjax
+    reproduce runs its stages in-process)."""
+    wd = Path(workdir)
+    created = not wd.exists()  # removed again at the end if the stage left nothing there
+    wd.mkdir(parents=True, exist_ok=True)
+    path = wd / LOCK
+    me = os.getpid()
+    record = json.dumps({"pid": me, "command": command, "host": os.uname().nodename})
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                other = json.loads(path.read_text())
+                pid = int(other["pid"])
+            except (OSError, ValueError, KeyError, TypeError):
+                other, pid = {}, -1
+            if pid == me:  # nested: the outer holder releases it
+                yield
+                return
+            same_host = other.get("host", os.uname().nodename) == os.uname().nodename
+            if pid > 0 and (_alive(pid) or not same_host):
+                raise UserError(f"{wd} is in use by process {pid} "
+                                f"({other.get('command', '?')}, host {other.get('host', '?')}); "
+                                f"wait for it or use another --workdir") from None
+            with contextlib.suppress(FileNotFoundError):  # a dead process's lock
+                path.unlink()
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(record)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+            if created:
+                with contextlib.suppress(OSError):
+                    wd.rmdir()
+        return
+    raise UserError(f"cannot take the lock {path}")

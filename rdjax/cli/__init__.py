@@ -11,18 +11,27 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib
+import shlex
 import sys
 from pathlib import Path
 
 import jax
 
 import rdjax
+from rdjax.cli.common import workdir_of
+from rdjax.config import load_config
 from rdjax.errors import UserError
+from rdjax.io import workdir_lock
 
 # each exposes ``register(subparsers)``, in the order of the pipeline
 _STAGE_MODULES = ("rdjax.cli.simulate", "rdjax.cli.data", "rdjax.cli.train", "rdjax.cli.eval",
                   "rdjax.cli.finetune", "rdjax.cli.kernel_op", "rdjax.cli.robust",
                   "rdjax.cli.dagger", "rdjax.cli.reproduce")
+
+
+# the commands that write a workdir: one at a time there (rdjax.io.workdir_lock); reproduce
+# takes its own workdir's lock, and its stages nest inside it
+_WRITERS = ("data", "train", "finetune", "dagger", "kernel-operator")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -78,7 +87,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command in ("kernels", "simulate") and out is not None and Path(out).is_dir():
             raise UserError(f"--out {out} is a directory")
-        args.func(args)
+        if args.command in _WRITERS:
+            wd = workdir_of(args, load_config(args.config))
+            with workdir_lock(wd, shlex.join(["rdjax", *argv])):
+                args.func(args)
+        else:
+            args.func(args)
     except UserError as e:
         sys.stderr.write(f"rdjax {args.command}: error: {e}\n")
         return 2

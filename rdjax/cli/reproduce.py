@@ -28,7 +28,7 @@ from importlib import resources
 from pathlib import Path
 
 from rdjax.errors import UserError
-from rdjax.io import atomic_write_json, atomic_write_text
+from rdjax.io import atomic_write_json, atomic_write_text, workdir_lock
 from rdjax.models.checkpoint import PRETRAINED, pretrained_index
 
 RECIPES = "rdjax.cli.recipes"
@@ -246,7 +246,8 @@ def cmd_reproduce(args) -> None:
         args.name + ("-tiny" if args.tiny else "")))
     rec = load_recipe(args.name, workdir)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-    state = run_recipe(rec, workdir, tiny=args.tiny, run=args.run_command, log=log)
+    with workdir_lock(workdir, f"rdjax reproduce {args.name}"):
+        state = run_recipe(rec, workdir, tiny=args.tiny, run=args.run_command, log=log)
     ev = workdir / rec.stages[-1].name / "eval"
     rows = json.loads((ev / "table1.json").read_text())
     stats = json.loads((ev / "test_stats.json").read_text())

@@ -244,3 +244,27 @@ def test_nu_outside_the_validated_range_warns_once(tmp_path, capsys):
     assert err.count("warning: nu = 100 is outside [3, 10]") == 1
     assert main(["kernels", "--nu", "6.5", "--out", str(tmp_path / "k.npz")]) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_one_writer_per_workdir(tmp_path, capsys):
+    """A stage on a workdir that a live process holds is refused at once, naming it; the
+    lock of a killed process is taken over; nothing is left behind."""
+    wd = tmp_path / "wd"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from rdjax.io import workdir_lock\n"
+         f"with workdir_lock({str(wd)!r}, 'rdjax train --config tiny'):\n"
+         "    print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for cmd in (["train"], ["data"], ["finetune"], ["dagger"], ["kernel-operator"]):
+            assert main([*cmd, "--config", "tiny", "--workdir", str(wd)]) == 2
+            err = capsys.readouterr().err
+            assert f"is in use by process {holder.pid} (rdjax train --config tiny" in err, err
+    finally:
+        holder.kill()
+        holder.wait()
+    assert (wd / ".rdjax.lock").is_file()  # left by the killed process
+    # taken over: the command now fails for its own reason (no data), and releases the lock
+    assert main(["train", "--config", "tiny", "--workdir", str(wd)]) == 2
+    assert "no data set in" in capsys.readouterr().err
+    assert not (wd / ".rdjax.lock").exists()
