@@ -120,8 +120,10 @@ def reproduce_text(name: str) -> list[str]:
         total = re.search(r"Stages \(wall time, ([\d.]+) min in all\)", text)
         met = text.count("- [x]"), text.count("- [x]") + text.count("- [ ]")
         out.append(f"Run here to the end: {total.group(1) if total else '?'} min on the 2-core "
-                   f"CPU, {met[0]} of {met[1]} targets met; the rebuilt model's tables beside "
-                   f"these: `docs/results/reproduce/{name}.md`.\n")
+                   f"CPU, {met[0]} of {met[1]} targets met (`docs/results/reproduce/{name}.md`, "
+                   f"the command's report):\n")
+        body = text.split("\n", 1)[1].strip()  # without its title
+        out.append("\n".join("> " + line if line else ">" for line in body.splitlines()) + "\n")
     return out
 
 
