@@ -7,7 +7,8 @@ shared data set), so a stage that continues another names it as ``{stage}``; its
 fields are set with ``--set`` (or a ``[stage.set]`` table), never with a hidden default.
 
 The run records each finished stage in ``<workdir>/reproduce.json``; run again, it skips
-them and resumes the unfinished one (training resumes from its latest checkpoint).  At the
+them and resumes the unfinished one (training resumes from its latest checkpoint); every
+stage after one that runs runs again too.  At the
 end the evaluation's Table 1 and test split are checked against the recipe's targets and set
 beside the committed model's card (``pretrained/index.json``).
 
@@ -113,10 +114,11 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     state_path = workdir / STATE
     state = _read_state(state_path, {"recipe": rec.name, "config": config})
+    ran = False  # once a stage runs, every later one runs again too (it reads its outputs)
     for i, stage in enumerate(rec.stages, 1):
         wd = workdir if stage.name == "data" else workdir / stage.name
         argv = stage.command(config, wd, sets)
-        if stage.name in state["stages"]:
+        if stage.name in state["stages"] and not ran:
             log(f"[{i}/{len(rec.stages)}] {stage.name}: done before "
                 f"({state['stages'][stage.name]['seconds']:.0f} s)")
             continue
@@ -125,6 +127,7 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
             link = wd / "data"
             if not link.exists():
                 os.symlink(os.path.relpath(workdir / "data", wd), link)
+        ran = True
         log(f"[{i}/{len(rec.stages)}] {stage.name}: rdjax {shlex.join(argv)}")
         t0 = time.perf_counter()
         code = run(argv)
