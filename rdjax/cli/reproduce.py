@@ -233,8 +233,9 @@ def comparison_markdown(rec: Recipe, rows, stats, state, checks) -> str:
     lines += ["", "Targets:", ""] + [f"- [{'x' if ok else ' '}] {w}" for w, ok in checks]
     total = sum(v["seconds"] for v in state["stages"].values())
     lines += ["", f"Stages (wall time, {total / 60:.1f} min in all):", ""]
-    lines += [f"- {n}: {v['seconds']:.0f} s: `rdjax {shlex.join(v['argv'])}`"
-              for n, v in state["stages"].items()]
+    done = state["stages"]  # in the recipe's order (the JSON record sorts its keys)
+    lines += [f"- {s.name}: {done[s.name]['seconds']:.0f} s: "
+              f"`rdjax {shlex.join(done[s.name]['argv'])}`" for s in rec.stages if s.name in done]
     return "\n".join(lines) + "\n"
 
 

@@ -76,7 +76,7 @@ def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
     rec = load_recipe(name, wd)
     assert Path(rec.result).is_dir()
     state = json.loads((wd / "reproduce.json").read_text())
-    assert list(state["stages"]) == [s.name for s in rec.stages]
+    assert set(state["stages"]) == {s.name for s in rec.stages}
     assert "targets met" in out and (wd / "reproduce.md").is_file()
     # a second run finds every stage done and only re-checks
     assert main(["reproduce", name, "--tiny", "--workdir", str(wd)]) == 0
