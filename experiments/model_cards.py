@@ -117,7 +117,7 @@ def reproduce_text(name: str) -> list[str]:
     run = ROOT / "docs" / "results" / "reproduce" / f"{name}.md"
     if run.is_file():
         text = run.read_text()
-        total = re.search(r"Stages \(wall time, ([\d.]+) min in all\)", text)
+        total = re.search(r"Stages \(wall time, ([\d.]+) min in all", text)
         met = text.count("- [x]"), text.count("- [x]") + text.count("- [ ]")
         out.append(f"Run here to the end: {total.group(1) if total else '?'} min on the 2-core "
                    f"CPU, {met[0]} of {met[1]} targets met (`docs/results/reproduce/{name}.md`, "
