@@ -187,7 +187,7 @@ def workdir_lock(workdir: str | os.PathLike, command: str):
     the first; a lock whose process is dead is taken over; the same process may nest (rdjax
     reproduce runs its stages in-process)."""
     wd = Path(workdir)
-    created = not wd.exists()  # removed again at the end if the stage left nothing there
+    made = [d for d in (wd, *wd.parents) if not d.exists()]  # removed at the end if empty
     wd.mkdir(parents=True, exist_ok=True)
     path = wd / LOCK
     me = os.getpid()
@@ -219,8 +219,8 @@ def workdir_lock(workdir: str | os.PathLike, command: str):
         finally:
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
-            if created:
-                with contextlib.suppress(OSError):
-                    wd.rmdir()
+            with contextlib.suppress(OSError):  # what the stage left nothing in
+                for d in made:
+                    d.rmdir()
         return
     raise UserError(f"cannot take the lock {path}")

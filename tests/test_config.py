@@ -83,7 +83,8 @@ def test_unknown_preset_and_the_default_workdir():
 
 
 def test_overrides_are_typed_by_the_field_and_checked_by_the_section():
-    from rdjax.config import apply_overrides, get_config, parse_set
+    from rdjax.config import get_config
+    from rdjax.overrides import apply_overrides, parse_set
 
     cfg = apply_overrides(get_config("quick"), parse_set([
         "train.epochs=7", "train.lr=3e-4", "train.hold_mean=false", "eval.nus=4,6.5",
@@ -108,7 +109,8 @@ def test_overrides_are_typed_by_the_field_and_checked_by_the_section():
 
 @pytest.mark.parametrize("suffix", [".toml", ".json"])
 def test_config_file_names_its_base_and_changes(tmp_path, suffix):
-    from rdjax.config import get_config, load_config
+    from rdjax.config import get_config
+    from rdjax.overrides import load_config
 
     body = {"base": "paper-05ms", "name": "mine", "data": {"nu_min": 3.0, "n_lam": 50},
             "train": {"lr": 3e-4}, "seed": 2}

@@ -19,9 +19,9 @@ import jax
 
 import rdjax
 from rdjax.cli.common import workdir_of
-from rdjax.config import load_config
 from rdjax.errors import UserError
 from rdjax.io import workdir_lock
+from rdjax.overrides import load_config
 
 # each exposes ``register(subparsers)``, in the order of the pipeline
 _STAGE_MODULES = ("rdjax.cli.simulate", "rdjax.cli.data", "rdjax.cli.train", "rdjax.cli.eval",

@@ -14,11 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rdjax.config import PRESETS, Config, apply_overrides, default_workdir, load_config, parse_set
+from rdjax.config import PRESETS, Config, default_workdir
 from rdjax.errors import UserError
 from rdjax.io import atomic_write_json, load_npy
 from rdjax.numerics.families import chebyshev_lam, sine_series
 from rdjax.numerics.grid import Grid, lagrange_matrix
+from rdjax.overrides import apply_overrides, load_config, parse_set
 
 
 def config_help() -> str:

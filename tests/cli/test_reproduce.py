@@ -86,7 +86,7 @@ def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
 def test_floor_config_file_is_the_recipes_floor_stage(tmp_path):
     """experiments/configs/paper-05ms-floor-finetune.toml (make finetune-floor) and the
     recipe's fine-tuning stage set the same finetune fields."""
-    from rdjax.config import apply_overrides, load_config, parse_set
+    from rdjax.overrides import apply_overrides, load_config, parse_set
 
     root = Path(__file__).resolve().parents[2]
     from_file = load_config(str(root / "experiments/configs/paper-05ms-floor-finetune.toml"))

@@ -303,9 +303,10 @@ def test_cli_bad_input_exit_2_one_line(argv, capsys, tmp_path):
 def test_lam_file_gives_the_same_data_as_the_family_it_samples(tiny_dataset, tmp_path):
     """data.lam_file: the tiny data set's own lam written to a .npy (one row per lam id)
     and read back gives the same closed loops; a file of the wrong shape is one line."""
-    from rdjax.config import apply_overrides, get_config
+    from rdjax.config import get_config
     from rdjax.data.generate import make_dataset
     from rdjax.data.store import load_split
+    from rdjax.overrides import apply_overrides
 
     wd, _ = tiny_dataset
     cfg = get_config("tiny")
