@@ -144,7 +144,7 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     # bad ranges and weights are refused before anything runs
     for bad, msg in ((("--nu-range", "9.5", "10"), "leaves 0 training cases"),
                      (("--nu-range", "7", "6"), "LO < HI"),
-                     (("--single-mode", "-1"), "single-mode fraction"),
+                     (("--single-mode", "-1"), "--single-mode must be a finite number >= 0"),
                      (("--w-sup", "nan"), "--w-sup must be"),
                      (("--n-val", "0"), "--n-val must be"),
                      (("--n-val", "1000"), "--n-val must be in [1, "),
