@@ -149,17 +149,6 @@ def refuse_overwrite(out: Path, overwrite: bool) -> None:
         raise UserError(f"{out} exists; pass --overwrite to replace it")
 
 
-def config_from_flags(cls, section: str, **fields):
-    """``cls(**fields)``, its construction-time checks (rdjax.config) being the only ones: a
-    bad value is reported under its flag's name (``finetune.w_sup`` -> ``--w-sup``)."""
-    try:
-        return cls(**fields)
-    except UserError as e:
-        msg = re.sub(rf"\b{section}\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"),
-                     str(e))
-        raise UserError(msg) from None
-
-
 def write_rows(rows: list[dict], path) -> list[dict]:
     """``rows`` written as JSON to ``path`` (atomically) where a path is given; returns them."""
     if path is not None:
