@@ -87,7 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command in ("kernels", "simulate") and out is not None and Path(out).is_dir():
             raise UserError(f"--out {out} is a directory")
-        if args.command in _WRITERS:
+        # a --distributed run has one process per host on a shared workdir: the command takes
+        # the lock itself, on process 0, once it has joined the cluster
+        if args.command in _WRITERS and not getattr(args, "distributed", False):
             wd = workdir_of(args, load_config(args.config))
             with workdir_lock(wd, shlex.join(["rdjax", *argv])):
                 args.func(args)
