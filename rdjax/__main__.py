@@ -1,5 +1,5 @@
 """``python -m rdjax``."""
 
-from rdjax.cli import main
+from rdjax.cli import run
 
-raise SystemExit(main())
+run()

@@ -24,6 +24,32 @@ from rdjax.errors import UserError
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
+# what this process is in the middle of writing (temporary files and folders, the workdir
+# locks it holds), each with how to undo it: for an exit that cannot wait for the unwinding
+# (rdjax.cli.signals), ``abandon_unfinished`` does what the context managers would have done
+_UNFINISHED: dict[int, Any] = {}
+_next_key = iter(range(1 << 62))
+
+
+@contextlib.contextmanager
+def _unfinished(undo):
+    key = next(_next_key)
+    _UNFINISHED[key] = undo
+    try:
+        yield
+    finally:
+        _UNFINISHED.pop(key, None)
+
+
+def abandon_unfinished() -> None:
+    """Undo every write this process has not finished (newest first) and release its locks:
+    temporary files and folders are removed, a replaced folder is put back."""
+    for key in sorted(_UNFINISHED, reverse=True):
+        undo = _UNFINISHED.pop(key, None)
+        if undo is not None:
+            with contextlib.suppress(Exception):
+                undo()
+
 
 def _tmp_in(path: Path, suffix: str):
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -38,11 +64,12 @@ def _atomic_file(path: Path, suffix: str = ""):
     file is flushed, synced and put at ``path``; on any error it is removed."""
     fd, tmp = _tmp_in(path, suffix)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        with _unfinished(lambda: tmp.unlink(missing_ok=True)):
+            with os.fdopen(fd, "wb") as fh:
+                yield fh
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -61,23 +88,28 @@ def atomic_dir(path: str | os.PathLike):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
-    old = None
-    try:
-        yield tmp
-        tmp.chmod(0o777 & ~_UMASK)
-        if path.exists():
-            old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.old."))
-            os.replace(path, old / "d")
-        os.replace(tmp, path)
-    except BaseException:
-        if old is not None and (old / "d").exists() and not path.exists():
-            os.replace(old / "d", path)  # put the previous output back
+    old = []
+
+    def undo():
+        if old and (old[0] / "d").exists() and not path.exists():
+            os.replace(old[0] / "d", path)  # put the previous output back
         shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        if old:
+            shutil.rmtree(old[0], ignore_errors=True)
+
+    try:
+        with _unfinished(undo):
+            yield tmp
+            tmp.chmod(0o777 & ~_UMASK)
+            if path.exists():
+                old.append(Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.old.")))
+                os.replace(path, old[0] / "d")
+            os.replace(tmp, path)
+    except BaseException:
+        undo()
         raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    if old:
+        shutil.rmtree(old[0], ignore_errors=True)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -214,13 +246,18 @@ def workdir_lock(workdir: str | os.PathLike, command: str):
             continue
         with os.fdopen(fd, "w") as f:
             f.write(record)
-        try:
-            yield
-        finally:
+
+        def release():
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
             with contextlib.suppress(OSError):  # what the stage left nothing in
                 for d in made:
                     d.rmdir()
+
+        try:
+            with _unfinished(release):
+                yield
+        finally:
+            release()
         return
     raise UserError(f"cannot take the lock {path}")

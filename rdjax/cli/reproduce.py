@@ -131,8 +131,6 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
         log(f"[{i}/{len(rec.stages)}] {stage.name}: rdjax {shlex.join(argv)}")
         t0 = time.perf_counter()
         code = run(argv)
-        if code == 130:
-            raise KeyboardInterrupt
         if code != 0:
             raise UserError(f"stage {stage.name} failed (exit {code}); fix it and rerun: the "
                             f"finished stages are kept")
