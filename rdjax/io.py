@@ -112,6 +112,31 @@ def atomic_dir(path: str | os.PathLike):
         shutil.rmtree(old[0], ignore_errors=True)
 
 
+@contextlib.contextmanager
+def staged_files(final: str | os.PathLike, names: tuple[str, ...]):
+    """A staging folder beside the folder ``final`` for a set of outputs written together:
+    when the body succeeds, each of ``names`` it holds replaces the one in ``final`` and each
+    it lacks is removed from ``final`` (other files in ``final`` stay).  On an error, or an
+    abrupt exit, nothing in ``final`` changes."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
+    try:
+        with _unfinished(lambda: shutil.rmtree(tmp, ignore_errors=True)):
+            yield tmp
+            extra = sorted(set(os.listdir(tmp)) - set(names))
+            if extra:
+                raise RuntimeError(f"unlisted outputs {extra} staged for {final}")
+            final.mkdir(exist_ok=True)
+            for n in names:
+                if (tmp / n).exists():
+                    os.replace(tmp / n, final / n)
+                else:
+                    (final / n).unlink(missing_ok=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 

@@ -52,3 +52,64 @@ def test_unreadable_files_are_one_line_user_errors(tmp_path):
         load_json(tmp_path / "bad.json")
     with pytest.raises(UserError, match="file not found"):
         load_json(tmp_path / "missing.json")
+
+
+def test_staged_files_replace_together_or_not_at_all(tmp_path, monkeypatch):
+    from rdjax.io import abandon_unfinished, staged_files
+
+    final = tmp_path / "eval"
+    names = ("a.json", "b.json", "c.json")
+    with staged_files(final, names) as out:
+        for n in names:
+            atomic_write_json(out / n, {"v": 1})
+    before = {n: (final / n).read_bytes() for n in names}
+
+    calls = []
+
+    def fsync_fails_on_the_third(fd):  # the disk fills up half way through the outputs
+        calls.append(fd)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", fsync_fails_on_the_third)
+    with pytest.raises(OSError, match="No space"):
+        with staged_files(final, names) as out:
+            for n in names:
+                atomic_write_json(out / n, {"v": 2})
+    monkeypatch.undo()
+    assert {n: (final / n).read_bytes() for n in names} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval"]  # no staging folder left
+
+    # an exit that cannot unwind (a signal): abandon_unfinished removes the staging folder
+    ctx = staged_files(final, names)
+    out = ctx.__enter__()
+    atomic_write_json(out / "a.json", {"v": 3})
+    abandon_unfinished()
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["eval"]
+    assert {n: (final / n).read_bytes() for n in names} == before
+
+
+def test_abandon_unfinished_undoes_files_folders_and_locks(tmp_path):
+    import contextlib
+
+    from rdjax.io import LOCK, abandon_unfinished, atomic_dir, workdir_lock
+
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "old.txt").write_text("old")
+    with contextlib.ExitStack() as stack:
+        fh = stack.enter_context(_open_atomic(tmp_path / "f.bin"))
+        fh.write(b"half")
+        new = stack.enter_context(atomic_dir(tmp_path / "d"))
+        (new / "new.txt").write_text("new")
+        stack.enter_context(workdir_lock(tmp_path / "wd", "rdjax test"))
+        assert (tmp_path / "wd" / LOCK).is_file()
+        abandon_unfinished()  # what the signal watchdog does before os._exit
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+        assert [p.name for p in (tmp_path / "d").iterdir()] == ["old.txt"]
+        stack.pop_all()  # the process would have ended here: no unwinding
+
+
+def _open_atomic(path):
+    from rdjax.io import _atomic_file
+
+    return _atomic_file(path)

@@ -34,4 +34,6 @@ def run() -> None:
     from rdjax.cli import signals
 
     signals.install()
+    # named in an interruption's line before the parser (behind jax's import) knows it
+    signals.set_command(next((a for a in sys.argv[1:] if not a.startswith("-")), ""))
     sys.exit(main())

@@ -111,6 +111,12 @@ def _main(argv: list[str] | None) -> int:
     except UserError as e:
         sys.stderr.write(f"rdjax {args.command}: error: {e}\n")
         return 2
+    except OSError as e:  # a full disk, a folder it may not write: the writes were atomic,
+        # so the previous outputs are as they were
+        where = f": {e.filename}" if e.filename else ""
+        sys.stderr.write(f"rdjax {args.command}: error: cannot write{where}: "
+                         f"{e.strerror or e} (the previous outputs are untouched)\n")
+        return 1
     except KeyboardInterrupt as e:
         if _depth[0] > 1:  # a stage of reproduce: the outer command reports it
             raise

@@ -12,9 +12,12 @@ from rdjax.errors import UserError
 from rdjax.eval import plots
 from rdjax.eval.controllers import build_controllers
 from rdjax.eval.robustness import markdown, run_study
-from rdjax.io import atomic_write_json, atomic_write_text
+from rdjax.io import atomic_write_json, atomic_write_text, staged_files
 
 MARK = "<!-- robustness -->"
+
+
+ROBUSTNESS_FILES = ("robustness.json", "robustness.md", "robustness_nu.png", "robustness_T.png")
 
 
 def cmd_robustness(args) -> None:
@@ -28,17 +31,18 @@ def cmd_robustness(args) -> None:
     controllers, params, sources = build_controllers(cfg, sim, workdir, args.checkpoint, log)
     t0 = time.perf_counter()
     rows, figs = run_study(sim, controllers, params, log=log, horizon=args.T)
+    # the four outputs replace the previous ones together (rdjax.io.staged_files)
+    with staged_files(workdir / "eval", ROBUSTNESS_FILES) as out:
+        atomic_write_json(out / "robustness.json", [r._asdict() for r in rows])
+        md = markdown(rows)
+        atomic_write_text(out / "robustness.md", md)
+        nus, l2T = figs["nu"]
+        plots.l2T_vs_nu(nus, {k: v for k, v in l2T.items() if k != "open-loop"},
+                        out / "robustness_nu.png", lo=d.nu_min, hi=d.nu_max)
+        t, l2 = figs["T5"]
+        plots.l2_norms(t, {k: v for k, v in l2.items() if k != "open-loop"},
+                       out / "robustness_T.png", title=f"nu = 6.5 over T = {args.T:g} s")
     out = workdir / "eval"
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "robustness.json", [r._asdict() for r in rows])
-    md = markdown(rows)
-    atomic_write_text(out / "robustness.md", md)
-    nus, l2T = figs["nu"]
-    plots.l2T_vs_nu(nus, {k: v for k, v in l2T.items() if k != "open-loop"},
-                    out / "robustness_nu.png", lo=d.nu_min, hi=d.nu_max)
-    t, l2 = figs["T5"]
-    plots.l2_norms(t, {k: v for k, v in l2.items() if k != "open-loop"},
-                   out / "robustness_T.png", title=f"nu = 6.5 over T = {args.T:g} s")
     section = (f"{MARK}\n## Robustness\n\nModels: "
                + ", ".join(f"{k} = `{v}`" for k, v in sources.items())
                + f"\n\n{md}\n![robustness across nu](eval/robustness_nu.png)\n\n"

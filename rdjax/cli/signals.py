@@ -44,7 +44,7 @@ def set_command(name: str) -> None:
 
 def report(exc: BaseException | None = None, signum: int = signal.SIGINT) -> int:
     """Print the one line for an interruption and return its exit code (128 + signum)."""
-    who = f"rdjax {_state['command']}" if _state["command"] else "rdjax"
+    who = " ".join(filter(None, ("rdjax", _state["command"])))
     with _say_lock:
         lead = "\n" if sys.stderr.isatty() else ""  # past a progress bar's line
         sys.stderr.write(f"{lead}{who}: interrupted ({_NAMES.get(signum, signum)})\n")

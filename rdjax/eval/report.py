@@ -3,11 +3,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -20,7 +16,7 @@ from rdjax.eval import plots
 from rdjax.eval.cases import CHUNK, ORDER, evaluate_cases, table1_cases
 from rdjax.eval.controllers import build_controllers
 from rdjax.eval.metrics import band_edges, band_stats, summary_stats
-from rdjax.io import atomic_write_json, atomic_write_text
+from rdjax.io import atomic_write_json, atomic_write_text, staged_files
 
 PAPER_TABLE1 = {  # DESIGN.md s.3 / paper Table 1: (l2T, E_u, E_U)
     (4.3, "backstepping"): (7.828e-07, None, None),
@@ -98,28 +94,6 @@ EVAL_FILES = ("table1.json", "table1.md", "test_stats.json", "test_stats.md", "t
               "loss.png")
 
 
-@contextlib.contextmanager
-def _staged(final: Path, names: tuple[str, ...]):
-    """A staging folder beside ``final``; when the body succeeds, each of ``names`` it holds
-    replaces the one in ``final`` and each it lacks is removed from ``final`` (other files in
-    ``final`` stay).  On an error nothing in ``final`` changes."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
-    try:
-        yield tmp
-        extra = sorted(set(os.listdir(tmp)) - set(names))
-        if extra:  # pragma: no cover - a programming error, not a user's
-            raise RuntimeError(f"unlisted eval outputs {extra}")
-        final.mkdir(exist_ok=True)
-        for n in names:
-            if (tmp / n).exists():
-                os.replace(tmp / n, final / n)
-            else:
-                (final / n).unlink(missing_ok=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
 def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log,
              progress=None) -> dict:
     """Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split for every
@@ -141,7 +115,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     stats = bands = None
     # every output of this run is built in a staging folder and moved into eval/ at the
     # end; an output this run does not make (no test split, no fields) is removed there
-    with _staged(workdir / "eval", EVAL_FILES) as out:
+    with staged_files(workdir / "eval", EVAL_FILES) as out:
         atomic_write_json(out / "table1.json", rows)
         atomic_write_text(out / "table1.md", table_markdown(rows))
         figs = _figures(out, sim, nus, tr, sources)

@@ -268,3 +268,33 @@ def test_one_writer_per_workdir(tmp_path, capsys):
     assert main(["train", "--config", "tiny", "--workdir", str(wd)]) == 2
     assert "no data set in" in capsys.readouterr().err
     assert not (wd / ".rdjax.lock").exists()
+
+
+@pytest.mark.parametrize("fault", ["full disk", "unwritable folder"])
+def test_a_write_that_fails_is_one_line_and_keeps_the_previous_output(fault, tmp_path, capsys,
+                                                                      monkeypatch):
+    import errno
+    import os
+    import tempfile
+
+    out = tmp_path / "s.npz"
+    argv = ["simulate", "--nu", "6.5", "--u0-sine", "1", "--controller", "backstepping",
+            "--T", "0.1", "--out", str(out)]
+    assert run(argv) == 0
+    before = out.read_bytes()
+    capsys.readouterr()
+    if fault == "full disk":
+        def fail(fd):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        monkeypatch.setattr(os, "fsync", fail)
+    else:
+        def fail(*a, dir=None, **k):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(dir))
+        monkeypatch.setattr(tempfile, "mkstemp", fail)
+    assert run(argv[:-4] + ["--T", "0.2", "--out", str(out)]) == 1
+    monkeypatch.undo()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rdjax simulate: error: cannot write"), err
+    assert ("No space left on device" if fault == "full disk" else "Permission denied") in err[0]
+    assert out.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["s.npz"]
