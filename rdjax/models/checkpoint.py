@@ -133,7 +133,17 @@ class Restored(NamedTuple):
     path: Path
 
 
-PRETRAINED = Path(__file__).resolve().parents[2] / "pretrained"  # in a source checkout
+def _pretrained_dir() -> Path:
+    """The committed models: ``pretrained/`` of a source checkout, or ``rdjax/pretrained``
+    inside an installed wheel (setup.py copies the indexed models there)."""
+    here = Path(__file__).resolve().parents[1]
+    for d in (here.parent / "pretrained", here / "pretrained"):
+        if (d / "index.json").is_file():
+            return d
+    return here.parent / "pretrained"
+
+
+PRETRAINED = _pretrained_dir()
 
 
 def pretrained_index() -> list[dict]:
