@@ -46,8 +46,9 @@ DELAY = {"simulate": 3.0}  # its run is short
 
 
 def rdjax(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "rdjax", *args], check=True, env=ENV,
-                   capture_output=True)
+    r = subprocess.run([sys.executable, "-m", "rdjax", *args], env=ENV, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, f"rdjax {' '.join(args)}:\n{r.stderr[-3000:]}"
 
 
 @pytest.fixture(scope="module")
