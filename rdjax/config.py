@@ -167,6 +167,13 @@ class TrainConfig:
 class EvalConfig:
     nus: tuple[float, ...] = (4.3, 6.5, 8.8)
     max_test: int = 1000  # cap on held-out test trajectories evaluated in closed loop
+    # horizon in s of the long-horizon check on Table 1's cases (rdjax.eval.horizon: does
+    # norm u keep decaying after T?); 0 skips it
+    long_T: float = 30.0
+
+    def __post_init__(self):
+        if not (math.isfinite(self.long_T) and self.long_T >= 0):
+            raise UserError(f"eval.long_T must be a number >= 0 (s), got {self.long_T!r}")
 
 
 IMIT = ("sq", "abs", "log")  # the imitation terms I(E_U) (rdjax.learn.finetune_objective)
@@ -322,7 +329,7 @@ PRESETS: dict[str, Config] = {
                           q_depth=1),
         # full_every=1: one compiled step shape (the prefix steps are tested on their own)
         train=TrainConfig(epochs=3, batch_size=4, stride=10, cl_val_every=0, full_every=1),
-        eval=EvalConfig(max_test=2),
+        eval=EvalConfig(max_test=2, long_T=3.0),
     ),
 }
 

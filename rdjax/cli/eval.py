@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 
 from rdjax.cli.common import Progress, add_run_args, config_of, workdir_of
+from rdjax.eval.horizon import summary as horizon_summary
 from rdjax.eval.report import run_eval, stats_markdown, table_markdown
 
 
@@ -16,6 +17,8 @@ def cmd_eval(args) -> None:
         res = run_eval(cfg, workdir, args.checkpoint, test_split=not args.no_test_split,
                        log=lambda s: print(s, file=sys.stderr), progress=bar.update)
     print(table_markdown(res["rows"]))
+    if res["long"] is not None:
+        print(horizon_summary(res["long"]))
     if res["stats"] is not None:
         print(stats_markdown(res["stats"]))
     print(f"report: {workdir / 'report.md'}")
@@ -28,7 +31,9 @@ def register(subparsers) -> None:
         description=(
             "Run the trained controllers in closed loop against backstepping (same plant, grid "
             "and solver) and write <workdir>/eval/table1.{md,json}, test_stats.{md,json}, "
-            "test_bands.{md,json} (the test split per band of nu), figures and <workdir>/report.md."
+            "test_bands.{md,json} (the test split per band of nu), long_horizon.{md,json} (does "
+            "norm u keep decaying to eval.long_T, 30 s by default?), figures and "
+            "<workdir>/report.md."
         ),
     )
     add_run_args(p)

@@ -15,6 +15,9 @@ from rdjax.data.store import load_split
 from rdjax.eval import plots
 from rdjax.eval.cases import CHUNK, ORDER, evaluate_cases, table1_cases
 from rdjax.eval.controllers import build_controllers
+from rdjax.eval.horizon import long_horizon
+from rdjax.eval.horizon import markdown as horizon_markdown
+from rdjax.eval.horizon import summary as horizon_summary
 from rdjax.eval.metrics import band_edges, band_stats, summary_stats
 from rdjax.io import atomic_write_json, atomic_write_text, staged_files
 
@@ -90,8 +93,8 @@ def bands_markdown(bands: list[dict]) -> str:
 
 
 EVAL_FILES = ("table1.json", "table1.md", "test_stats.json", "test_stats.md", "test_bands.json",
-              "test_bands.md", "surfaces.png", "control.png", "l2.png", "open_loop.png",
-              "loss.png")
+              "test_bands.md", "long_horizon.json", "long_horizon.md", "surfaces.png",
+              "control.png", "l2.png", "open_loop.png", "loss.png")
 
 
 def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log,
@@ -112,6 +115,13 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     log(f"table 1 ({len(nus)} cases) and test split ({len(lams) - len(nus)} trajectories) x "
         f"{len(controllers) + 1} controllers in {time.perf_counter() - t0:.1f} s")
     rows = _table_rows(nus, m)
+    long = None
+    if cfg.eval.long_T > 0:  # does each loop keep decaying after T? (rdjax.eval.horizon)
+        t0 = time.perf_counter()
+        closed = {k: v for k, v in controllers.items() if k != "open-loop"}
+        long = long_horizon(sim, closed, params, nus, T=cfg.eval.long_T)
+        log(f"long horizon (T = {cfg.eval.long_T:g} s, {len(nus)} cases x {len(closed) + 1} "
+            f"controllers) in {time.perf_counter() - t0:.1f} s")
     stats = bands = None
     # every output of this run is built in a staging folder and moved into eval/ at the
     # end; an output this run does not make (no test split, no fields) is removed there
@@ -119,6 +129,9 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
         atomic_write_json(out / "table1.json", rows)
         atomic_write_text(out / "table1.md", table_markdown(rows))
         figs = _figures(out, sim, nus, tr, sources)
+        if long is not None:
+            atomic_write_json(out / "long_horizon.json", long)
+            atomic_write_text(out / "long_horizon.md", horizon_markdown(long))
         if nu_test is not None and len(nu_test):
             stats = summary_stats(m_test)
             atomic_write_json(out / "test_stats.json", stats)
@@ -126,8 +139,9 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
             bands = band_stats(m_test, nu_test, band_edges(cfg.data.nu_min, cfg.data.nu_max))
             atomic_write_json(out / "test_bands.json", bands)
             atomic_write_text(out / "test_bands.md", bands_markdown(bands))
-    atomic_write_text(workdir / "report.md", _report(cfg, sources, rows, stats, bands, figs))
-    return {"rows": rows, "stats": stats}
+    atomic_write_text(workdir / "report.md",
+                      _report(cfg, sources, rows, stats, bands, figs, long))
+    return {"rows": rows, "stats": stats, "long": long}
 
 
 def _cases(cfg, workdir: Path, sim, nus, *, test_split: bool, log):
@@ -204,12 +218,15 @@ def _figures(out: Path, sim, nus, tr, sources) -> list[tuple[str, str]]:
     return figs
 
 
-def _report(cfg, sources, rows, stats, bands, figs) -> str:
+def _report(cfg, sources, rows, stats, bands, figs, long=None) -> str:
     report = [f"# rdjax evaluation: config `{cfg.name}`\n"]
     report.append("Models: " + (", ".join(f"{r} = `{p}`" for r, p in sources.items()) or "none")
                   + "\n")
     report.append("## Table 1 (u0 = sin(pi x)), beside the paper's numbers\n")
     report.append(table_markdown(rows))
+    if long is not None:
+        report.append(f"\n## Long horizon (T = {cfg.eval.long_T:g} s, Table 1's cases)\n")
+        report.append(horizon_text(long))
     if stats is not None:
         report.append(f"\n## Held-out test split ({stats['backstepping']['n']} trajectories)\n")
         report.append(stats_markdown(stats))
@@ -219,6 +236,14 @@ def _report(cfg, sources, rows, stats, bands, figs) -> str:
     for cap, f in figs:
         report.append(f"### {cap}\n\n![{cap}](eval/{f})\n")
     return "\n".join(report)
+
+
+def horizon_text(long: list[dict]) -> str:
+    """The long-horizon table with the criterion it applies and its one-line summary."""
+    return ("A loop passes (decays) when norm u at the end is 10x below its value at the "
+            "first mark, or below 1e-6, and, where above 1e-6, has not grown over the last "
+            "window; it stalls when neither, it grows when it is larger at the end.\n\n"
+            + horizon_markdown(long) + "\n" + horizon_summary(long) + "\n")
 
 
 def _find_history(path: Path) -> list[dict] | None:

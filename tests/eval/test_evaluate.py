@@ -60,7 +60,8 @@ def test_bands_markdown_has_a_row_per_band_and_a_column_per_controller():
 
 
 def test_eval_outputs_are_staged_stale_ones_removed_and_a_failure_changes_nothing(tmp_path):
-    from rdjax.eval.report import EVAL_FILES, _staged
+    from rdjax.eval.report import EVAL_FILES
+    from rdjax.io import staged_files as _staged
 
     final = tmp_path / "eval"
     final.mkdir()
