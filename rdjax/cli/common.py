@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from rdjax.config import PRESETS, Config, default_workdir
+from rdjax.data.sampling import read_profiles
 from rdjax.errors import UserError
-from rdjax.io import atomic_write_json, load_npy
+from rdjax.io import atomic_write_json
 from rdjax.numerics.families import chebyshev_lam, sine_series
-from rdjax.numerics.grid import Grid, lagrange_matrix
+from rdjax.numerics.grid import Grid
 from rdjax.overrides import apply_overrides, load_config, parse_set
 
 
@@ -80,21 +81,7 @@ def float_list(s: str) -> list[float]:
 
 def read_profile(path: str, what: str, nx: int) -> np.ndarray:
     """A .npy of values at n >= 5 equispaced points on [0,1] (ends included), on the nx grid."""
-    a = load_npy(path)
-    if a.dtype.kind not in "fiu":
-        raise UserError(f"{what} file {path} holds {a.dtype} values, expected real numbers")
-    a = np.asarray(a, dtype=np.float64)
-    if a.ndim != 1 or a.shape[0] < 5:
-        raise UserError(
-            f"{what} file {path} must hold a 1-D array of >= 5 values on an equispaced grid "
-            f"of [0,1], got shape {a.shape}"
-        )
-    if not np.all(np.isfinite(a)):
-        raise UserError(f"{what} file {path} contains NaN or inf")
-    if a.shape[0] == nx:
-        return a
-    xq = Grid(nx).x
-    return lagrange_matrix(a.shape[0], xq, min(7, a.shape[0] - 1)) @ a
+    return read_profiles(path, f"{what} file", Grid(nx).x, ndim=1)
 
 
 VALIDATED_NU = (3.0, 10.0)  # the nu range of the kernel solver's measured accuracy

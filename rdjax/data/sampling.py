@@ -15,6 +15,7 @@ the data do not depend on how the work is chunked or sharded.
 
 from __future__ import annotations
 
+import os
 from typing import NamedTuple
 
 import jax
@@ -65,21 +66,48 @@ def split_counts(n_lam: int, fractions) -> tuple[int, int, int]:
     return n_train, n_val, n_test
 
 
+def read_profiles(path, what: str, x: np.ndarray, *, ndim: int) -> np.ndarray:
+    """Real, finite values at n >= 5 equispaced points of [0, 1] (ends included) from a .npy
+    file, one profile (``ndim=1``) or one per row (``ndim=2``), on the points x (local Lagrange
+    interpolation of degree <= 7; the values themselves where x is that grid).  UserError,
+    naming ``what``, otherwise.  The one reader of the user's lam and u0 files: ``rdjax
+    simulate --lam/--u0``, ``rdjax kernels --lam`` and ``data.lam_file``."""
+    a = load_npy(path)
+    layout = "a 1-D array" if ndim == 1 else "a 2-D array, one profile per row,"
+    if a.dtype.kind not in "fiu" or a.ndim != ndim or a.shape[-1] < 5:
+        raise UserError(f"{what} {path} must hold {layout} of real numbers at n >= 5 "
+                        f"equispaced points of [0, 1]; got {a.dtype} of shape {a.shape}")
+    a = np.asarray(a, np.float64)
+    if not np.all(np.isfinite(a)):
+        raise UserError(f"{what} {path} contains NaN or inf")
+    n, x = a.shape[-1], np.asarray(x, np.float64)
+    if x.shape == (n,) and np.array_equal(x, np.linspace(0.0, 1.0, n)):
+        return a
+    return a @ lagrange_matrix(n, x, min(7, n - 1)).T
+
+
+_READ: dict = {}  # data.lam_file on a grid, by (path, mtime, size, grid): read once per run
+
+
 def lam_profiles(dc: DataConfig, x: np.ndarray) -> np.ndarray:
     """The lam of ``data.lam_file`` on the points x: (n_lam, len(x)); UserError unless the file
     holds n_lam rows of n >= 5 finite values at equispaced points of [0, 1]."""
-    a = load_npy(dc.lam_file)
-    if a.dtype.kind not in "fiu" or a.ndim != 2 or a.shape[1] < 5:
-        raise UserError(f"data.lam_file {dc.lam_file} must hold a 2-D array of real numbers, "
-                        f"one lam per row at n >= 5 equispaced points of [0, 1]; got "
-                        f"{a.dtype} of shape {a.shape}")
-    if a.shape[0] != dc.n_lam:
-        raise UserError(f"data.lam_file {dc.lam_file} holds {a.shape[0]} lam profiles; set "
-                        f"data.n_lam={a.shape[0]} (it is {dc.n_lam})")
-    a = np.asarray(a, np.float64)
-    if not np.all(np.isfinite(a)):
-        raise UserError(f"data.lam_file {dc.lam_file} contains NaN or inf")
-    return a @ lagrange_matrix(a.shape[1], np.asarray(x), min(7, a.shape[1] - 1)).T
+    x = np.asarray(x, np.float64)
+    try:
+        st = os.stat(dc.lam_file)
+        key = (str(dc.lam_file), st.st_mtime_ns, st.st_size, x.tobytes())
+    except OSError:
+        key = None  # read_profiles says what is wrong
+    if key not in _READ:
+        a = read_profiles(dc.lam_file, "data.lam_file", x, ndim=2)
+        if a.shape[0] != dc.n_lam:
+            raise UserError(f"data.lam_file {dc.lam_file} holds {a.shape[0]} lam profiles; "
+                            f"set data.n_lam={a.shape[0]} (it is {dc.n_lam})")
+        if key is None:
+            return a
+        _READ.clear()
+        _READ[key] = a
+    return _READ[key]
 
 
 def lam_of(dc: DataConfig, nu: np.ndarray, ids: np.ndarray, x: np.ndarray) -> np.ndarray:
