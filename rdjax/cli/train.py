@@ -7,7 +7,9 @@ import json
 import sys
 
 from rdjax.cli.common import add_run_args, config_of, workdir_of
+from rdjax.cli.data import add_cluster_args, joined
 from rdjax.config import replace
+from rdjax.data.devices import is_primary
 from rdjax.errors import UserError
 from rdjax.eval.plots import plot_history
 from rdjax.learn.supervised import train_model
@@ -55,6 +57,7 @@ def register(subparsers) -> None:
                    "(model.lti_first_weight; 0.5: the trapezoid rule for a history that "
                    "starts at t = 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_cluster_args(p)
     p.set_defaults(func=cmd_train)
 
     p = subparsers.add_parser(
@@ -91,20 +94,10 @@ def cmd_train(args) -> None:
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "
                         f"{args.config} --workdir {workdir}` first")
-    init = None
-    if args.init_from is not None:
-        init = init_from(args.init_from, cfg, kind=args.model)
-    bar = _ProgressBar(enabled=not args.no_progress)
-    try:
-        res = train_model(
-            cfg, workdir=workdir, kind=args.model, loss=args.loss, callback=bar, init=init,
-        )
-    finally:
-        bar.close()
-        mdir = workdir / "models" / f"{args.model}-{args.loss}"
-        if (mdir / "history.jsonl").is_file():
-            plot_history(mdir / "history.jsonl", mdir / "loss.png",
-                         title=f"{args.model}, {args.loss} loss ({cfg.name})")
+    with joined(args, workdir):  # --distributed: every process trains, process 0 writes
+        res = _train(args, cfg, workdir)
+    if not is_primary():
+        return
     if res.resumed_from >= res.epochs_done:
         msg = f"already trained to epoch {res.epochs_done}"
     else:
@@ -113,6 +106,23 @@ def cmd_train(args) -> None:
             else "validation loss")
     print(f"{res.model_dir}: {msg}; best {what} {res.best_val:.4g} at epoch "
           f"{res.best_epoch} ({res.n_params} parameters)")
+
+
+def _train(args, cfg, workdir):
+    init = None
+    if args.init_from is not None:
+        init = init_from(args.init_from, cfg, kind=args.model)
+    bar = _ProgressBar(enabled=not args.no_progress and is_primary())
+    try:
+        return train_model(
+            cfg, workdir=workdir, kind=args.model, loss=args.loss, callback=bar, init=init,
+        )
+    finally:
+        bar.close()
+        mdir = workdir / "models" / f"{args.model}-{args.loss}"
+        if is_primary() and (mdir / "history.jsonl").is_file():
+            plot_history(mdir / "history.jsonl", mdir / "loss.png",
+                         title=f"{args.model}, {args.loss} loss ({cfg.name})")
 
 
 class _ProgressBar:

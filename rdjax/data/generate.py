@@ -16,7 +16,10 @@ chunk is saved as it completes, stamped with a fingerprint of (format, versions,
 seed, data config); a rerun reuses only chunks with the expected fingerprint and regenerates
 the rest, so a killed run resumes and never mixes chunks of two configs or seeds.  When every
 chunk exists the per-split files are written, then ``meta.json`` (last: its presence marks a
-complete data set), and the chunks are removed.
+complete data set), and the chunks are removed.  Over several processes (``rdjax data
+--distributed``) the devices are those of every process: each process saves the chunks of its
+own devices, and process 0 alone, after a barrier, writes the split files and ``meta.json``;
+the bytes are those of one process with as many devices (tests/cli/test_distributed.py).
 """
 
 from __future__ import annotations
@@ -33,7 +36,14 @@ import numpy as np
 import rdjax
 from rdjax.config import Config, DataConfig, to_dict
 from rdjax.data.chunks import chunk_inputs, chunk_path, fingerprint, load_chunk, remove_chunks
-from rdjax.data.devices import put_global, sharded_runner, usable_devices
+from rdjax.data.devices import (
+    agree,
+    barrier,
+    is_primary,
+    put_global,
+    sharded_runner,
+    usable_devices,
+)
 from rdjax.data.sampling import Samples, sample_inputs, sim_config
 from rdjax.data.store import CONVERGED_TOL, FORMAT, IC_FAMILY, KIND, LAM_FAMILY, SPLITS
 from rdjax.errors import UserError
@@ -67,10 +77,12 @@ def make_dataset(
 
     if not force:
         meta = _complete_meta(root, fp)
-        if meta is not None:
+        if agree(meta is not None):  # process 0's finding, on every process
             if progress is not None:
                 progress(n_traj, n_traj)
-            remove_chunks(root)
+            if is_primary():
+                remove_chunks(root)
+            meta = meta or load_json(root / "meta.json")
             return _summary(meta, root, wall=time.perf_counter() - t_start, reused=True,
                             n_devices=0, chunks_reused=0, sim_rate=None)
 
@@ -81,7 +93,7 @@ def make_dataset(
     n_chunks = -(-dc.n_lam // dc.chunk_lam)
     multi = jax.process_count() > 1
     missing = _missing_chunks(root, fp, dc, s, sim_cfg.n_samples + 1, n_chunks, multi=multi)
-    _sync(multi, "chunk scan")
+    barrier("chunk scan")  # every process has read the chunks before any is written
     lam_in = lambda i: min(dc.chunk_lam, dc.n_lam - i * dc.chunk_lam)  # real lam in chunk i
     n_new = sum(lam_in(i) for i in missing) * dc.n_ic
     report = (lambda done: progress(min(done, n_traj), n_traj)) if progress else (lambda d: None)
@@ -93,9 +105,9 @@ def make_dataset(
     sim_wall = time.perf_counter() - t_sim
     stats = dict(n_devices=len(devs), chunks_reused=n_chunks - len(missing),
                  sim_rate=n_new / sim_wall if n_new else None)
-    _sync(multi, "chunks written")
-    if multi and jax.process_index() != 0:  # pragma: no cover - needs several processes
-        _sync(multi, "assembled")
+    barrier("chunks written")
+    if not is_primary():  # process 0 assembles the chunks every process wrote
+        barrier("assembled")
         return _summary(load_json(root / "meta.json"), root, wall=time.perf_counter() - t_start,
                         reused=False, **stats)
     meta = _assemble(cfg, seed, fp, s, root, n_chunks=n_chunks, x=sim_cfg.x, t=sim_cfg.t)
@@ -108,16 +120,8 @@ def make_dataset(
     atomic_write_json(root / "generation.json", gen)
     atomic_write_json(root / "meta.json", meta)  # last: marks the data set complete
     remove_chunks(root)
-    _sync(multi, "assembled")
+    barrier("assembled")
     return summary
-
-
-def _sync(multi: bool, what: str) -> None:
-    """A barrier across the processes of a multi-host run (nothing on one process)."""
-    if multi:  # pragma: no cover - needs several processes
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(f"rdjax.data: {what}")
 
 
 def _missing_chunks(root: Path, fp: str, dc: DataConfig, s: Samples, n_t: int, n_chunks: int,
@@ -148,7 +152,8 @@ def _simulate_missing(missing, devs, sim_cfg, dc: DataConfig, s: Samples, root: 
         lam_h = np.concatenate([a for a, _ in inputs])
         u0_h = np.concatenate([b for _, b in inputs])
         out = fn(put_global(lam_h, sharding), put_global(u0_h, sharding))
-        # each addressable shard is exactly one chunk: this process saves its own
+        # each addressable shard is exactly one chunk: this process saves its own (and
+        # counts the whole group: the other processes save theirs)
         per_slot: dict[int, dict[str, np.ndarray]] = {}
         for name, arr in out.items():
             for shard in arr.addressable_shards:
@@ -156,8 +161,9 @@ def _simulate_missing(missing, devs, sim_cfg, dc: DataConfig, s: Samples, root: 
                 per_slot.setdefault(slot, {})[name] = np.asarray(shard.data)
         for slot, arrs in sorted(per_slot.items()):
             if slot < len(group):  # not a padding slot
-                done += _save_chunk(root, fp, dc, s, group[slot], arrs,
-                                    lam_h[slot * dc.chunk_lam:(slot + 1) * dc.chunk_lam])
+                _save_chunk(root, fp, dc, s, group[slot], arrs,
+                            lam_h[slot * dc.chunk_lam:(slot + 1) * dc.chunk_lam])
+        done += sum(min(dc.chunk_lam, dc.n_lam - i * dc.chunk_lam) for i in group) * dc.n_ic
         report(done)
 
 

@@ -20,6 +20,7 @@ Checkpoints: ``rdjax.models.checkpoint``; resuming continues from ``latest``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -31,10 +32,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
 
 from rdjax.config import Config, to_dict
+from rdjax.data.devices import agree, barrier, is_primary
 from rdjax.data.excitation import excitation_sequences
 from rdjax.data.sequences import (
     ClosedLoopCases,
@@ -52,7 +52,7 @@ from rdjax.io import atomic_write_text
 from rdjax.learn.augment import mix_batch, scale_batch
 from rdjax.learn.losses import loss_terms, loss_weights, seq_weights
 from rdjax.learn.optim import steps_per_epoch
-from rdjax.learn.sharding import data_mesh, effective_batch, put_sharded
+from rdjax.learn.sharding import data_mesh, effective_batch, put_replicated, put_sharded
 from rdjax.learn.steps import evaluate, jit_init, steps_for
 from rdjax.models.checkpoint import (
     CHECKPOINT_FORMAT,
@@ -99,7 +99,8 @@ def _read_history(path: Path, upto: int) -> list[dict]:
 
 
 def _write_history(path: Path, recs: list[dict]) -> None:
-    atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in recs))
+    if is_primary():  # the one writer of the shared files
+        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in recs))
 
 
 def _check_finite(value: float, what: str, epoch: int, last_good: int, ckpt: Path) -> None:
@@ -272,7 +273,8 @@ class _Checkpoints:
         self.pending["latest"] = snap
         if improved:
             self.pending["best"] = snap
-        if final or time.perf_counter() - self.last >= self.every:
+        # every process saves together (orbax's barriers): process 0's clock decides
+        if agree(final or time.perf_counter() - self.last >= self.every):
             self.flush()
             self.last = time.perf_counter()
 
@@ -282,8 +284,10 @@ class _Checkpoints:
                 save_checkpoint(mngr, *self.pending[which])
                 self.pending[which] = None
 
-    def close(self) -> None:
-        self.flush()
+    def close(self, *, quiet: bool = False) -> None:
+        # quiet (several processes, on an error): a dead peer's barrier must not hide the error
+        with contextlib.suppress(Exception) if quiet else contextlib.nullcontext():
+            self.flush()
         for m in self.mngr.values():
             m.close()
 
@@ -349,14 +353,15 @@ def train_model(
             rec = _epoch_record(epoch, tr_terms, val, cl, float(ctx.sched(st.step - 1)),
                                 time.perf_counter() - t0)
             st.history.append(rec)
-            with open(ctx.hist_path, "a") as fh:
-                fh.write(json.dumps(rec) + "\n")
+            _write_history(ctx.hist_path, st.history)
             ckpt.offer((epoch, st.params, st.opt_state, meta), improved=improved,
                        final=epoch == n_epochs)
             cb("epoch", dict(rec, epochs=n_epochs, best_val=st.best_val,
                              best_epoch=st.best_epoch))
-    finally:
-        ckpt.close()
+    except BaseException:
+        ckpt.close(quiet=jax.process_count() > 1)
+        raise
+    ckpt.close()
     return TrainResult(model_dir=mdir, epochs_done=max(st.start_epoch, n_epochs),
                        best_epoch=st.best_epoch, best_val=st.best_val, history=st.history,
                        seconds=time.perf_counter() - t_start, resumed_from=st.start_epoch,
@@ -383,17 +388,17 @@ def _setup(cfg, workdir, kind, loss, n_epochs, data, cb, devices, init):
                         tr_bs=tr_bs, dt=dt, n_t=n_t, hist_path=hist_path)
     if init is not None and st.start_epoch == 0:
         st.opt_state = jit_init(tx)(st.params)
-    mdir.mkdir(parents=True, exist_ok=True)
-    write_model_config(mdir, kind, loss, cfg)
+    barrier("read the checkpoints")  # every process has read them before any is written
+    if is_primary():
+        mdir.mkdir(parents=True, exist_ok=True)
+        write_model_config(mdir, kind, loss, cfg)
     _write_history(hist_path, st.history)
     ntr, nva = normalise(st.nrm, tr), normalise(st.nrm, va)
     cl_eval = None
     if cases is not None:
-        cases = ClosedLoopCases(*(jnp.asarray(a) for a in cases))
+        cases = ClosedLoopCases(*put_replicated(mesh, tuple(cases), commit=False))
         cl_eval = make_closed_loop_eval(graphdef, cfg, st.nrm, kind)
-    repl = NamedSharding(mesh, P())
-    st.params = jax.device_put(st.params, repl)
-    st.opt_state = jax.device_put(st.opt_state, repl)
+    st.params, st.opt_state = put_replicated(mesh, (st.params, st.opt_state))
     data_rec = {"nx": int(tr.lam.shape[1]), "n_t": int(tr.p.shape[1]), "stride": t.stride,
                 "dt_control": dt, "n_train": int(tr_bs.p.shape[0]),
                 "n_excite": int(tr.p.shape[0] - tr_bs.p.shape[0]), "n_val": int(va.p.shape[0])}
