@@ -126,7 +126,7 @@ def sample_inputs(dc: DataConfig, *, key: jax.Array) -> Samples:
     if dc.lam_file:
         lam_profiles(dc, np.linspace(0.0, 1.0, 5))  # checks the file now, in one line
     # on the CPU backend whatever the default device, so the inputs are the same everywhere
-    with jax.default_device(jax.devices("cpu")[0]):
+    with jax.default_device(jax.local_devices(backend="cpu")[0]):
         nu = jax.random.uniform(k_nu, (dc.n_lam,), f64, dc.nu_min, dc.nu_max)
         if dc.lam_file:
             nu = jnp.full((dc.n_lam,), jnp.nan, f64)
