@@ -42,28 +42,23 @@ def set_command(name: str) -> None:
     _state["command"] = name
 
 
+def _line(signum: int) -> str:
+    who = " ".join(filter(None, ("rdjax", _state["command"])))
+    lead = "\n" if sys.stderr.isatty() else ""  # past a progress bar's line
+    return f"{lead}{who}: interrupted ({_NAMES.get(signum, signum)})\n"
+
+
 def report(exc: BaseException | None = None, signum: int = signal.SIGINT) -> int:
     """Print the one line for an interruption and return its exit code (128 + signum)."""
-    who = " ".join(filter(None, ("rdjax", _state["command"])))
     with _say_lock:
-        lead = "\n" if sys.stderr.isatty() else ""  # past a progress bar's line
-        sys.stderr.write(f"{lead}{who}: interrupted ({_NAMES.get(signum, signum)})\n")
+        sys.stderr.write(_line(signum))
         sys.stderr.flush()
     return 128 + signum
 
 
-def _end(code: int) -> None:
-    for f in (sys.stdout, sys.stderr):
-        try:
-            f.flush()
-        except Exception:  # a closed pipe: nothing more to say
-            pass
-    os._exit(code)
-
-
-def _watchdog(sock: socket.socket) -> None:
-    from rdjax.io import abandon_unfinished
-
+def _watchdog(sock: socket.socket, abandon_unfinished) -> None:
+    # imports nothing: a second thread importing while the main thread imports the same
+    # extension module (numpy) made the main thread's import fail
     got = b""
     while not got:
         try:
@@ -72,9 +67,21 @@ def _watchdog(sock: socket.socket) -> None:
             continue
         except OSError:
             return
-    code = report(signum=got[0])
+    signum = got[0]
+    line = _line(signum).encode()
+    with _say_lock:  # the last line: what the main thread prints from now on goes nowhere
+        for f in (sys.stdout, sys.stderr):
+            try:
+                f.flush()
+            except Exception:  # a closed pipe: nothing more to say
+                pass
+        sys.stdout = sys.stderr = open(os.devnull, "w")
+        try:
+            os.write(2, line)
+        except OSError:
+            pass
     abandon_unfinished()
-    _end(code)
+    os._exit(128 + signum)
 
 
 def _noop(signum, frame):  # the signal is handled by the watchdog
@@ -86,8 +93,12 @@ def install() -> None:
     r, w = socket.socketpair()
     w.setblocking(False)
     _state["sockets"] = (r, w)  # open for the life of the process
-    threading.Thread(target=_watchdog, args=(r,), name="rdjax-signals", daemon=True).start()
     signal.set_wakeup_fd(w.fileno(), warn_on_full_buffer=False)
     for s in _NAMES:
         signal.signal(s, _noop)
+    # a signal from here on waits in the socket until the watchdog reads it
+    from rdjax.io import abandon_unfinished  # in this thread (see _watchdog)
+
+    threading.Thread(target=_watchdog, args=(r, abandon_unfinished), name="rdjax-signals",
+                     daemon=True).start()
 
