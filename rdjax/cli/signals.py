@@ -44,7 +44,9 @@ def set_command(name: str) -> None:
 
 def _line(signum: int) -> str:
     who = " ".join(filter(None, ("rdjax", _state["command"])))
-    lead = "\n" if sys.stderr.isatty() else ""  # past a progress bar's line
+    tq = sys.modules.get("tqdm")  # an open bar leaves its line without a newline
+    bar = tq is not None and bool(getattr(getattr(tq, "tqdm", None), "_instances", None))
+    lead = "\n" if bar or sys.stderr.isatty() else ""
     return f"{lead}{who}: interrupted ({_NAMES.get(signum, signum)})\n"
 
 
