@@ -100,7 +100,8 @@ def describe(name: str, config: str, table: str) -> dict:
             "nx": nx, "params": params, "blessed": name in BLESSED, "table1": table,
             "test_stats": stats if (PRE / stats).is_file() else None,
             "test_bands": bands if (PRE / bands).is_file() else None,
-            "study": f"docs/results/{study_of(name)}", "card": f"pretrained/{name}/README.md"}
+            "study": f"docs/results/{study_of(name)}", "card": f"pretrained/{name}/README.md",
+            "long_horizon": (long_horizon_of(name, config) or (None, None))[1]}
 
 
 def _e(v) -> str:
@@ -127,6 +128,21 @@ def reproduce_text(name: str) -> list[str]:
     return out
 
 
+def long_horizon_of(name: str, config: str) -> tuple[list[dict], str] | None:
+    """The model's rows of pretrained/long_horizon-<config>.json (experiments/long_horizon.py)
+    and its one-word result: "decays", or e.g. "grows at nu 8.8"."""
+    path = PRE / f"long_horizon-{config}.json"
+    if not path.is_file():
+        return None
+    rec = json.loads(path.read_text())
+    role = next((r for r, n in rec["models"].items() if n == name), None)
+    rows = [r for r in rec["rows"] if r["controller"] == role]
+    if not rows:
+        return None
+    bad = [f"{r['verdict']} at nu {r['nu']:g}" for r in rows if r["verdict"] != "decays"]
+    return rows, ("decays" if not bad else ", ".join(bad))
+
+
 def card(rec: dict) -> str:
     name, role = rec["name"], rec["role"]
     prov_path = PRE / name / "provenance.json"
@@ -148,6 +164,25 @@ def card(rec: dict) -> str:
     out += [f"| {r['nu']} | {_e(r['l2T'])} | {_e(r['E_u'])} | {_e(r['E_U'])} |" for r in rows]
     out.append("\nTargets: norm u(T) <= 1e-4, E_u and E_U <= 1e-2 (definitions: "
                "`docs/numerics.md`).\n")
+    lh = long_horizon_of(name, rec["config"])
+    if lh is not None:
+        lrows, word = lh
+        r0 = lrows[0]
+        out.append(f"## Long horizon (T = {r0['T']:g} s, `pretrained/long_horizon-"
+                   f"{rec['config']}.json`)\n")
+        out.append(f"Result: **{word}**. A loop decays when norm u at {r0['T']:g} s is 10x "
+                   f"below its value at {r0['t_mid']:g} s or below 1e-6, and, above 1e-6, has "
+                   f"not grown since {r0['t_before']:g} s (`rdjax.eval.horizon`; `rdjax eval` "
+                   f"reports it beside Table 1).\n")
+        out += [f"| nu | norm u({r0['t_mid']:g}) | norm u({r0['t_before']:g}) | "
+                f"norm u({r0['T']:g}) | verdict |", "|---|---|---|---|---|"]
+        out += [f"| {r['nu']:g} | {r['l2_mid']:.2e} | {r['l2_before']:.2e} | "
+                f"{r['l2_end']:.2e} | {r['verdict']} |" for r in lrows]
+        if word != "decays":
+            out.append("\nThis model is not asymptotically stable in closed loop everywhere "
+                       "on Table 1's cases, whatever norm u(T = 2 s) says; issue #24 is its "
+                       "fix.")
+        out.append("")
     if rec["test_stats"]:
         s = json.loads((PRE / rec["test_stats"]).read_text()).get(role)
         if s:
@@ -198,15 +233,24 @@ def index_markdown(recs: list[dict]) -> str:
            "pages in [`docs/results/`](../docs/results/README.md) tell how each was made. Any "
            f"of them comes back from the last commit that has them: `git checkout {RETIRED_AT} "
            "-- pretrained/<name>` (e.g. `pretrained/paper-05ms-lti`).\n",
-           "| model | role | period | config | Table 1 norm u(T) at nu = 4.3 / 6.5 / 8.8 |",
-           "|---|---|---|---|---|"]
+           "| model | role | period | config | Table 1 norm u(T) at nu = 4.3 / 6.5 / 8.8 | "
+           "T = 30 s |",
+           "|---|---|---|---|---|---|"]
     for r in recs:
         rows = [x for x in json.loads((PRE / r["table1"]).read_text())
                 if x["controller"] == r["role"]]
         cells = " / ".join(f"{x['l2T']:.1e}" for x in rows)
         per = "-" if r["period_s"] is None else f"{r['period_s'] * 1e3:g} ms"
         out.append(f"| [`{r['name']}`]({r['name']}/README.md) | {r['role']} | {per} | "
-                   f"`{r['config']}` | {cells} |")
+                   f"`{r['config']}` | {cells} | {r.get('long_horizon') or '-'} |")
+    bad = [f"`{r['name']}` ({r['long_horizon']})" for r in recs
+           if r.get("long_horizon") not in (None, "decays")]
+    out.append("\nT = 30 s: the long-horizon check of Table 1's cases "
+               "(`experiments/long_horizon.py`, `pretrained/long_horizon-*.json`): whether norm "
+               "u keeps decaying after Table 1's T = 2 s." + (
+                   " Not decaying everywhere: " + ", ".join(bad) + "; their cards say where. "
+                   "`paper-deeponet` is the paper's memoryless ablation, kept to show why the "
+                   "memory is needed." if bad else ""))
     return "\n".join(out) + "\n"
 
 

@@ -309,3 +309,33 @@ def test_a_committed_model_runs_by_its_index_name_at_its_own_period(tmp_path, ca
         assert "at 0.0005 s: norm u(T) = " in line, line
         l2T = float(line.split("norm u(T) = ")[1].split(",")[0])
         assert l2T == pytest.approx(5.610e-08, rel=1e-2), line  # Table 1, nu = 6.5
+
+
+@pytest.mark.slow  # 80 s: every committed model to T = 30 s
+@pytest.mark.parametrize("config", ["paper", "paper-05ms"])
+def test_long_horizon_record_is_what_the_models_do(config):
+    """pretrained/long_horizon-<config>.json (quoted on the cards) is a fresh run's: the same
+    verdicts, and norms to 1e-6 relative where above 1e-30 (the LTI's float floor below)."""
+    spec = importlib.util.spec_from_file_location(
+        "long_horizon", PRE.parent / "experiments" / "long_horizon.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    committed = json.loads((PRE / f"long_horizon-{config}.json").read_text())
+    fresh = mod.measure(config)
+    key = lambda r: (r["nu"], r["controller"])
+    old, new = ({key(r): r for r in rec["rows"]} for rec in (committed, fresh))
+    assert old.keys() == new.keys() and committed["models"] == fresh["models"]
+    for k, r in new.items():
+        assert r["verdict"] == old[k]["verdict"], (k, r, old[k])
+        for f in ("l2_mid", "l2_before", "l2_end"):
+            if old[k][f] > 1e-30:
+                assert r[f] == pytest.approx(old[k][f], rel=1e-6), (k, f)
+    # the DeepONet-LTI models and backstepping decay everywhere; what does not is on its card
+    for m in INDEX:
+        if m["config"] == config:
+            card = (PRE / m["name"] / "README.md").read_text()
+            assert f"Result: **{m['long_horizon']}**" in card, m["name"]
+            if m["kind"] == "deeponet-lti":
+                assert m["long_horizon"] == "decays", m["name"]
+    assert all(r["verdict"] == "decays" for r in new.values()
+               if r["controller"].endswith("backstepping"))
