@@ -214,9 +214,10 @@ class FinetuneConfig:
     val_every: int = 25
     n_val: int = 32  # validation closed loops (at most the validation split)
     seed: int = 0
+    resume_every: int = 10  # steps between resume states (a killed run continues from one)
 
     def __post_init__(self):
-        for name in ("steps", "batch", "val_every", "n_val"):
+        for name in ("steps", "batch", "val_every", "n_val", "resume_every"):
             _positive_int(f"finetune.{name}", getattr(self, name))
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise UserError(f"finetune.lr must be a positive number, got {self.lr!r}")
@@ -261,9 +262,11 @@ class KernelOperatorConfig:
     batch_size: int = 64
     lr: float = 1e-3
     seed: int = 0
+    resume_every: int = 100  # epochs between resume states (a killed run continues from one)
 
     def __post_init__(self):
-        for name in ("nx", "n_sensors", "width", "depth", "m", "epochs", "batch_size"):
+        for name in ("nx", "n_sensors", "width", "depth", "m", "epochs", "batch_size",
+                     "resume_every"):
             _positive_int(f"kernel_op.{name}", getattr(self, name))
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise UserError(f"kernel_op.lr must be a positive number, got {self.lr!r}")

@@ -49,7 +49,9 @@ def register(subparsers) -> None:
             "Dataset aggregation: each round runs the model in closed loop on the training "
             "(lam, u0), labels every measured p history with the backstepping law's output, "
             "adds them to the training set and trains on; the best model on the closed-loop "
-            "validation score (the source included) is written as an rdjax model directory."
+            "validation score (the source included) is written as an rdjax model directory. A "
+            "killed run rerun resumes: finished rounds are kept, a round's training resumes "
+            "from its checkpoint."
         ),
     )
     add_run_args(p)

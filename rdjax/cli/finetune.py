@@ -36,6 +36,7 @@ from rdjax.learn.finetune_objective import make_validator, validation_summary
 from rdjax.models.checkpoint import write_model_config
 from rdjax.models.controller import load_neural_controller
 from rdjax.models.registry import min_decay_of_rate
+from rdjax.models.resume import clear_resume, resume_path
 
 VAL_SEED = 1_000_003  # the single-mode validation cases' seed, independent of --seed
 
@@ -84,18 +85,22 @@ def cmd_finetune(args) -> None:
             elif (src / "config.json").is_file():
                 shutil.copy2(src / "config.json", tmp / "config.json")
 
+    resume = resume_path(out)  # a killed run's state: the rerun continues from it
     try:
         net, hist, sec = finetune(
             loaded, (lam_t, initial_condition(u0_t, sim.x)),
             (lam_v, initial_condition(u0_v, sim.x)), sim=sim, fc=fc,
             on_eval=lambda rec, _net: print(json.dumps(rec), file=sys.stderr, flush=True),
-            sup_data=sup_data)
+            sup_data=sup_data, resume=resume,
+            log=lambda s: print(s, file=sys.stderr, flush=True))
     except NonFiniteObjective as e:
         write(e.best_net, e.history)
+        clear_resume(resume)
         k = min(e.history, key=lambda h: h["val"])["step"]
         raise UserError(f"{e}; stopped, and wrote the best network so far (validation at step "
                         f"{k}) to {out}") from None
     write(net, hist)
+    clear_resume(resume)
     print(f"fine-tuned {fc.steps} steps in {sec:.0f} s; best validation objective "
           f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
 
@@ -256,7 +261,8 @@ def register(subparsers) -> None:
             "Optimise the network weights through the differentiable closed loop (plant + "
             "observer + neural controller) on training-split (lam, u0) pairs: closed-loop E_U "
             "plus a log penalty on the late state energy, and optionally the supervised "
-            "(teacher-forced) error on the recorded sequences. Writes an rdjax model directory."
+            "(teacher-forced) error on the recorded sequences. Writes an rdjax model directory; "
+            "a killed run rerun resumes from its last resume state (finetune.resume_every)."
         ),
     )
     add_run_args(p)

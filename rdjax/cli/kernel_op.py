@@ -6,6 +6,7 @@ training lam; `rdjax eval` then runs it beside the DeepONet-LSTM.
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from rdjax.data.store import load_split
 from rdjax.io import atomic_dir
 from rdjax.learn.kernel_operator import relative_errors, train_kernel_operator, unique_lams
 from rdjax.models.kernel_operator import DIRNAME, save_kernel_operator
+from rdjax.models.resume import clear_resume, resume_path
 
 
 def cmd_kernel_operator(args) -> None:
@@ -32,7 +34,9 @@ def cmd_kernel_operator(args) -> None:
     def progress(rec):
         print(json.dumps(rec), flush=True)
 
-    op = train_kernel_operator(lt, kt, gt, lv, kv, gv, cfg=kc, progress=progress)
+    resume = resume_path(out)  # a killed run's state: the rerun continues from it
+    op = train_kernel_operator(lt, kt, gt, lv, kv, gv, cfg=kc, progress=progress,
+                               resume=resume, log=lambda s: print(s, file=sys.stderr, flush=True))
     pk, pg = jax.jit(op.gains)(lv)
     ek, eg = relative_errors(np.asarray(pk), kv), relative_errors(np.asarray(pg), gv)
     val = {"k1_rel_err_median": float(np.median(ek)), "k1_rel_err_max": float(ek.max()),
@@ -40,6 +44,7 @@ def cmd_kernel_operator(args) -> None:
            "n_lam": int(len(lv))}
     with atomic_dir(out) as tmp:
         save_kernel_operator(tmp, op, extra={"data_config": asdict(cfg.data), "val": val})
+    clear_resume(resume)
     print(f"kernel operator: {op.n_params} parameters, {len(lt)} training lam, "
           f"{op.train_seconds:.1f} s; validation ({len(lv)} lam) max|err|/max|ref|: "
           f"k1 median {np.median(ek):.2e} max {ek.max():.2e}, g1 median {np.median(eg):.2e} "
@@ -53,7 +58,8 @@ def register(subparsers) -> None:
         description=(
             "Train a DeepONet lam -> (k(1,.), g1) on the distinct training lam of the data set "
             "(their solved kernels), the approach of Krstic, Bhan and Shi (Automatica 2024). "
-            "rdjax eval runs it inside the exact observer and control law."
+            "rdjax eval runs it inside the exact observer and control law. A killed run rerun "
+            "resumes from its last resume state (kernel_op.resume_every)."
         ),
     )
     add_run_args(p)

@@ -76,6 +76,7 @@ from rdjax.models.checkpoint import (
     save_model,
 )
 from rdjax.models.registry import ModelKind, abstract_split
+from rdjax.models.resume import digest, load_resume, save_resume
 from rdjax.numerics.simulate import SimConfig
 
 FLOOR_EPS = 1e-7  # per sample: what a mode slower than a raised floor keeps above it
@@ -152,6 +153,8 @@ def finetune(
     fc: FinetuneConfig,
     on_eval=None,
     sup_data=None,
+    resume=None,
+    log=None,
 ):
     """Fine-tune ``loaded`` (rdjax.models.controller.LoadedController) on cases (lams (N,nx),
     u0s (N,nx)).
@@ -163,26 +166,54 @@ def finetune(
 
     Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
     validation (record: step, train objective, val objective, val median E_U, val max l2T,
-    and with the supervised term its val median E_tf)."""
+    and with the supervised term its val median E_tf).
+
+    ``resume``: a resume state's path (rdjax.models.resume): written every
+    ``fc.resume_every`` steps (weights, optimiser state, the batch RNG key, the best network
+    so far and its score, the history) and, where it exists and belongs to this run (the same
+    settings, source network and cases), continued from, with ``log("resumed from step N
+    ...")``: a killed run rerun ends with the weights and history of an uninterrupted one.
+    The caller deletes it once it has written the result."""
     if fc.w_sup > 0 and sup_data is None:
         raise UserError("w_sup > 0 needs the recorded sequences (sup_data)")
     net, norm = loaded.params["net"], loaded.params["norm"]
     tx = for_finetuning(net, fc)
     opt = tx.init(net)
-    step = _make_step(loaded, sim, fc, tx, norm)
     lt, ut = (np.asarray(a) for a in train_cases)
     key = jax.random.key(fc.seed)
-    ref_t = map_chunks(make_reference(sim), (lt, ut), 200)
     st = [np.asarray(a) for a in sup_data[0]] if fc.w_sup > 0 else None
+    ident = _identity(loaded, sim, fc, (lt, ut), val_cases, st) if resume else None
+    templates = {"net": net, "opt": opt, "key": jax.random.key_data(key), "best": net}
+    got = load_resume(resume, templates=templates, identity=ident) if resume else None
+    step = _make_step(loaded, sim, fc, tx, norm)
+    ref_t = map_chunks(make_reference(sim), (lt, ut), 200)
     validate = make_validator(loaded, val_cases, sim=sim, fc=fc,
                               sup_val=sup_data[1] if fc.w_sup > 0 else None)
-    v0, aux0 = validate(net)
-    best = (v0, net)
-    history = [{"step": 0, **validation_summary(v0, aux0)}]
-    if on_eval:
-        on_eval(history[-1], net)
-    t0 = time.perf_counter()
-    for s in range(1, fc.steps + 1):
+    if got is None:
+        v0, aux0 = validate(net)
+        best = (float(v0), net)
+        history = [{"step": 0, **validation_summary(v0, aux0)}]
+        s0, elapsed = 0, 0.0
+        if on_eval:
+            on_eval(history[-1], net)
+    else:
+        trees, rec = got
+        net, opt, best = trees["net"], trees["opt"], (rec["best_val"], trees["best"])
+        key = jax.random.wrap_key_data(trees["key"])
+        history, s0, elapsed = rec["history"], int(rec["step"]), float(rec["seconds"])
+        if log:
+            log(f"resumed from step {s0} of {fc.steps} ({resume})")
+
+    def save(s, seconds):
+        save_resume(resume, trees={"net": net, "opt": opt, "key": jax.random.key_data(key),
+                                   "best": best[1]},
+                    record={"identity": ident, "step": s, "best_val": best[0],
+                            "history": history, "seconds": seconds})
+
+    t0 = time.perf_counter() - elapsed
+    if resume and s0 == 0:
+        save(0, 0.0)
+    for s in range(s0 + 1, fc.steps + 1):
         key, idx, seqs = _draw_batch(key, lt.shape[0], st, fc.batch)
         net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]),
                                 jax.tree.map(lambda a, i=idx: jnp.asarray(a[i]), ref_t), seqs)
@@ -195,10 +226,22 @@ def finetune(
                    "seconds": time.perf_counter() - t0}
             history.append(rec)
             if v < best[0]:
-                best = (v, net)
+                best = (float(v), net)
             if on_eval:
                 on_eval(rec, net)
+        if resume and s % fc.resume_every == 0 and s < fc.steps:
+            save(s, time.perf_counter() - t0)
     return best[1], history, time.perf_counter() - t0
+
+
+def _identity(loaded, sim: SimConfig, fc: FinetuneConfig, train_cases, val_cases, sup):
+    """What determines a fine-tuning run's result (its resume state is kept only for it): the
+    settings (but how often the state is saved), the simulator, the source network and every
+    case and sequence it sees."""
+    return {"finetune": {k: v for k, v in dataclasses.asdict(fc).items() if k != "resume_every"},
+            "sim": dataclasses.asdict(sim), "model": to_dict(loaded.config.model),
+            "kind": loaded.kind.value, "dt_sample": loaded.dt_sample,
+            "inputs": digest(loaded.params, train_cases, val_cases, sup)}
 
 
 def _make_step(loaded, sim: SimConfig, fc: FinetuneConfig, tx, norm):

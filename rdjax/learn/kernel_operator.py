@@ -5,6 +5,7 @@ gains of the data set (train split), validated on the val split.
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 
 import jax
 import jax.numpy as jnp
@@ -20,12 +21,21 @@ from rdjax.models.kernel_operator import (
     TrainedKernelOperator,
 )
 from rdjax.models.normaliser import fit_kernel_normaliser
+from rdjax.models.resume import digest, load_resume, save_resume
 
 
 def train_kernel_operator(
-    lam_tr, k1_tr, g1_tr, lam_va, k1_va, g1_va, *, cfg: KernelOperatorConfig, progress=None
+    lam_tr, k1_tr, g1_tr, lam_va, k1_va, g1_va, *, cfg: KernelOperatorConfig, progress=None,
+    resume=None, log=None,
 ) -> TrainedKernelOperator:
-    """Fit on per-lam gains (arrays (L, nx), float64).  Relative L2 losses on both gains."""
+    """Fit on per-lam gains (arrays (L, nx), float64).  Relative L2 losses on both gains.
+
+    ``resume``: a resume state's path (rdjax.models.resume), written every
+    ``cfg.resume_every`` epochs (weights, optimiser state, epoch, history) and, where it exists
+    and belongs to this run (the same settings and gains), continued from, with ``log("resumed
+    from epoch N ...")``; epoch ep shuffles with fold_in(key, ep), so a killed run rerun ends
+    with the weights and history of an uninterrupted one.  The caller deletes it once it has
+    written the result."""
     lam_tr, lam_va = np.asarray(lam_tr), np.asarray(lam_va)
     nrm = fit_kernel_normaliser(lam_tr, k1_tr, g1_tr, n_sensors=cfg.n_sensors)
     key = jax.random.key(cfg.seed)
@@ -62,9 +72,19 @@ def train_kernel_operator(
         (params, opt), losses = jax.lax.scan(step, (params, opt), perm)
         return params, opt, jnp.mean(losses), loss_fn(params, *va)
 
-    history = []
-    t0 = time.perf_counter()
-    for ep in range(cfg.epochs):
+    history, start, elapsed = [], 0, 0.0
+    ident = {"kernel_op": {k: v for k, v in asdict(cfg).items() if k != "resume_every"},
+             "inputs": digest(lam_tr, k1_tr, g1_tr, lam_va, k1_va, g1_va)} if resume else None
+    got = load_resume(resume, templates={"params": params, "opt": opt},
+                      identity=ident) if resume else None
+    if got is not None:
+        trees, rec = got
+        params, opt = trees["params"], trees["opt"]
+        history, start, elapsed = rec["history"], int(rec["epoch"]), float(rec["seconds"])
+        if log:
+            log(f"resumed from epoch {start} of {cfg.epochs} ({resume})")
+    t0 = time.perf_counter() - elapsed
+    for ep in range(start, cfg.epochs):
         params, opt, ltr, lva = epoch(params, opt, jax.random.fold_in(k_shuf, ep))
         if ep % 50 == 0 or ep == cfg.epochs - 1:
             rec = {"epoch": ep, "train_loss": float(ltr), "val_loss": float(lva)}
@@ -73,6 +93,10 @@ def train_kernel_operator(
                 raise UserError(f"kernel operator training diverged at epoch {ep} (loss {ltr})")
             if progress is not None:
                 progress(rec)
+        if resume and (ep + 1) % cfg.resume_every == 0 and ep + 1 < cfg.epochs:
+            save_resume(resume, trees={"params": params, "opt": opt},
+                        record={"identity": ident, "epoch": ep + 1, "history": history,
+                                "seconds": time.perf_counter() - t0})
     return TrainedKernelOperator(cfg, graphdef, params, nrm, history, time.perf_counter() - t0)
 
 
