@@ -76,6 +76,13 @@ def test_eval_writes_table_stats_figures_report(run_dir):
         assert (wd / "eval" / f).stat().st_size > 10_000, f
     report = (wd / "report.md").read_text()
     assert "eval/control.png" in report and "| 6.5 | mod |" in report
+    # the long-horizon check (tiny: eval.long_T = 3 s) beside Table 1
+    long = json.loads((wd / "eval" / "long_horizon.json").read_text())
+    assert {(r["nu"], r["controller"]) for r in long} == {
+        (row["nu"], row["controller"]) for row in rows if row["controller"] != "open-loop"}
+    assert all(r["T"] == 3.0 and r["verdict"] in ("decays", "stalls", "grows") for r in long)
+    assert all(r["verdict"] == "decays" for r in long if r["controller"] == "backstepping")
+    assert "## Long horizon (T = 3 s" in report and "long horizon (T = 3 s)" in r.stdout
     assert "By band of nu" in report
 
 

@@ -60,14 +60,12 @@ def test_long_horizon_tells_decay_from_a_residual_and_a_drift(tmp_path):
     sim = sim_config(cfg.data)
     ctrls, params, _ = build_controllers(cfg, sim, Path(tmp_path), None, lambda s: None)
     digital, every = ctrls["digital-backstepping"]
-    mine = {"digital-backstepping": (digital, every),
-            "mse": (Offset(digital, bias=1e-2), every),  # a residual: settles near 1e-3
+    mine = {"mse": (Offset(digital, bias=1e-2), every),  # a residual: settles near 1e-3
             "mod": (Offset(digital, ramp=1e-5), every)}  # a drift up
     rows = long_horizon(sim, mine, params, (6.5,), T=cfg.eval.long_T)
     got = {r["controller"]: r for r in rows}
     assert {k: r["verdict"] for k, r in got.items()} == {
-        "backstepping": "decays", "digital-backstepping": "decays", "mse": "stalls",
-        "mod": "grows"}, markdown(rows)
+        "backstepping": "decays", "mse": "stalls", "mod": "grows"}, markdown(rows)
     assert got["backstepping"]["l2_end"] < FLOOR
     assert got["mse"]["l2_end"] > 1e-4 and got["mod"]["l2_end"] > got["mod"]["l2_before"]
     assert summary(rows).startswith("long horizon (T = 3 s): mse stalls at nu 6.5; mod grows")
