@@ -279,7 +279,10 @@ class _Checkpoints:
             self.last = time.perf_counter()
 
     def flush(self) -> None:
-        for which, mngr in self.mngr.items():
+        # best before latest: a kill between the two must not leave latest (the resume
+        # point) past an improvement that best/ has not recorded
+        for which in sorted(self.mngr, key=lambda w: w != "best"):
+            mngr = self.mngr[which]
             if self.pending[which] is not None:
                 save_checkpoint(mngr, *self.pending[which])
                 self.pending[which] = None
