@@ -117,9 +117,9 @@ def _main(argv: list[str] | None) -> int:
         sys.stderr.write(f"rdjax {args.command}: error: cannot write{where}: "
                          f"{e.strerror or e} (the previous outputs are untouched)\n")
         return 1
-    except KeyboardInterrupt as e:
+    except KeyboardInterrupt:
         if _depth[0] > 1:  # a stage of reproduce: the outer command reports it
             raise
-        return signals.report(e)
+        return signals.report()
     return 0
 

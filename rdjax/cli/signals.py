@@ -50,7 +50,7 @@ def _line(signum: int) -> str:
     return f"{lead}{who}: interrupted ({_NAMES.get(signum, signum)})\n"
 
 
-def report(exc: BaseException | None = None, signum: int = signal.SIGINT) -> int:
+def report(signum: int = signal.SIGINT) -> int:
     """Print the one line for an interruption and return its exit code (128 + signum)."""
     with _say_lock:
         sys.stderr.write(_line(signum))
