@@ -2,7 +2,7 @@
 
 Layers import downward only: base (``rdjax``, ``rdjax.errors``, ``rdjax.io``, ``rdjax.config``,
 ``rdjax.overrides``)
-< numerics < data < models < eval < learn < cli < bench.  ``rdjax.numerics`` (float64,
+< numerics < data < models < eval < env < learn < cli < bench.  ``rdjax.numerics`` (float64,
 numpy / jax) imports no flax, optax, orbax or matplotlib, and the import graph of the package
 has no cycle.  A module outside this list is an error: every module belongs to a layer."""
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "rdjax"
-LAYERS = ("base", "numerics", "data", "models", "eval", "learn", "cli", "bench")
+LAYERS = ("base", "numerics", "data", "models", "eval", "env", "learn", "cli", "bench")
 BASE = {"rdjax", "rdjax.errors", "rdjax.io", "rdjax.config", "rdjax.overrides"}
 FORBIDDEN_IN_NUMERICS = ("flax", "optax", "orbax", "matplotlib")
 
