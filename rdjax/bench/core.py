@@ -69,3 +69,18 @@ def run():
         note="100 lam x 10 u0, T=2, dt_s=1e-3, n_cheb=32, kernels included",
     )
     yield _rec("closed_loop_trajectories_per_second", 1000.0 / sec, "1/s")
+
+    # the same batch on the independent plant (SimConfig(plant="fd")): 201 FD nodes, the
+    # Chebyshev observer beside it (a 230-state loop against 62)
+    fd = SimConfig(plant="fd", n_fd=201)
+
+    def batch_fd(lams100, u0s):
+        one = lambda l, u: simulate(l, u, cfg=fd, controller=BACKSTEPPING)
+        tr = jax.vmap(jax.vmap(one, in_axes=(None, 0)))(lams100, u0s)
+        return tr.U, tr.p, tr.l2, tr.l2err
+
+    simf = jax.jit(batch_fd)
+    jax.block_until_ready(simf(lams[:100], u0s))
+    sec_fd = _time(simf, lams[:100], u0s, repeats=2)
+    yield _rec("closed_loop_fd201_batch1000_seconds", sec_fd, "s",
+               note="as closed_loop_batch1000 on the FD plant, n_fd=201")

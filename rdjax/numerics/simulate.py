@@ -23,6 +23,14 @@ differentiated through the whole scan like any other JAX function.
 
 The observer (uhat(.,0) = 0, injection g1 (p - uhat_x(0))) runs for every controller, driven
 by the applied U, so ||uhat - u|| is meaningful even where the control law ignores it.
+
+The plant: ``SimConfig.plant`` = "chebyshev" (the observer's own collocation) or "fd" (an
+independent discretisation: second-order finite differences on ``n_fd`` uniform nodes, see
+``rdjax.numerics.propagator``); only the plant that makes p from U changes.  Mismatch, for the
+robustness study: ``lam_plant`` (the plant's lam, the controller told ``lam``), ``p_bias`` (a
+constant added to every p that is read: the controller's and the observer's) and
+``SimConfig.input_delay`` (the plant receives the sampled input that many output samples late,
+a whole number of control periods; zero before the first arrives).
 """
 
 from __future__ import annotations
@@ -37,7 +45,13 @@ import numpy as np
 
 from rdjax.numerics.grid import Grid
 from rdjax.numerics.kernels import DEFAULT_KERNEL, KernelConfig, gains
-from rdjax.numerics.propagator import Feedback, build_propagator, operators
+from rdjax.numerics.propagator import (
+    PLANTS,
+    Feedback,
+    build_propagator,
+    operators,
+    plant_operators,
+)
 
 
 @dataclass(frozen=True)
@@ -52,6 +66,9 @@ class SimConfig:
     kernel: KernelConfig = field(default_factory=lambda: DEFAULT_KERNEL)
     interp_order: int = 7
     control_every: int = 1  # the sampled controller steps every this many output samples
+    plant: str = "chebyshev"  # the plant's discretisation: "chebyshev" | "fd" (PLANTS)
+    n_fd: int = 201  # nodes of the "fd" plant's uniform grid (both ends included)
+    input_delay: int = 0  # output samples the plant's input lags the sampled law's output
 
     def __post_init__(self):
         if not (isinstance(self.nx, int) and self.nx >= 5):
@@ -79,6 +96,16 @@ class SimConfig:
                 f"the horizon ({self.n_samples} samples) must be a whole number of control "
                 f"periods ({self.control_every} samples)"
             )
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {self.plant!r}")
+        if isinstance(self.n_fd, bool) or not (isinstance(self.n_fd, int) and self.n_fd >= 5):
+            raise ValueError(f"n_fd must be an integer >= 5, got {self.n_fd!r}")
+        d = self.input_delay
+        if isinstance(d, bool) or not (isinstance(d, int) and d >= 0):
+            raise ValueError(f"input_delay must be an integer >= 0 (samples), got {d!r}")
+        if d % self.control_every:
+            raise ValueError(f"input_delay ({d} samples) must be a whole number of control "
+                             f"periods ({self.control_every} samples)")
 
     @property
     def n_samples(self) -> int:
@@ -174,35 +201,58 @@ def simulate_with_gains(
     params: Any = None,
     save_fields: bool = False,
     remat: bool = False,
+    lam_plant: jax.Array | None = None,
+    p_bias: jax.Array | None = None,
 ) -> Trajectory:
     """Closed loop from u(.,0) = u0 (equispaced grid, u0[0] = u0[-1] = 0), uhat(.,0) = 0.
 
     ``remat=True`` rematerialises each control period in the backward pass (jax.checkpoint):
-    reverse-mode memory then grows with the number of control periods only."""
+    reverse-mode memory then grows with the number of control periods only.
+
+    Mismatch: the plant has ``lam_plant`` (default lam; the controller and its gains are told
+    lam); ``p_bias`` (a scalar) is added to every p read, by the controller and the observer
+    (Trajectory.p is the plant's own); ``cfg.input_delay`` delays the sampled law's output
+    (a law with a continuous part, Feedback.STATE or OBSERVER, cannot be delayed: ValueError).
+    """
     o = operators(cfg)
+    po = plant_operators(cfg)
     m = cfg.n_cheb - 1
+    mp = po.L_int.shape[0]
     dtype = lam.dtype
     f = lambda a: jnp.asarray(a, dtype)
-    prop = build_propagator(lam, k1, g1, cfg=cfg, feedback=controller.feedback)
-    u0_c = f(o.to_cheb) @ u0
+    n_delay = cfg.input_delay // cfg.control_every
+    if n_delay and controller.feedback in (Feedback.STATE, Feedback.OBSERVER):
+        raise ValueError(f"an input delay applies to a sampled law; {controller.feedback.value} "
+                         f"has a continuous part (run it sampled: Feedback.OBSERVER_SAMPLED)")
+    prop = build_propagator(lam, k1, g1, cfg=cfg, feedback=controller.feedback,
+                            lam_plant=lam_plant, bias=p_bias is not None)
+    u0_c = f(po.from_grid) @ u0
     z0 = jnp.concatenate([u0_c[1:-1], jnp.zeros((m,), dtype)])
     cstate0 = controller.init(params, lam)
-    cp_int = f(o.cp_int)
-    outputs, full = _output_fns(o, prop, m, dtype, save_fields)
+    cp_int = f(po.c_int)
+    cp_N = po.c_N
+    outputs, full = _output_fns(o, po, prop, m, mp, dtype, save_fields)
+    bias = None if p_bias is None else jnp.asarray(p_bias, dtype)
+
+    def advance(z, v):
+        z = prop.Phi @ z + prop.Gamma * v
+        return z if bias is None else z + prop.Gamma_b * bias
 
     def substep(v, z):
         # one output sample with the sampled input v held; U is continuous within the hold
         U = prop.Kc @ z + prop.Kv * v
-        p = cp_int @ z[:m] + o.cp_N * U
-        return outputs(z, U, p), prop.Phi @ z + prop.Gamma * v
+        p = cp_int @ z[:mp] + cp_N * U
+        return outputs(z, U, p), advance(z, v)
 
     def control_step(carry, _):
-        z, cstate, v_prev = carry
+        z, cstate, v_prev, buf = carry
         Ucont = prop.Kc @ z
         # measurement at the control instant, boundary value held from the previous period
-        p = cp_int @ z[:m] + o.cp_N * (Ucont + prop.Kv * v_prev)
-        cstate, v = controller.step(params, cstate, p)
+        p = cp_int @ z[:mp] + cp_N * (Ucont + prop.Kv * v_prev)
+        cstate, v = controller.step(params, cstate, p if bias is None else p + bias)
         v = prop.Ks @ z + jnp.asarray(v, dtype)
+        if n_delay:  # the plant gets the value of n_delay control periods ago
+            v, buf = buf[0], jnp.concatenate([buf[1:], v[None]])
         out0, z = substep(v, z)
         out0["p"] = p
         if every > 1:
@@ -210,11 +260,12 @@ def simulate_with_gains(
             outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), out0, rest)
         else:
             outs = jax.tree.map(lambda a: a[None], out0)
-        return (z, cstate, v), outs
+        return (z, cstate, v, buf), outs
 
     every = cfg.control_every
     n_ctrl = cfg.n_samples // every
-    carry0 = (z0, cstate0, jnp.zeros((), dtype))
+    buf0 = jnp.zeros((n_delay,), dtype) if n_delay else ()
+    carry0 = (z0, cstate0, jnp.zeros((), dtype), buf0)
     body = jax.checkpoint(control_step) if remat else control_step
     carry, outs = jax.lax.scan(body, carry0, None, length=n_ctrl)
     # the final sample t = T: measure and let the controller act once more
@@ -224,33 +275,43 @@ def simulate_with_gains(
         lambda a, b: jnp.concatenate([a.reshape((-1,) + a.shape[2:]), b]), outs, last
     )
     zT = carry[0]
-    return Trajectory(t=f(cfg.t), uT=full(zT[:m], outs["U"][-1]), u_xt=outs.get("u_xt"),
+    return Trajectory(t=f(cfg.t), uT=full(zT[:mp], outs["U"][-1]), u_xt=outs.get("u_xt"),
                       uhat_xt=outs.get("uhat_xt"),
                       **{k: outs[k] for k in ("U", "p", "l2", "l2hat", "l2err", "U_obs")})
 
 
-def _output_fns(o, prop, m: int, dtype, save_fields: bool):
-    """(outputs(z, U, p) -> dict of one sample's outputs, full(v_int, U) -> the field on the
-    equispaced grid) of the closed loop's state z = [u, uhat] at the interior nodes."""
+def _output_fns(o, po, prop, m: int, mp: int, dtype, save_fields: bool):
+    """(outputs(z, U, p) -> dict of one sample's outputs, full(v_int, U) -> the plant's field
+    on the equispaced grid) of the closed loop's state z = [u (plant, mp), uhat (m)]."""
     f = lambda a: jnp.asarray(a, dtype)
     w_int, to_grid = f(o.w_int), f(o.to_grid)
+    pw_int, p_to_grid = f(po.w_int), f(po.to_grid)
+    zero1 = jnp.zeros((1,), dtype)
 
     def full(v_int, U):
-        return to_grid @ jnp.concatenate([jnp.zeros((1,), dtype), v_int, U[None]])
+        return p_to_grid @ jnp.concatenate([zero1, v_int, U[None]])
+
+    def full_obs(v_int, U):
+        return to_grid @ jnp.concatenate([zero1, v_int, U[None]])
 
     def outputs(z, U, p):
-        u, uh = z[:m], z[m:]
+        u, uh = z[:mp], z[mp:]
+        if po.obs_to_plant is None:  # one collocation for both
+            err = _l2(w_int, o.w_N, uh - u, jnp.zeros((), dtype))
+        else:  # uhat at the plant's nodes, the norm by the plant's quadrature
+            uh_p = f(po.obs_to_plant) @ jnp.concatenate([zero1, uh, U[None]])
+            err = _l2(pw_int, po.w_N, uh_p[1:-1] - u, jnp.zeros((), dtype))
         out = dict(
             U=U,
             p=p,
-            l2=_l2(w_int, o.w_N, u, U),
+            l2=_l2(pw_int, po.w_N, u, U),
             l2hat=_l2(w_int, o.w_N, uh, U),
-            l2err=_l2(w_int, o.w_N, uh - u, jnp.zeros((), dtype)),
+            l2err=err,
             U_obs=prop.Kobs @ z,
         )
         if save_fields:
             out["u_xt"] = full(u, U)
-            out["uhat_xt"] = full(uh, U)
+            out["uhat_xt"] = full_obs(uh, U)
         return out
 
     return outputs, full
@@ -264,15 +325,19 @@ def simulate(
     controller: Controller = BACKSTEPPING,
     params: Any = None,
     save_fields: bool = False,
+    lam_plant: jax.Array | None = None,
+    p_bias: jax.Array | None = None,
 ) -> Trajectory:
-    """Kernels + closed loop for one (lam, u0) pair on the equispaced grid of ``cfg``.
+    """Kernels + closed loop for one (lam, u0) pair on the equispaced grid of ``cfg``
+    (``lam_plant``, ``p_bias``: mismatch, see ``simulate_with_gains``).
 
     Jit with ``jax.jit(simulate, static_argnames=("cfg", "controller", "save_fields"))`` and
     vmap over lam and u0 freely; a new lam does not recompile."""
     _check_shapes(lam, u0, cfg)
     k1, g1 = gains(lam, cfg.kernel)
     return simulate_with_gains(
-        lam, k1, g1, u0, cfg=cfg, controller=controller, params=params, save_fields=save_fields
+        lam, k1, g1, u0, cfg=cfg, controller=controller, params=params, save_fields=save_fields,
+        lam_plant=lam_plant, p_bias=p_bias,
     )
 
 
