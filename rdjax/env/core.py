@@ -84,6 +84,11 @@ class Environment:
                                norm_min=c.ic_norm_min, norm_max=c.ic_norm_max)
         return sine_series(a, self.x)
 
+    def draw(self, key) -> tuple[jax.Array, jax.Array]:
+        """(lam, u0) from the families: what ``reset(key)`` simulates."""
+        k_lam, k_u0 = jax.random.split(key)
+        return self.sample_lam(k_lam), self.sample_u0(k_u0)
+
     # -- reset and step ------------------------------------------------------------------
     def reset(self, key, lam=None, u0=None, gains=None) -> tuple[EnvState, jax.Array]:
         """New episode from u(., 0) = u0, uhat(., 0) = 0, U_{-1} = 0.  lam and u0 (on the nx
@@ -92,9 +97,11 @@ class Environment:
         operator) and the exact propagator: the costly part of an episode.  The gains set only
         the built-in observer behind ``U_bs`` and ``l2hat``; the plant itself needs none."""
         c, sim = self.config, self.config.sim
-        k_lam, k_u0 = jax.random.split(key)
-        lam = self.sample_lam(k_lam) if lam is None else jnp.asarray(lam, F64)
-        u0 = self.sample_u0(k_u0) if u0 is None else jnp.asarray(u0, F64)
+        if lam is None or u0 is None:
+            lam_d, u0_d = self.draw(key)
+            lam = lam_d if lam is None else lam
+            u0 = u0_d if u0 is None else u0
+        lam, u0 = jnp.asarray(lam, F64), jnp.asarray(u0, F64)
         if lam.shape != (c.nx,) or u0.shape != (c.nx,):
             raise UserError(f"reset: lam and u0 must each be given on the nx={c.nx} grid (one "
                             f"plant; vmap for a batch), got {lam.shape} and {u0.shape}")

@@ -130,14 +130,18 @@ class ReactionDiffusionEnv(gymnasium.Env):
         self.env = Environment(self.config)
         self.observation_space, self.action_space = _spaces(self.config)
         self.render_mode = None
-        self._reset_fn = jax.jit(self.env.reset)
+        self._draw = jax.jit(self.env.draw)
+        self._reset_fn = jax.jit(self.env.reset)  # always given lam and u0: one program
         self._step_fn = jax.jit(_packed_step(self.env))
         self.state = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         lam, u0 = _lam_u0(self.config, self.env.x, options, None)
-        self.state, obs = self._reset_fn(_key(self.np_random), lam, u0)
+        key = _key(self.np_random)
+        lam_d, u0_d = self._draw(key)
+        lam, u0 = lam_d if lam is None else lam, u0_d if u0 is None else u0
+        self.state, obs = self._reset_fn(key, lam, u0)
         return np.asarray(obs), {}
 
     def step(self, action):
@@ -168,7 +172,8 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = None
-        self._reset_fn = jax.jit(self.env.reset_batch)
+        self._draw = jax.jit(jax.vmap(self.env.draw))
+        self._reset_batch = jax.jit(self.env.reset_batch)  # always given lams, u0s: one program
         self._step_fn = jax.jit(jax.vmap(_packed_step(self.env)))
         self._scatter = jax.jit(
             lambda st, idx, new: jax.tree.map(lambda a, b: a.at[idx].set(b), st, new))
@@ -182,6 +187,11 @@ class ReactionDiffusionVectorEnv(VectorEnv):
 
     def _keys(self, n: int):
         return jax.random.split(_key(self.np_random), n)
+
+    def _reset_fn(self, keys, lams=None, u0s=None):
+        lam_d, u0_d = self._draw(keys)
+        return self._reset_batch(keys, lam_d if lams is None else lams,
+                                 u0_d if u0s is None else u0s)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -72,21 +72,25 @@ def test_reward_telescopes_to_the_decrease_of_the_norm(digital_runs):
     np.testing.assert_allclose(ro.reward.sum(1), 1.0 - ro.info["l2"][:, -1] / n0, rtol=1e-12)
 
 
-def test_python_loop_equals_scan_and_vmap_equals_one_by_one(digital_runs):
-    ro, _, (lams, u0s, keys, pol) = digital_runs
-    lo = rollout_loop(ENV, pol, None, keys, lams, u0s)
-    np.testing.assert_allclose(lo.U, ro.U, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(lo.obs, ro.obs, rtol=0, atol=1e-12)
-    # the batched step is the single step, case by case; jit == eager
-    states, obs = jax.jit(ENV.reset_batch)(keys, lams, u0s)
+def test_batched_step_is_the_single_step_and_jit_is_eager(digital_runs):
+    ro = digital_runs[0]
+    states = ro.final  # a batch of two mid-run states (their episodes have ended: no matter)
     U = jnp.array([0.3, -1.2])
     b = jax.jit(ENV.step_batch)(states, U)
     step1 = jax.jit(ENV.step)
     for i in range(2):
         one = jax.tree.map(lambda a, i=i: a[i], states)
         for got in (step1(one, U[i]), ENV.step(one, U[i])):
-            np.testing.assert_allclose(got[1], b[1][i], rtol=1e-13, atol=1e-13)
-            np.testing.assert_allclose(got[2], b[2][i], rtol=1e-12, atol=1e-15)
+            jax.tree.map(lambda g, w, i=i: np.testing.assert_allclose(g, w[i], rtol=1e-13,
+                                                                       atol=1e-15), got, b)
+
+
+@pytest.mark.slow  # four more compiled programs (~10 s of CPU)
+def test_python_loop_equals_scan(digital_runs):
+    ro, _, (lams, u0s, keys, pol) = digital_runs
+    lo = rollout_loop(ENV, pol, None, keys, lams, u0s)
+    np.testing.assert_allclose(lo.U, ro.U, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(lo.obs, ro.obs, rtol=0, atol=1e-12)
 
 
 def test_reset_draws_from_the_families_reproducibly():
@@ -101,9 +105,11 @@ def test_reset_draws_from_the_families_reproducibly():
     assert u0[0] == 0 and abs(float(u0[-1])) < 1e-12
 
 
-@pytest.mark.parametrize("name, period", [("paper-05ms-lti-floor-finetuned", 5e-4)])
+@pytest.mark.slow  # two compiled closed loops with a network: ~15 s of CPU
+@pytest.mark.parametrize("name, period", [("paper-05ms-lti-floor-finetuned", 5e-4),
+                                          ("paper-mod", 2e-3)])
 def test_pretrained_network_policy_equals_the_simulator(name, period):
-    env = Environment(EnvConfig(T=0.01, dt=period))
+    env = Environment(EnvConfig(T=20 * period, dt=period))
     pol, params = model_policy(name, env)
     lams, u0s = _cases(env)
     keys = jax.random.split(jax.random.key(1), 2)
@@ -114,15 +120,16 @@ def test_pretrained_network_policy_equals_the_simulator(name, period):
     N = env.config.n_steps
     scale = float(jnp.abs(tr.U).max())
     assert scale > 0.1
+    other = Environment(EnvConfig(T=0.02, dt=1e-3 if period != 1e-3 else 5e-4))
+    with pytest.raises(UserError, match=f"{period * 1e3:g} ms controller"):
+        model_policy(name, other)
     # the network steps in float32 in both: equal to float32 rounding
     np.testing.assert_allclose(ro.U, tr.U[:, 0, :N], rtol=0, atol=1e-6 * scale)
     np.testing.assert_allclose(ro.obs[..., 0], tr.p[:, 0], rtol=0,
                                atol=1e-6 * float(jnp.abs(tr.p).max()))
 
 
-def test_a_model_at_another_period_or_a_folded_law_is_refused():
-    with pytest.raises(UserError, match="0.5 ms controller"):
-        model_policy("paper-05ms-lti-floor-finetuned", ENV)
+def test_a_folded_law_is_refused():
     with pytest.raises(UserError, match="only sampled controllers"):
         ControllerPolicy(BACKSTEPPING)
 

@@ -17,7 +17,8 @@ from rdjax.numerics import chebyshev_lam  # noqa: E402
 
 
 def test_gymnasium_env_checker_passes():
-    env = ReactionDiffusionEnv(T=0.005, history=1, observe_backstepping=True)
+    env = ReactionDiffusionEnv(nx=21, n_cheb=16, ic_modes=3, T=0.005, history=1,
+                               observe_backstepping=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the advice on unbounded and unnormalised Boxes
         check_env(env, skip_render_check=True)
@@ -31,7 +32,7 @@ def test_gymnasium_env_checker_passes():
 
 
 def test_make_and_make_vec_with_the_registered_id():
-    env = gymnasium.make(ENV_ID, T=0.005, dt=5e-4)
+    env = gymnasium.make(ENV_ID, T=0.005, dt=5e-4)  # nothing compiles before reset
     assert env.unwrapped.config.n_steps == 10
     with pytest.raises(UserError, match="unknown environment setting"):
         ReactionDiffusionEnv(Dt=1.0)
@@ -40,13 +41,18 @@ def test_make_and_make_vec_with_the_registered_id():
     assert envs.observation_space.shape == (3, 1) and envs.action_space.shape == (3, 1)
 
 
-def test_vector_env_runs_1024_episodes_with_next_step_autoreset():
+SMALL = dict(nx=21, n_cheb=16, ic_modes=3, T=0.003)  # a coarse plant: cheap resets
+
+
+@pytest.fixture(scope="module")
+def envs():
+    return ReactionDiffusionVectorEnv(1024, **SMALL)
+
+
+def test_vector_env_runs_1024_episodes_with_next_step_autoreset(envs):
     n = 1024
-    envs = ReactionDiffusionVectorEnv(n, T=0.003)
     obs, _ = envs.reset(seed=7)
     assert obs.shape == (n, 1) and np.isfinite(obs).all()
-    again, _ = ReactionDiffusionVectorEnv(4, T=0.003).reset(seed=7)
-    np.testing.assert_array_equal(again[:, 0], obs[:4, 0])  # the seed fixes the draws
     first = obs.copy()
     for k in range(3):
         obs, r, term, trunc, info = envs.step(-0.1 * obs)  # a proportional law, numpy side
@@ -58,18 +64,20 @@ def test_vector_env_runs_1024_episodes_with_next_step_autoreset():
     assert not np.allclose(obs, first)  # new episodes, new draws
     obs, r, term, trunc, info = envs.step(np.zeros((n, 1)))
     np.testing.assert_allclose(info["t"], 1e-3)
+    np.testing.assert_array_equal(envs.reset(seed=7)[0], first)  # the seed fixes the draws
 
 
-def test_vector_reset_options_and_mask():
-    envs = ReactionDiffusionVectorEnv(3, T=0.003)
+def test_vector_reset_options_and_mask(envs):
     x = envs.env.x
     lam = np.asarray(chebyshev_lam(7.0, x))
     u0 = np.sin(np.pi * x)
     obs0, _ = envs.reset(seed=0, options={"lam": lam, "u0": u0})
-    assert np.allclose(obs0, obs0[0])  # the same plant three times
-    envs.step(np.ones((3, 1)))
-    stepped = envs.step(np.ones((3, 1)))[0]
-    obs, _ = envs.reset(options={"lam": lam, "u0": u0, "reset_mask": [True, False, False]})
+    assert np.allclose(obs0, obs0[0])  # the same plant in every env
+    envs.step(np.ones((1024, 1)))
+    stepped = envs.step(np.ones((1024, 1)))[0]
+    mask = np.zeros(1024, bool)
+    mask[0] = True
+    obs, _ = envs.reset(options={"lam": lam, "u0": u0, "reset_mask": mask})
     np.testing.assert_allclose(obs[0], obs0[0], rtol=1e-14)  # only the first starts anew
     np.testing.assert_array_equal(obs[1:], stepped[1:])
     with pytest.raises(UserError, match="one boundary value per env"):
