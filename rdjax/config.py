@@ -170,10 +170,20 @@ class EvalConfig:
     # horizon in s of the long-horizon check on Table 1's cases (rdjax.eval.horizon: does
     # norm u keep decaying after T?); 0 skips it
     long_T: float = 30.0
+    # the plant the controllers are evaluated on (rdjax.numerics.simulate.SimConfig.plant):
+    # "chebyshev" (the data's own) or "fd" (finite differences on fd_nodes uniform nodes);
+    # `rdjax robustness` always adds rows on the fd plant at fd_nodes
+    plant: str = "chebyshev"
+    fd_nodes: int = 201
 
     def __post_init__(self):
         if not (math.isfinite(self.long_T) and self.long_T >= 0):
             raise UserError(f"eval.long_T must be a number >= 0 (s), got {self.long_T!r}")
+        if self.plant not in ("chebyshev", "fd"):
+            raise UserError(f"eval.plant must be chebyshev or fd, got {self.plant!r}")
+        if isinstance(self.fd_nodes, bool) or not (isinstance(self.fd_nodes, int)
+                                                   and self.fd_nodes >= 5):
+            raise UserError(f"eval.fd_nodes must be an integer >= 5, got {self.fd_nodes!r}")
 
 
 IMIT = ("sq", "abs", "log")  # the imitation terms I(E_U) (rdjax.learn.finetune_objective)

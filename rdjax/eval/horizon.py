@@ -31,10 +31,13 @@ def marks(T: float) -> tuple[float, float]:
     return min(5.0, T / 3), min(10.0, T / 3)
 
 
-def verdict(t: np.ndarray, l2: np.ndarray, *, floor: float = FLOOR) -> dict:
-    """The check on one trajectory of norm u (times t, increasing, from 0)."""
+def verdict(t: np.ndarray, l2: np.ndarray, *, floor: float = FLOOR,
+            window: float | None = None) -> dict:
+    """The check on one trajectory of norm u (times t, increasing, from 0); ``window`` (s)
+    replaces the look-back of ``marks`` (the robustness study asks of the last 5 s)."""
     T = float(t[-1])
-    t_mid, window = marks(T)
+    t_mid, w = marks(T)
+    window = w if window is None else window
     at = lambda s: float(l2[int(np.argmin(np.abs(t - s)))])
     mid, before, end = at(t_mid), at(T - window), float(l2[-1])
     grows = end > floor and end > before

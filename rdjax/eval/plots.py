@@ -156,6 +156,24 @@ def l2T_vs_nu(nus, l2T: dict[str, np.ndarray], path: Path, *, lo: float, hi: flo
     save(fig, path)
 
 
+def mismatch(scenarios: list[str], worst: dict[str, np.ndarray], path: Path) -> None:
+    """The robustness study's mismatch rows: per controller, the largest norm u(T) over the
+    scenario's nu, one scenario a column (log y; the stabilised line at 1e-2)."""
+    fig, ax = plt.subplots(figsize=(max(7.0, 0.55 * len(scenarios)), 4.6))
+    xs = np.arange(len(scenarios))
+    for name, v in worst.items():
+        v = np.where(np.isnan(v), np.nan, np.where(np.isfinite(v), v, 1e30))
+        ax.semilogy(xs, np.maximum(v, 1e-300), "o-", color=COLORS.get(name),
+                    label=LABELS.get(name, name), lw=0.8, ms=4)
+    ax.axhline(1e-2, color="0.5", lw=0.8, ls="--")
+    ax.set_xticks(xs)
+    ax.set_xticklabels(scenarios, rotation=60, ha="right", fontsize=7)
+    ax.set_ylabel("max over nu of ||u(., T)||_L2")
+    ax.set_title("Plant mismatch (nu = 4.3, 6.5, 8.8; u0 = sin(pi x))")
+    ax.legend(fontsize=7)
+    save(fig, path)
+
+
 def plot_history(history_path, png_path, *, title: str = "") -> None:
     """The paper's loss figure: training and validation loss per epoch, log y."""
     import matplotlib

@@ -10,10 +10,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rdjax.data.sampling import initial_condition, sim_config
+from rdjax.data.sampling import initial_condition
 from rdjax.data.store import load_split
 from rdjax.eval import plots
-from rdjax.eval.cases import CHUNK, ORDER, evaluate_cases, table1_cases
+from rdjax.eval.cases import CHUNK, ORDER, eval_sim, evaluate_cases, table1_cases
 from rdjax.eval.controllers import build_controllers
 from rdjax.eval.horizon import long_horizon
 from rdjax.eval.horizon import markdown as horizon_markdown
@@ -103,7 +103,7 @@ def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, l
     controller ``build_controllers`` finds; writes ``<workdir>/eval`` (tables, figures) and
     ``<workdir>/report.md``.  Returns {"rows": Table 1 rows, "stats": test-split stats}.
     ``progress(k, total)``: k more of the total closed loops are done."""
-    sim = sim_config(cfg.data)  # the simulator the data config implies
+    sim = eval_sim(cfg)  # the simulator the data config implies, on eval.plant
     controllers, params, sources = build_controllers(cfg, sim, workdir, specs, log)
     nus = tuple(float(v) for v in cfg.eval.nus)
     lams, u0s, nu_test = _cases(cfg, workdir, sim, nus, test_split=test_split, log=log)

@@ -15,6 +15,24 @@ backstepping on the same plant, grid and solver:
     horizon      T = 5 s (practical stability: ||u|| settles at a level set by the
                  approximation error, paper Theorem 2); reported with max ||u|| over [T-1, T]
 
+Mismatch (issue 23; ``mismatch_study``): the controllers on a plant other than the one they
+were made for, each row's E_U against backstepping on the *nominal* plant (same told lam, u0):
+
+    plant fd     the independent discretisation (second-order finite differences on
+                 eval.fd_nodes = 201 uniform nodes; rdjax.numerics.propagator)
+    lam          the controller told lam, the plant (1 + eps) lam, eps = -0.2, -0.1, 0.1, 0.2
+    nu           ... or told lam(nu), the plant lam(nu +- 0.25)
+    delay        the plant receives the sampled input one and two control periods late (zero
+                 until the first arrives); the continuous laws (backstepping, the kernel
+                 operator) are run sampled and held at the data period dt_s for these rows
+    bias         a constant b = 1e-3, 1e-2, 1e-1 added to every p read (the controller's, the
+                 observer's); p(0) = pi
+    long         T = eval.long_T (30 s) on nu = 3 ... 10: norm u(T) and rdjax.eval.horizon's
+                 verdict over the last 5 s (decays / stalls / grows)
+
+all on nu = 4.3, 6.5, 8.8 and u0 = sin(pi x) but the long rows.  ``margins`` reads off the
+largest eps, delay and bias each controller is stabilised at, at every nu.
+
 A controller counts as stabilised when ||u(T)|| <= 1e-2 (as in the test-split statistics).
 """
 
@@ -29,15 +47,30 @@ import jax.numpy as jnp
 import numpy as np
 
 from rdjax.eval.cases import ORDER, evaluate_cases
+from rdjax.eval.horizon import verdict
 from rdjax.eval.metrics import stabilised
 from rdjax.numerics.digital import DigitalBackstepping
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.propagator import Feedback
-from rdjax.numerics.simulate import Controller, SimConfig
+from rdjax.numerics.simulate import BACKSTEPPING, SAMPLED_BACKSTEPPING, Controller, SimConfig
 
 NOMINAL_NUS = (4.3, 6.5, 8.8)
 OUTSIDE_NUS = (3.0, 3.5, 9.5, 10.0)
 NOISE_SIGMAS = (0.01, 0.1, 0.5)
+EPS = (-0.2, -0.1, 0.1, 0.2)  # the plant's lam is (1 + eps) x the controller's
+NU_OFFSETS = (-0.25, 0.25)  # ... or lam(nu + offset)
+DELAYS = (1, 2)  # control periods
+BIASES = (1e-3, 1e-2, 1e-1)  # on p
+LONG_NUS = (3.0, 4.0, 5.0, 6.5, 8.0, 9.0, 10.0)
+LAST = 5.0  # s: does norm u still decrease over the last LAST seconds of the long horizon?
+
+# scenario names of the mismatch rows (each row's ``param`` holds its eps, offset, delay, bias)
+FD = "plant fd"
+LAM = "plant lam x(1+eps)"
+NU = "plant nu+offset"
+DELAY = "input delay"
+BIAS = "bias on p"
+LONG = "long"
 
 
 class NoisyState(NamedTuple):
@@ -89,9 +122,11 @@ class Row(NamedTuple):
     E_U: float
     E_u: float
     tail_max: float  # max ||u(t)|| over the last second (or the last 20 % for short runs)
+    param: float | None = None  # a mismatch row's eps, nu offset, delay (periods) or bias
+    verdict: str = ""  # a long row's rdjax.eval.horizon.verdict over the last LAST s
 
 
-def _rows(scenario, nus, ic_names, m, tr, sim: SimConfig, keep=None) -> list[Row]:
+def _rows(scenario, nus, ic_names, m, tr, sim: SimConfig, keep=None, param=None) -> list[Row]:
     n_tail = max(1, min(int(round(1.0 / sim.dt_sample)), sim.n_samples // 5))
     out = []
     names = [n for n in ORDER if n in m] + [n for n in m if n not in ORDER]
@@ -103,7 +138,7 @@ def _rows(scenario, nus, ic_names, m, tr, sim: SimConfig, keep=None) -> list[Row
             out.append(Row(
                 scenario, float(nu), ic, name, float(mm.l2T[i]),
                 float(mm.E_U[i]), float(mm.E_u[i]),
-                float(np.max(np.asarray(tr[name].l2[i])[-n_tail:])),
+                float(np.max(np.asarray(tr[name].l2[i])[-n_tail:])), param,
             ))
     return out
 
@@ -163,6 +198,153 @@ def run_study(sim: SimConfig, controllers: dict, params: dict, *, log=print,
     return rows, figs
 
 
+def mismatch_study(sim: SimConfig, controllers: dict, params: dict, *, log=print,
+                   long_T: float = 30.0, fd_nodes: int = 201, long_nus=LONG_NUS):
+    """The mismatch rows (see the module's docstring) for the controllers of ``run_study``
+    (open loop left out, backstepping added as a controller); returns (rows, {"mismatch":
+    (scenario labels, {controller: max over nu of norm u(T)}), "long": (nus, {controller:
+    norm u(T)})}).  ``long_T`` = 0 skips the long rows."""
+    x = sim.x
+    sin1 = np.sin(np.pi * x)
+    sin1[[0, -1]] = 0.0
+    ctrls = {"backstepping": (BACKSTEPPING, 1),
+             **{n: c for n, c in controllers.items() if n != "open-loop"}}
+    nus = np.asarray(NOMINAL_NUS)
+    k = len(nus)
+    ics = ["sin(pi x)"] * k
+    lam_of = lambda v: np.asarray(chebyshev_lam(jnp.asarray(v, jnp.float64), jnp.asarray(x)))
+    told = lam_of(nus)
+    u0s = np.repeat(sin1[None], k, 0)
+    rows: list[Row] = []
+
+    def run(cfg, cs, lams, lams_plant=None, biases=None, u0=u0s):
+        return evaluate_cases(lams, u0, cfg=cfg, controllers=cs, params=params, chunk=len(lams),
+                              ref_cfg=sim, lams_plant=lams_plant, biases=biases)
+
+    fd = replace(sim, plant="fd", n_fd=fd_nodes)
+    m, tr = run(fd, ctrls, told)
+    rows += _rows(f"{FD} N={fd_nodes}", nus, ics, m, tr, sim, param=float(fd_nodes))
+    log(f"robustness: the fd plant ({fd_nodes} nodes) done")
+
+    # lam, nu and bias: one batch (the plant's lam and the bias are data, not compiled in)
+    variants = ([(f"{LAM}, eps={e:+g}", e, (1 + e) * told, 0.0) for e in EPS]
+                + [(f"{NU}, offset={o:+g}", o, lam_of(nus + o), 0.0) for o in NU_OFFSETS]
+                + [(f"{BIAS} b={b:g}", b, told, b) for b in BIASES])
+    lams_plant = np.concatenate([v[2] for v in variants])
+    biases = np.concatenate([np.full(k, v[3]) for v in variants])
+    m, tr = run(sim, ctrls, np.tile(told, (len(variants), 1)), lams_plant, biases,
+                np.tile(u0s, (len(variants), 1)))
+    for j, (name, param, _, _) in enumerate(variants):
+        sl = slice(j * k, (j + 1) * k)
+        rows += _rows(name, nus, ics, {n: _take(v, sl) for n, v in m.items()},
+                      {n: _take(v, sl) for n, v in tr.items()}, sim, param=param)
+    log("robustness: lam, nu and bias mismatch done")
+
+    every = max(c[1] for c in ctrls.values())  # the learned controllers' period (samples)
+    held = {n: ((SAMPLED_BACKSTEPPING, 1, *c[2:]) if c[0].feedback is Feedback.OBSERVER else c)
+            for n, c in ctrls.items() if c[0].feedback is not Feedback.STATE}
+    for d in DELAYS:
+        cfg = replace(sim, input_delay=d * every)
+        ms = f"{d * every * sim.dt_sample * 1e3:g} ms"
+        m, tr = run(cfg, {n: c for n, c in held.items() if (d * every) % c[1] == 0}, told)
+        rows += _rows(f"{DELAY} {d} period{'s' if d > 1 else ''} ({ms})", nus, ics, m, tr, sim,
+                      param=float(d))
+    log("robustness: input delays done")
+
+    figs = {"mismatch": _worst(rows)}
+    if long_T > 0:
+        long = replace(sim, T=long_T)
+        ln = np.asarray(long_nus, np.float64)
+        m, tr = evaluate_cases(lam_of(ln), np.repeat(sin1[None], len(ln), 0), cfg=long,
+                               controllers={n: c for n, c in ctrls.items()
+                                            if n != "backstepping"},
+                               params=params, chunk=len(ln))
+        t = np.asarray(long.t)
+        for r in _rows(f"{LONG} T={long_T:g}", ln, ["sin(pi x)"] * len(ln), m, tr, long):
+            i = int(np.argmin(np.abs(ln - r.nu)))
+            v = verdict(t, np.asarray(tr[r.controller].l2[i]), window=min(LAST, long_T / 3))
+            rows.append(r._replace(verdict=v["verdict"]))
+        figs["long"] = (ln, {n: np.asarray(v.l2T) for n, v in m.items()})
+        log(f"robustness: long horizon T={long_T:g} on {len(ln)} nu done")
+    return rows, figs
+
+
+def _worst(rows: list[Row]):
+    """(scenario labels in order, {controller: max over its nu of norm u(T)}) of the mismatch
+    rows (NaN where a controller has no row in a scenario)."""
+    scen = list(dict.fromkeys(r.scenario for r in rows))
+    names = list(dict.fromkeys(r.controller for r in rows))
+    worst = {n: np.full(len(scen), np.nan) for n in names}
+    for r in rows:
+        j = scen.index(r.scenario)
+        v = r.l2T if np.isfinite(r.l2T) else np.inf
+        worst[r.controller][j] = np.nanmax([worst[r.controller][j], v])
+    return scen, worst
+
+
+def margins(rows: list[Row]) -> dict[str, dict]:
+    """Per controller, the mismatch each survives (stabilised at every nu of the scenario):
+    {"eps": (most negative, most positive eps with every eps between it and 0 survived; 0
+    where the first fails), "nu_offsets": the offsets survived, "delay": the largest number
+    of periods with every smaller one survived, "bias": likewise the largest bias, "fd": the
+    fd plant survived, "long_decays": the long rows' nu where norm u decays}."""
+    out: dict[str, dict] = {}
+    by: dict[tuple, list[Row]] = {}
+    for r in rows:
+        by.setdefault((r.controller, r.scenario), []).append(r)
+    ok = {key: all(stabilised(r.l2T) for r in rs) for key, rs in by.items()}
+
+    def upto(name, prefix, values):  # the largest |v| with every smaller one survived
+        best = 0.0
+        for v in sorted(values, key=abs):
+            keys = [key for key in ok if key[0] == name and key[1].startswith(prefix)
+                    and by[key][0].param == v]
+            if not keys or not all(ok[key] for key in keys):
+                break
+            best = v
+        return best
+
+    for name in dict.fromkeys(r.controller for r in rows):
+        mine = {key[1]: v for key, v in ok.items() if key[0] == name}
+        if not any(s.startswith((FD, LAM, NU, DELAY, BIAS, LONG)) for s in mine):
+            continue
+        params = lambda prefix, name=name, mine=mine: sorted({by[(name, s)][0].param for s in mine
+                                        if s.startswith(prefix)})
+        eps = params(LAM)
+        out[name] = {
+            "eps": (upto(name, LAM, [e for e in eps if e < 0]),
+                    upto(name, LAM, [e for e in eps if e > 0])),
+            "nu_offsets": [by[(name, s)][0].param for s in mine if s.startswith(NU) and mine[s]],
+            "delay": upto(name, DELAY, params(DELAY)),
+            "bias": upto(name, BIAS, params(BIAS)),
+            "fd": next((v for s, v in mine.items() if s.startswith(FD)), None),
+            "long_decays": [r.nu for s in mine if s.startswith(LONG) for r in by[(name, s)]
+                            if r.verdict == "decays"],
+            "long_nus": [r.nu for s in mine if s.startswith(LONG) for r in by[(name, s)]],
+        }
+    return out
+
+
+def margins_markdown(rows: list[Row]) -> str:
+    mg = margins(rows)
+    if not mg:
+        return ""
+    g = lambda v: "none" if v == 0 else f"{v:+g}"
+    lines = ["| controller | fd plant | eps survived (down / up) | nu offsets survived | "
+             "delay survived (periods) | bias survived | long horizon: decays at nu |",
+             "|---|---|---|---|---|---|---|"]
+    for name, d in mg.items():
+        long = ", ".join(f"{v:g}" for v in d["long_decays"]) if d["long_nus"] else "-"
+        if d["long_nus"] and len(d["long_decays"]) == len(d["long_nus"]):
+            long = "all (" + long + ")"
+        lines.append(
+            f"| {name} | {'-' if d['fd'] is None else ('yes' if d['fd'] else 'no')} | "
+            f"{g(d['eps'][0])} / {g(d['eps'][1])} | "
+            f"{', '.join(f'{v:+g}' for v in d['nu_offsets']) or 'none'} | "
+            f"{d['delay']:g} | {d['bias']:g} | {long} |")
+    return "\n".join(lines) + "\n"
+
+
 def _slowed(ctrl):
     """The controller held twice as long.  A learned one keeps its weights (it was trained
     at the original period); digital backstepping is re-discretised for the new period, so
@@ -189,19 +371,24 @@ def breaks(rows: list[Row]) -> dict[str, list[str]]:
 
 def markdown(rows: list[Row]) -> str:
     f = lambda v: f"{v:.3e}" if np.isfinite(v) else str(v)
-    lines = ["| scenario | nu | u0 | controller | norm u(T) | max norm u, tail | E_U | E_u |",
-             "|---|---|---|---|---|---|---|---|"]
+    yes = lambda r: "yes" if stabilised(r.l2T) else "**no**"
+    lines = ["| scenario | nu | u0 | controller | norm u(T) | max norm u, tail | E_U | E_u | "
+             "stabilised | last 5 s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        if r.controller == "backstepping":
-            lines.append(f"| {r.scenario} | {r.nu:g} | {r.ic} | backstepping | {f(r.l2T)} | "
-                         f"{f(r.tail_max)} | - | - |")
-        else:
-            lines.append(f"| {r.scenario} | {r.nu:g} | {r.ic} | {r.controller} | {f(r.l2T)} | "
-                         f"{f(r.tail_max)} | {f(r.E_U)} | {f(r.E_u)} |")
+        # backstepping's E_U is against itself but where it runs on a mismatched plant
+        mine = r.controller != "backstepping" or r.param is not None
+        lines.append(f"| {r.scenario} | {r.nu:g} | {r.ic} | {r.controller} | {f(r.l2T)} | "
+                     f"{f(r.tail_max)} | {f(r.E_U) if mine else '-'} | "
+                     f"{f(r.E_u) if mine else '-'} | {yes(r)} | {r.verdict or '-'} |")
     lines.append("")
     lines.append("Where each controller is not stabilised (norm u(T) > 1e-2):")
     lines.append("")
     for name, where in breaks(rows).items():
         lines.append(f"- **{name}**: "
                      + ("; ".join(where) if where else "stabilised in every case"))
+    mg = margins_markdown(rows)
+    if mg:
+        lines += ["", "Mismatch margins (stabilised at every nu of the scenario; E_U above is "
+                  "against backstepping on the nominal plant):", "", mg.rstrip("\n")]
     return "\n".join(lines) + "\n"
