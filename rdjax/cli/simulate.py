@@ -55,7 +55,8 @@ def cmd_simulate(args) -> None:
                             f"own grid of {loaded.nx} points; leave --nx out")
         nx, n_cheb = loaded.nx, args.n_cheb
     try:
-        cfg = SimConfig(nx=nx, n_cheb=n_cheb, T=args.T, dt_sample=dt, control_every=every)
+        cfg = SimConfig(nx=nx, n_cheb=n_cheb, T=args.T, dt_sample=dt, control_every=every,
+                        plant=args.plant, n_fd=args.fd_nodes)
     except ValueError as e:
         raise UserError(str(e)) from None
     lam = lam_from_args(args, nx)
@@ -134,6 +135,11 @@ def register(sub) -> None:
     p.add_argument("--nx", type=int, default=None,
                    help="output grid points (default 101; a neural model uses its own grid)")
     p.add_argument("--n-cheb", type=int, default=32, help="Chebyshev intervals of the solver")
+    p.add_argument("--plant", choices=("chebyshev", "fd"), default="chebyshev",
+                   help="the plant's discretisation: the solver's Chebyshev collocation "
+                   "(default) or second-order finite differences on --fd-nodes uniform nodes")
+    p.add_argument("--fd-nodes", type=int, default=201,
+                   help="nodes of the fd plant (default 201)")
     p.add_argument(
         "--save-fields", action="store_true", help="also write u_xt and uhat_xt (time x space)"
     )
