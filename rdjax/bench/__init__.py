@@ -1,7 +1,7 @@
 """``make bench``: prints one JSON line {"name", "value", "unit"} per measurement.
 
 Each stage contributes a module with ``run() -> Iterable[dict]``; run one with
-``python -m rdjax.bench core`` (names: core, data, train, speed)."""
+``python -m rdjax.bench core`` (names: core, data, train, speed, env)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import json
 import sys
 
 _MODULES = {"core": "rdjax.bench.core", "data": "rdjax.bench.data", "train": "rdjax.bench.train",
-            "speed": "rdjax.bench.speed"}
+            "speed": "rdjax.bench.speed", "env": "rdjax.bench.env"}
 
 
 def main(argv=None) -> int:

@@ -16,8 +16,9 @@ info) with info "U" (applied), "t", "l2" = ||u||, "l2hat", "l2err", "U_bs" (the
 backstepping law on the observer state: an imitation label).  The vector env resets an
 episode on the step after it ends (gymnasium's next-step autoreset: that step's action is
 ignored, its reward is 0 and its info is the new episode's start) and accepts
-options["reset_mask"].  The state stays on the JAX device; each step is one jitted call
-and one transfer of a packed array.
+options["reset_mask"].  The state stays on the JAX device (``.state``, replaced, and its
+buffers donated, at every step); each step is one jitted call and one transfer of a packed
+array.
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ class ReactionDiffusionEnv(gymnasium.Env):
         self.render_mode = None
         self._draw = jax.jit(self.env.draw)
         self._reset_fn = jax.jit(self.env.reset)  # always given lam and u0: one program
-        self._step_fn = jax.jit(_packed_step(self.env))
+        self._step_fn = jax.jit(_packed_step(self.env), donate_argnums=0)
         self.state = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -174,9 +175,12 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         self.render_mode = None
         self._draw = jax.jit(jax.vmap(self.env.draw))
         self._reset_batch = jax.jit(self.env.reset_batch)  # always given lams, u0s: one program
-        self._step_fn = jax.jit(jax.vmap(_packed_step(self.env)))
+        # the state is donated: its propagators pass through unchanged, and would otherwise
+        # be copied at every step (31 MB for 1,024 plants)
+        self._step_fn = jax.jit(jax.vmap(_packed_step(self.env)), donate_argnums=0)
         self._scatter = jax.jit(
-            lambda st, idx, new: jax.tree.map(lambda a, b: a.at[idx].set(b), st, new))
+            lambda st, idx, new: jax.tree.map(lambda a, b: a.at[idx].set(b), st, new),
+            donate_argnums=0)
         # (obs, [*INFO_KEYS]) of a batch of states: what a restarted env reports
         self._observe = jax.jit(jax.vmap(lambda st: (
             self.env.observe(st),

@@ -140,7 +140,7 @@ def rollout_loop(env: Environment, policy, params, keys, lams=None, u0s=None, ga
 class _Act:
     def __init__(self, policy):
         self.init = jax.jit(jax.vmap(policy.init, in_axes=(None, 0)))
-        self._act = jax.jit(jax.vmap(policy.act, in_axes=(None, 0, 0)))
+        self._act = jax.jit(jax.vmap(policy.act, in_axes=(None, 0, 0)), donate_argnums=1)
 
     def __call__(self, params, pstate, obs):
         return self._act(params, pstate, obs)
@@ -151,8 +151,12 @@ _LOOP_CACHE: dict = {}
 
 def _loop_fns(env: Environment, policy):
     """Jitted batched reset, policy and step, cached per (env, policy) so that repeated
-    loops do not recompile."""
+    loops do not recompile.  The policy and the step *donate* the state they are given (it
+    is invalid after the call): without that, every call copies the per-plant propagators
+    that pass through it unchanged (31 MB for 1,024 plants), five times the cost of the
+    step itself."""
     key = (env, policy)
     if key not in _LOOP_CACHE:
-        _LOOP_CACHE[key] = (jax.jit(env.reset_batch), _Act(policy), jax.jit(env.step_batch))
+        _LOOP_CACHE[key] = (jax.jit(env.reset_batch), _Act(policy),
+                            jax.jit(env.step_batch, donate_argnums=0))
     return _LOOP_CACHE[key]
