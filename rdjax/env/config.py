@@ -26,9 +26,10 @@ class EnvConfig:
     """Static settings of ``rdjax.env.Environment`` (hashable: a static argument of jit).
 
     Plant: ``nx`` equispaced points on which lam and u0 are given, ``n_cheb`` Chebyshev
-    intervals (the simulator's collocation), horizon ``T`` and control period ``dt``: the
-    action U is held over each period (zero-order hold) and p = u_x(0) is sampled at its
-    start.  An episode has T / dt steps.
+    intervals (the simulator's collocation, the observer's always), ``plant`` = "chebyshev"
+    (the same collocation) or "fd" (finite differences on ``n_fd`` uniform nodes), horizon
+    ``T`` and control period ``dt``: the action U is held over each period (zero-order hold)
+    and p = u_x(0) is sampled at its start.  An episode has T / dt steps.
 
     Observation (a flat float64 vector, in this order): p_k, p_{k-1}, ..., p_{k-history}
     (zeros before t = 0); lam on the nx grid if ``observe_lam``; U_bs, the backstepping law on
@@ -44,6 +45,8 @@ class EnvConfig:
 
     nx: int = 101
     n_cheb: int = 32
+    plant: str = "chebyshev"  # the plant's discretisation: "chebyshev" or "fd" (see SimConfig)
+    n_fd: int = 201  # nodes of the "fd" plant
     T: float = 2.0
     dt: float = 1e-3
     kernel: KernelConfig = field(default_factory=lambda: DEFAULT_KERNEL)
@@ -68,7 +71,7 @@ class EnvConfig:
     blowup_ratio: float = 100.0
 
     def __post_init__(self):
-        for name in ("nx", "n_cheb", "ic_modes", "history"):
+        for name in ("nx", "n_cheb", "n_fd", "ic_modes", "history"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise UserError(f"env.{name} must be an integer, got {v!r}")
@@ -105,7 +108,8 @@ class EnvConfig:
     def sim(self) -> SimConfig:
         """The simulator config of the same plant: its sample period is the control period."""
         return SimConfig(nx=self.nx, n_cheb=self.n_cheb, T=float(self.T),
-                         dt_sample=float(self.dt), kernel=self.kernel)
+                         dt_sample=float(self.dt), kernel=self.kernel, plant=self.plant,
+                         n_fd=self.n_fd)
 
     @property
     def n_steps(self) -> int:

@@ -3,9 +3,11 @@
 ``jax.vmap`` them over a batch (``Environment.reset_batch`` / ``step_batch`` do).
 
 It is the simulator's plant, not a copy of it: ``rdjax.numerics.propagator.build_propagator``
-with ``Feedback.NONE`` gives the exact one-period propagator of [u, uhat] on the Chebyshev
-collocation (the observer uhat runs, driven by the applied U and the continuous p, exactly
-as in ``rdjax.numerics.simulate``), so that
+with ``Feedback.NONE`` gives the exact one-period propagator of [u, uhat] (u on the plant's
+discretisation, ``EnvConfig.plant``: the Chebyshev collocation or the independent finite
+differences; the observer uhat runs on the Chebyshev nodes, driven by the applied U and the
+continuous p, exactly as in ``rdjax.numerics.simulate``, whose output functions give the
+norms and the label U_bs), so that
 
     z_{k+1} = Phi z_k + Gamma U_k,        p_k = cp . u_k + cp_N U_{k-1}
 
@@ -28,8 +30,8 @@ from rdjax.env.config import EnvConfig
 from rdjax.errors import UserError
 from rdjax.numerics.families import chebyshev_lam, sample_sine_coeffs, sine_series
 from rdjax.numerics.kernels import gains as solve_gains
-from rdjax.numerics.propagator import Feedback, build_propagator, operators
-from rdjax.numerics.simulate import _l2
+from rdjax.numerics.propagator import Feedback, build_propagator, operators, plant_operators
+from rdjax.numerics.simulate import _output_fns
 
 F64 = jnp.float64
 
@@ -37,15 +39,15 @@ F64 = jnp.float64
 class EnvState(NamedTuple):
     """One environment's state (a pytree; batched states have a leading axis)."""
 
-    z: jax.Array  # (2m,) [u, uhat] at the interior Chebyshev nodes at t_k
+    z: jax.Array  # (mp + m,) [u, uhat] at the interior plant and Chebyshev nodes at t_k
     U_prev: jax.Array  # () the boundary value held over the last period (u(1, t_k^-))
     k: jax.Array  # () int32 step index, t_k = k dt
     p_hist: jax.Array  # (history+1,) p_k, p_{k-1}, ...
     lam: jax.Array  # (nx,)
     n0: jax.Array  # () ||u0||, the reward's scale
-    Phi: jax.Array  # (2m, 2m) exact propagator over one period (Feedback.NONE)
-    Gamma: jax.Array  # (2m,)
-    Kobs: jax.Array  # (2m,) U_bs = Kobs . z: the backstepping law on the observer state
+    Phi: jax.Array  # (mp + m, mp + m) exact propagator over one period (Feedback.NONE)
+    Gamma: jax.Array  # (mp + m,)
+    Kobs: jax.Array  # (mp + m,) U_bs = Kobs . z: the backstepping law on the observer state
 
 
 @dataclass(frozen=True)
@@ -107,13 +109,12 @@ class Environment:
                             f"plant; vmap for a batch), got {lam.shape} and {u0.shape}")
         k1, g1 = solve_gains(lam, c.kernel) if gains is None else gains
         prop = build_propagator(lam, k1, g1, cfg=sim, feedback=Feedback.NONE)
-        o = operators(sim)
-        m = c.n_cheb - 1
-        u0_c = jnp.asarray(o.to_cheb) @ u0
-        z0 = jnp.concatenate([u0_c[1:-1], jnp.zeros((m,), F64)])
+        po = plant_operators(sim)
+        u0_p = jnp.asarray(po.from_grid) @ u0
+        z0 = jnp.concatenate([u0_p[1:-1], jnp.zeros((c.n_cheb - 1,), F64)])
         zero = jnp.zeros((), F64)
         p0 = self._p(z0, zero)
-        n0 = self._norms(z0, zero)[0]
+        n0 = self._outputs(prop.Kobs)(z0, zero, p0)["l2"]
         state = EnvState(z=z0, U_prev=zero, k=jnp.zeros((), jnp.int32),
                          p_hist=jnp.zeros((c.history + 1,), F64).at[0].set(p0), lam=lam,
                          n0=n0, Phi=prop.Phi, Gamma=prop.Gamma, Kobs=prop.Kobs)
@@ -126,13 +127,14 @@ class Environment:
         "terminated", "truncated")."""
         c = self.config
         U = jnp.clip(jnp.asarray(U, F64).reshape(()), -c.u_max, c.u_max)
-        l2_before = self._norms(state.z, state.U_prev)[0]
+        out = self._outputs(state.Kobs)
+        l2_before = out(state.z, state.U_prev, state.p_hist[0])["l2"]
         z = state.Phi @ state.z + state.Gamma * U
         p = self._p(z, U)
         k = state.k + 1
         hist = jnp.concatenate([p[None], state.p_hist[:-1]])
         new = state._replace(z=z, U_prev=U, k=k, p_hist=hist)
-        l2 = self._norms(z, U)[0]
+        l2 = out(z, U, p)["l2"]
         n0 = jnp.maximum(state.n0, jnp.finfo(F64).tiny)
         truncated = k >= c.n_steps
         blew_up = ~jnp.isfinite(l2) | (l2 > c.blowup_ratio * n0)
@@ -147,9 +149,9 @@ class Environment:
         """What ``step`` reports of the state it reached: "U" (the boundary value held over
         the last period; 0 at reset), "t" = t_k, "l2" = ||u(., t_k)||, "l2hat" =
         ||uhat||, "l2err" = ||uhat - u||, "U_bs" = the backstepping law on uhat(., t_k)."""
-        l2, l2hat, l2err = self._norms(state.z, state.U_prev)
-        return {"U": state.U_prev, "t": state.k * self.config.dt, "l2": l2, "l2hat": l2hat,
-                "l2err": l2err, "U_bs": state.Kobs @ state.z}
+        out = self._outputs(state.Kobs)(state.z, state.U_prev, state.p_hist[0])
+        return {"U": state.U_prev, "t": state.k * self.config.dt, "l2": out["l2"],
+                "l2hat": out["l2hat"], "l2err": out["l2err"], "U_bs": out["U_obs"]}
 
     def observe(self, state: EnvState) -> jax.Array:
         """The observation of a state (see ``EnvConfig``)."""
@@ -170,9 +172,10 @@ class Environment:
 
     def field(self, state: EnvState) -> jax.Array:
         """u(., t_k) on the equispaced nx grid (boundary value u(1) = the held U)."""
-        o, m = operators(self.config.sim), self.config.n_cheb - 1
-        full = jnp.concatenate([jnp.zeros((1,), F64), state.z[:m], state.U_prev[None]])
-        return jnp.asarray(o.to_grid) @ full
+        po = plant_operators(self.config.sim)
+        mp = po.L_int.shape[0]
+        full = jnp.concatenate([jnp.zeros((1,), F64), state.z[:mp], state.U_prev[None]])
+        return jnp.asarray(po.to_grid) @ full
 
     # -- batches -------------------------------------------------------------------------
     def reset_batch(self, keys, lams=None, u0s=None, gains=None):
@@ -186,12 +189,19 @@ class Environment:
 
     # -- helpers -------------------------------------------------------------------------
     def _p(self, z, U_held):
-        o, m = operators(self.config.sim), self.config.n_cheb - 1
-        return jnp.asarray(o.cp_int) @ z[:m] + o.cp_N * U_held
+        """p = u_x(0) of the plant, its boundary value U_held."""
+        po = plant_operators(self.config.sim)
+        mp = po.L_int.shape[0]
+        return jnp.asarray(po.c_int) @ z[:mp] + po.c_N * U_held
 
-    def _norms(self, z, U):
-        o, m = operators(self.config.sim), self.config.n_cheb - 1
-        w = jnp.asarray(o.w_int)
-        u, uh = z[:m], z[m:]
-        return (_l2(w, o.w_N, u, U), _l2(w, o.w_N, uh, U),
-                _l2(w, o.w_N, uh - u, jnp.zeros((), F64)))
+    def _outputs(self, Kobs):
+        """The simulator's own per-sample outputs (``rdjax.numerics.simulate._output_fns``:
+        l2, l2hat, l2err, U_obs) of a state z with the boundary value U."""
+        sim = self.config.sim
+        po = plant_operators(sim)
+        return _output_fns(operators(sim), po, _KobsOnly(Kobs), self.config.n_cheb - 1,
+                           po.L_int.shape[0], F64, False)[0]
+
+
+class _KobsOnly(NamedTuple):
+    Kobs: jax.Array

@@ -93,6 +93,25 @@ def test_python_loop_equals_scan(digital_runs):
     np.testing.assert_allclose(lo.obs, ro.obs, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow  # two more compiled closed loops
+def test_the_independent_plant_is_the_simulators_too():
+    env = Environment(dataclasses.replace(CFG, plant="fd", n_fd=61))
+    lams, u0s = _cases(env)
+    pol = digital_backstepping(env)
+    keys = jax.random.split(jax.random.key(0), 2)
+    ro = jax.jit(rollout_batch, static_argnums=(0, 1))(env, pol, None, keys, lams, u0s)
+    sim = jax.jit(simulate_batch, static_argnames=("cfg", "controller"))
+    tr, _, _ = sim(lams, u0s[:, None], cfg=env.config.sim, controller=pol.controller)
+    N = env.config.n_steps
+    scale = float(jnp.abs(tr.U).max())
+    np.testing.assert_allclose(ro.U, tr.U[:, 0, :N], rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(ro.obs[..., 0], tr.p[:, 0], rtol=0, atol=1e-10 * scale)
+    # (the norms are not compared: the env's are at t_k^- with the held U, the simulator's at
+    # t_k^+ with the new one, and the FD plant's interpolated uhat - u sees the boundary value)
+    ref, _, _ = sim(lams, u0s[:, None], cfg=CFG.sim, controller=pol.controller)
+    assert float(jnp.abs(tr.U - ref.U).max()) > 1e-6 * scale  # it is another plant
+
+
 def test_reset_draws_from_the_families_reproducibly():
     cfg = dataclasses.replace(CFG, nu_min=6.0, nu_max=6.0, ic_norm_min=0.8, ic_norm_max=0.8)
     env = Environment(cfg)
@@ -144,6 +163,7 @@ def test_a_folded_law_is_refused():
     ({"u_max": 0.0}, "u_max must be positive"),
     ({"effort_weight": float("nan")}, "effort_weight must be a finite number"),
     ({"observe_lam": 1}, "observe_lam must be true or false"),
+    ({"plant": "spectral"}, "plant must be one of chebyshev, fd"),
     ({"ic_norm_min": 2.0}, "ic_norm_min <= ic_norm_max"),
 ])
 def test_bad_config_is_a_one_line_user_error(fields, match):
