@@ -40,7 +40,7 @@ def verdict(t: np.ndarray, l2: np.ndarray, *, floor: float = FLOOR,
     window = w if window is None else window
     at = lambda s: float(l2[int(np.argmin(np.abs(t - s)))])
     mid, before, end = at(t_mid), at(T - window), float(l2[-1])
-    grows = end > floor and end > before
+    grows = not np.isfinite(end) or (end > floor and end > before)  # inf / NaN: blew up
     down = end <= mid / 10 or end < floor
     v = "grows" if grows else ("decays" if down else "stalls")
     return dict(t_mid=t_mid, l2_mid=mid, t_before=T - window, l2_before=before, T=T,

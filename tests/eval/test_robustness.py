@@ -175,6 +175,14 @@ def test_margins_read_off_the_mismatch_rows():
            "1.000e-01 | yes | grows |" in md
 
 
+def test_a_loop_that_blew_up_grows():
+    from rdjax.eval.horizon import verdict
+
+    t = np.linspace(0.0, 30.0, 31)
+    assert verdict(t, np.full(31, np.inf), window=5.0)["verdict"] == "grows"
+    assert verdict(t, np.exp(-t), window=5.0)["verdict"] == "decays"
+
+
 def test_bad_plant_settings_are_one_line_user_errors():
     with pytest.raises(UserError, match="eval.plant must be chebyshev or fd, got 'spectral'"):
         apply_overrides(get_config("tiny"), {"eval.plant": "spectral"})
