@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]
     args = parse_args(argv)
     if not np.all(np.isfinite(args.nus)):
         raise UserError(f"--nus must be finite numbers, got {args.nus}")
-    loaded = load_neural_controller(args.model, kind="deeponet-lti")
+    loaded = load_neural_controller(args.model, kind="neural")
     cfg = loaded.config
     # the simulator's grid and collocation at the controller's own period (T is unused)
     sim = replace(sim_config(cfg.data), dt_sample=loaded.dt_sample, control_every=1)

@@ -89,6 +89,14 @@ class ModelConfig:
     lti_min_decay: float = 1e-4  # DeepONet-LTI: every mode decays at least this much per
     #                              sample (|mu_k| <= exp(-lti_min_decay)); `rdjax train
     #                              --lti-min-rate` sets it in s^-1
+    precise_zero: bool = True  # zero_preserving outputs Q(h) - Q(0) (LSTM) and T(p) - T(0)
+    #                            (DeepONet) by MLP.delta, to float32 precision however small h;
+    #                            False: two float32 evaluations subtracted, a floor near 1e-7
+    #                            in U (the models trained before it; issue #24)
+    lstm_min_decay: float = 0.0  # DeepONet-LSTM: the forget gate is at most exp(-this) per
+    #                              sample, so no cell holds a memory slower than this rate; 0
+    #                              is the paper's cell (issue #24: saturated forget gates hold
+    #                              the 0.5 ms model's loop at a zero rate at nu >= 8.5)
     lti_first_weight: float = 1.0  # DeepONet-LTI: the weight of the first sample p_0 in its
     #                                convolution; 0.5 is the trapezoid rule's for a history
     #                                that starts at t = 0 (rdjax.models.networks.DeepONetLTI)
@@ -103,6 +111,9 @@ class ModelConfig:
         if not (isinstance(self.lti_min_decay, float) and 0.0 < self.lti_min_decay < 1.0):
             raise UserError(f"model.lti_min_decay must be a number in (0, 1) (per sample), got "
                             f"{self.lti_min_decay!r}")
+        if not (isinstance(self.lstm_min_decay, float) and 0.0 <= self.lstm_min_decay < 1.0):
+            raise UserError(f"model.lstm_min_decay must be a number in [0, 1) (per sample), got "
+                            f"{self.lstm_min_decay!r}")
         if not (isinstance(self.lti_first_weight, float) and 0.0 <= self.lti_first_weight <= 1.0):
             raise UserError(f"model.lti_first_weight must be a number in [0, 1], got "
                             f"{self.lti_first_weight!r}")

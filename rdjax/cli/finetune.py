@@ -27,6 +27,7 @@ from rdjax.io import atomic_dir
 from rdjax.learn.finetune import (
     NonFiniteObjective,
     blend,
+    cap_forget_gate,
     finetune,
     project_decay_floor,
     save_finetuned,
@@ -71,6 +72,13 @@ def cmd_finetune(args) -> None:
     lam_t, u0_t, keep = _training_cases(fc, tr, cfg.data)
     lam_v, u0_v, n_val = _validation_cases(fc, cfg.data, va)
     loaded, projected = _projected(args.lti_min_rate, fc.lr_decay_scale, loaded)
+    if args.lstm_min_rate is not None:
+        if loaded.kind.value != "deeponet-lstm":
+            raise UserError(f"--lstm-min-rate applies to a deeponet-lstm model (its forget "
+                            f"gate), not {loaded.kind.value}")
+        loaded = cap_forget_gate(loaded, min_decay_of_rate(args.lstm_min_rate,
+                                                           loaded.dt_sample, "--lstm-min-rate"))
+        projected = True
     fc = replace(fc, n_val=lam_v.shape[0], val_every=max(1, min(fc.val_every, fc.steps)))
     sup_data = None
     if fc.w_sup > 0:
@@ -286,6 +294,10 @@ def register(subparsers) -> None:
                    help="deeponet-lti: before fine-tuning, project the filter bank onto the "
                    "decay floor RATE s^-1 (modes already faster keep their poles, slower ones "
                    "go to the floor; stored as the model's lti_min_decay)")
+    p.add_argument("--lstm-min-rate", type=float, default=None, metavar="RATE",
+                   help="deeponet-lstm: cap the forget gate so that every cell forgets at "
+                   "RATE s^-1 at least (stored as the model's lstm_min_decay; saturated "
+                   "forget gates can hold the closed loop at a zero decay rate)")
     p.add_argument("--T", type=float, default=None,
                    help="horizon of the training closed loops in s (default 1, or the data "
                    "horizon where that is shorter; truncation bounds cost and memory)")

@@ -45,15 +45,12 @@ def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig, first: bool = Fal
     period must be the controller's (control_every = 1).  ``first=True`` gives the matrix of
     the first step instead, where the controller weighs p_0 by ``model.lti_first_weight``
     (equal to M when that is 1); the spectrum of M alone decides stability."""
+    if loaded.kind is ModelKind.DEEPONET_LSTM:
+        return _lstm_matrix(loaded, lam, k1, g1, sim=sim)
     if loaded.kind is not ModelKind.DEEPONET_LTI:
-        raise UserError(f"{loaded.path}: closed-loop eigenvalues need a deeponet-lti model, "
-                        f"not {loaded.kind.value}")
-    if sim.control_every != 1 or abs(sim.dt_sample - loaded.dt_sample) > 1e-12:
-        raise UserError(f"the simulator must sample at the controller's period "
-                        f"{loaded.dt_sample:g} s with control_every = 1")
-    if np.shape(lam)[-1] != sim.nx or sim.nx != loaded.nx:
-        raise UserError(f"lam on {np.shape(lam)[-1]} points, the simulator grid has {sim.nx} "
-                        f"and the controller expects {loaded.nx}")
+        raise UserError(f"{loaded.path}: closed-loop eigenvalues need a deeponet-lti or a "
+                        f"zero-preserving deeponet-lstm model, not {loaded.kind.value}")
+    _check_sim(loaded, lam, sim)
     nrm = loaded.params["norm"]
     if bool(jnp.any(nrm.log_w != 0)):
         raise UserError("closed-loop eigenvalues need the plain scalar normalisation "
@@ -68,12 +65,8 @@ def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig, first: bool = Fal
     gain = np.asarray(gain, np.float64)
     p_scale, U_scale = float(nrm.p_scale), float(nrm.U_scale)
 
-    prop = _propagator(lam, jnp.asarray(k1), jnp.asarray(g1), cfg=sim, feedback=Feedback.NONE)
+    Phi, Gam, c, c_N = _plant(lam, k1, g1, sim)
     m = sim.n_cheb - 1
-    Phi = np.asarray(prop.Phi)[:m, :m]  # the plant block (its input does not see uhat)
-    Gam = np.asarray(prop.Gamma)[:m]
-    o = operators(sim)  # the simulator's own measurement row p = c u + c_N U
-    c, c_N = np.asarray(o.cp_int), o.cp_N
 
     K = lam_k.shape[0]
     n = m + 1 + 2 * K
@@ -94,6 +87,92 @@ def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig, first: bool = Fal
     M[:m] += np.outer(Gam, Urow)  # u_{j+1} = Phi u_j + Gamma U_j
     M[m] = Urow
     M[m + 1:] = H
+    return M
+
+
+def _check_sim(loaded, lam, sim: SimConfig) -> None:
+    if sim.control_every != 1 or abs(sim.dt_sample - loaded.dt_sample) > 1e-12:
+        raise UserError(f"the simulator must sample at the controller's period "
+                        f"{loaded.dt_sample:g} s with control_every = 1")
+    if np.shape(lam)[-1] != sim.nx or sim.nx != loaded.nx:
+        raise UserError(f"lam on {np.shape(lam)[-1]} points, the simulator grid has {sim.nx} "
+                        f"and the controller expects {loaded.nx}")
+
+
+def _plant(lam, k1, g1, sim: SimConfig):
+    """(Phi, Gamma, c, c_N): the plant over one held period, u_{j+1} = Phi u_j + Gamma U_j,
+    and the simulator's own measurement row p = c u + c_N U (float64)."""
+    lam = jnp.asarray(lam, jnp.float64)
+    prop = _propagator(lam, jnp.asarray(k1), jnp.asarray(g1), cfg=sim, feedback=Feedback.NONE)
+    m = sim.n_cheb - 1
+    o = operators(sim)
+    # the plant block (its input does not see uhat)
+    return (np.asarray(prop.Phi)[:m, :m], np.asarray(prop.Gamma)[:m], np.asarray(o.cp_int),
+            float(o.cp_N))
+
+
+def _silu_slope(a):
+    s = 1.0 / (1.0 + np.exp(-a))
+    return s * (1.0 + a * (1.0 - s))
+
+
+def lstm_linearisation(loaded, lam) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, b, q) of a zero-preserving DeepONet-LSTM linearised about its equilibrium c = h = 0
+    (float64 from the float32 weights), in normalised units:
+
+        c_j = A c_{j-1} + b p~_j,    U~_j = q . c_j.
+
+    At c = h = 0 and p = 0 the candidate g is 0, so the gates i, f, o sit at their constant
+    parts sigma(W_z z + b) and only g and tanh(c) move to first order:
+    A = diag(sigma_f) + diag(sigma_i) W_hg^T diag(sigma_o), b = sigma_i w_pg and
+    q = diag(sigma_o) grad Q(0)."""
+    model = nnx.merge(loaded.controller.graphdef, loaded.params["net"])
+    if not getattr(model, "zero_preserving", False):
+        raise UserError(f"{loaded.path}: the linearisation about the origin needs a "
+                        f"zero-preserving LSTM (model.zero_preserving); this one has no "
+                        f"equilibrium at zero")
+    nrm = loaded.params["norm"]
+    H = model.lstm.hidden
+    gz = np.asarray(model.lstm.const_gates(model.encode(nrm.lam(jnp.asarray(lam)))), np.float64)
+    sig = lambda v: 1.0 / (1.0 + np.exp(-v))
+    si, sf, so = sig(gz[:H]), sig(gz[H:2 * H]), sig(gz[3 * H:])
+    w_p = np.asarray(model.lstm.w_p[...], np.float64)
+    w_h = np.asarray(model.lstm.w_h[...], np.float64)
+    sf = model.lstm.forget_max * sf  # the forget gate's ceiling (model.lstm_min_decay)
+    A = np.diag(sf) + si[:, None] * w_h[:, 2 * H:3 * H].T * so[None, :]
+    b = si * w_p[2 * H:3 * H]
+    J = np.eye(H)  # d(layer input)/dh, carried through Q at h = 0
+    a0 = None
+    for layer in model.q.layers[:-1]:
+        w = np.asarray(layer.kernel[...], np.float64)
+        bias = np.asarray(layer.bias[...], np.float64)
+        a0 = bias if a0 is None else (a0 / (1.0 + np.exp(-a0))) @ w + bias
+        J = (J @ w) * _silu_slope(a0)[None, :]
+    q = so * (J @ np.asarray(model.q.layers[-1].kernel[...], np.float64))[:, 0]
+    return A, b, q
+
+
+def _lstm_matrix(loaded, lam, k1, g1, *, sim: SimConfig) -> np.ndarray:
+    """M(lam) of the linearised DeepONet-LSTM loop, X_j = [u_j, U_{j-1}, c_{j-1}]; with a time
+    weight in the normaliser, the loop after its window (the weight held at its last value)."""
+    _check_sim(loaded, lam, sim)
+    nrm = loaded.params["norm"]
+    w = float(np.exp(np.asarray(nrm.log_w, np.float64)[-1]))
+    A, b, q = lstm_linearisation(loaded, lam)
+    Phi, Gam, c, c_N = _plant(lam, k1, g1, sim)
+    m, H = Phi.shape[0], A.shape[0]
+    n = m + 1 + H
+    P = np.zeros(n)  # p~_j over X_j
+    P[:m], P[m] = c, c_N
+    P *= w / float(nrm.p_scale)
+    C = np.outer(b, P)  # c_j over X_j
+    C[:, m + 1:] += A
+    Urow = (float(nrm.U_scale) / w) * (q @ C)
+    M = np.zeros((n, n))
+    M[:m, :m] = Phi
+    M[:m] += np.outer(Gam, Urow)
+    M[m] = Urow
+    M[m + 1:] = C
     return M
 
 

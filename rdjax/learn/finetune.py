@@ -102,6 +102,22 @@ def project_decay_floor(loaded, min_decay: float):
                    config=replace(loaded.config, model=mc))
 
 
+def cap_forget_gate(loaded, min_decay: float):
+    """``loaded`` (a DeepONet-LSTM) with its forget gate capped at exp(-min_decay) per sample
+    (model.lstm_min_decay): every cell then forgets at least at that rate, and a loop held
+    at a zero rate by saturated forget gates (issue #24) is given a decay.  The weights are
+    unchanged; only the cell's ceiling moves."""
+    if loaded.kind is not ModelKind.DEEPONET_LSTM:
+        raise UserError(f"a forget-gate ceiling applies to a deeponet-lstm model, not "
+                        f"{loaded.kind.value}")
+    # a new model: with the precise Q(h) - Q(0) too, or the ceiling's decay would stop at
+    # the subtraction's floor (MLP.delta)
+    mc = replace(loaded.config.model, lstm_min_decay=float(min_decay), precise_zero=True)
+    graphdef = abstract_split(mc, loaded.kind).graphdef
+    return replace(loaded, controller=replace(loaded.controller, graphdef=graphdef),
+                   config=replace(loaded.config, model=mc))
+
+
 def single_mode_cases(lams, coeffs, frac: float, *, decay: float, seed: int = 0):
     """round(frac * N) extra cases (lam, sine coefficients): a random training lam with the
     whole norm of its case's u0 on one mode k, P(k) proportional to k**-decay.

@@ -205,9 +205,11 @@ def read_meta(root: Path, which: str) -> tuple[dict, int] | None:
 
 def stored_config(meta: dict) -> Config:
     """The resolved config of a checkpoint.  Fields added since it was written take the value
-    that reproduces the model it holds (zero_preserving did not exist: the paper's LSTM)."""
+    that reproduces the model it holds (zero_preserving did not exist: the paper's LSTM;
+    precise_zero did not exist: Q(h) - Q(0) as two evaluations subtracted)."""
     d = json.loads(json.dumps(meta["config"]))
     d.setdefault("model", {}).setdefault("zero_preserving", False)
+    d["model"].setdefault("precise_zero", False)
     return from_dict(d)
 
 
@@ -335,7 +337,7 @@ def init_from(path, cfg, *, kind: str):
     # the DeepONet-LTI's decay floor and first-sample weight act on the same parameters:
     # the new run starts from the source's weights under its own setting
     have, want = to_dict(src_cfg.model), to_dict(cfg.model)
-    for k in ("lti_min_decay", "lti_first_weight"):
+    for k in ("lti_min_decay", "lti_first_weight", "lstm_min_decay", "precise_zero"):
         have[k] = want[k]
     if have != want:
         diff = sorted(k for k, v in want.items() if have.get(k) != v)

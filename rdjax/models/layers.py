@@ -68,6 +68,28 @@ class MLP(nnx.Module):
             x = nnx.silu(layer(x))
         return self.layers[-1](x)
 
+    def delta(self, x):
+        """MLP(x) - MLP(0), with the relative precision of x however small x is.
+
+        Subtracting two float32 evaluations loses everything below eps * |MLP(0)|: for an
+        input of 1e-7 the difference is rounding noise, a floor under which a closed loop
+        that feeds on it cannot decay.  Here each layer carries the activation a0 at x = 0
+        and the increment d separately: W x + b = (W 0 + b) + W x, and, exactly,
+
+            silu(a + e) - silu(a) = e sigma(a + e) + a (sigma(a + e) - sigma(a)),
+            sigma(a + e) - sigma(a) = tanh(e/2) (1 - tanh(a/2) tanh((a + e)/2)) / 2,
+
+        so no two nearly equal numbers are ever subtracted.  The output layer's bias cancels."""
+        d = jnp.asarray(x, F32)
+        a0 = None
+        for layer in self.layers[:-1]:
+            w, b = layer.kernel[...], layer.bias[...]
+            a0 = b if a0 is None else nnx.silu(a0) @ w + b  # pre-activation at x = 0
+            e = d @ w
+            t0, t1 = jnp.tanh(0.5 * a0), jnp.tanh(0.5 * (a0 + e))
+            d = e * jax.nn.sigmoid(a0 + e) + a0 * (0.5 * jnp.tanh(0.5 * e) * (1.0 - t0 * t1))
+        return d @ self.layers[-1].kernel[...]
+
 
 class LSTMCell(nnx.Module):
     """Standard LSTM cell (gates i, f, g, o), input projection split into a constant part
@@ -80,7 +102,7 @@ class LSTMCell(nnx.Module):
     closed loop to integrate late in the horizon."""
 
     def __init__(self, d_const: int, hidden: int, *, zero_preserving: bool = False,
-                 rngs: nnx.Rngs):
+                 min_decay: float = 0.0, rngs: nnx.Rngs):
         H = hidden
         n_in = d_const + 1
         glorot = nnx.initializers.glorot_uniform()
@@ -99,6 +121,9 @@ class LSTMCell(nnx.Module):
         self.w_h = nnx.Param(wh)
         self.hidden = H
         self.zero_preserving = zero_preserving
+        # the forget gate's ceiling exp(-min_decay) (ModelConfig.lstm_min_decay): 1 is the
+        # paper's cell, whose saturated forget gates can hold a memory that never fades
+        self.forget_max = float(np.exp(-min_decay))
 
     def const_gates(self, z):
         """W_z z + b: the time-invariant part of the gate pre-activations (..., 4H)."""
@@ -109,12 +134,14 @@ class LSTMCell(nnx.Module):
             gz = jnp.concatenate([gz[..., : 2 * H], zero, gz[..., 2 * H :]], axis=-1)
         return gz
 
-    @staticmethod
-    def _cell(w_p, w_h, gz, carry, p):
+    def _cell(self, w_p, w_h, gz, carry, p):
         c, h = carry
         gates = gz + p[..., None] * w_p + h @ w_h
         i, f, g, o = jnp.split(gates, 4, axis=-1)
-        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+        forget = jax.nn.sigmoid(f)
+        if self.forget_max < 1.0:
+            forget = self.forget_max * forget
+        c = forget * c + jax.nn.sigmoid(i) * jnp.tanh(g)
         h = jax.nn.sigmoid(o) * jnp.tanh(c)
         return (c, h), h
 

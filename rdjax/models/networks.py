@@ -42,12 +42,16 @@ class DeepONetLSTM(nnx.Module):
         self.encoder = DeepONetEncoder(cfg, rngs=rngs)
         self.embed = MLP(cfg.n_sensors, cfg.width, cfg.embed_depth, cfg.d_lam, rngs=rngs)
         self.lstm = LSTMCell(cfg.d_lam, cfg.lstm_hidden, zero_preserving=cfg.zero_preserving,
+                             min_decay=cfg.lstm_min_decay,
                              rngs=rngs)
         self.q = MLP(cfg.lstm_hidden, cfg.q_width, cfg.q_depth, 1, rngs=rngs,
                      out_bias=not cfg.zero_preserving)  # a bias would cancel in Q(h) - Q(0)
         self.zero_preserving = cfg.zero_preserving
+        self.precise_zero = cfg.precise_zero
 
     def _out(self, h):
+        if self.zero_preserving and self.precise_zero:  # Q(h) - Q(0), precise (MLP.delta)
+            return self.q.delta(h)[..., 0]
         U = self.q(h)[..., 0]
         if self.zero_preserving:
             U = U - self.q(jnp.zeros((1, h.shape[-1]), F32))[0, 0]
@@ -85,6 +89,7 @@ class DeepONet(nnx.Module):
         self.trunk = MLP(1, cfg.width, cfg.depth, cfg.m, rngs=rngs,
                          out_bias=not cfg.zero_preserving)
         self.zero_preserving = cfg.zero_preserving
+        self.precise_zero = cfg.precise_zero
         if not cfg.zero_preserving:
             self.bias = nnx.Param(jnp.zeros((), F32))
 
@@ -95,7 +100,10 @@ class DeepONet(nnx.Module):
         return self.branch(lam)
 
     def _trunk(self, p):
-        t = self.trunk(jnp.asarray(p, F32)[..., None])
+        p = jnp.asarray(p, F32)[..., None]
+        if self.zero_preserving and self.precise_zero:  # U(lam, 0) = 0, T(p) - T(0) precise
+            return self.trunk.delta(p)
+        t = self.trunk(p)
         if self.zero_preserving:  # U(lam, p = 0) = 0 exactly
             t = t - self.trunk(jnp.zeros((1,), F32))
         return t

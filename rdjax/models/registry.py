@@ -112,9 +112,9 @@ def param_counts(model_or_cfg, kind: ModelKind | str | None = None) -> dict:
     return {"total": sum(parts.values()), "parts": parts}
 
 
-def min_decay_of_rate(rate: float, dt: float) -> float:
-    """--lti-min-rate RATE (s^-1) as model.lti_min_decay (per sample of period dt)."""
+def min_decay_of_rate(rate: float, dt: float, flag: str = "--lti-min-rate") -> float:
+    """--lti-min-rate (or --lstm-min-rate) RATE (s^-1) as a decay per sample of period dt."""
     if not (math.isfinite(rate) and 0.0 < rate * dt < 1.0):
-        raise UserError(f"--lti-min-rate must be a positive rate below {1 / dt:g} s^-1 "
+        raise UserError(f"{flag} must be a positive rate below {1 / dt:g} s^-1 "
                         f"(one e-fold per sample), got {rate}")
     return rate * dt

@@ -116,8 +116,8 @@ def test_a_silent_controller_leaves_the_plant_and_filter_spectra(nu):
 
 def test_only_an_lti_model_at_its_own_period_with_a_scalar_normaliser_is_certified():
     lam, k1, g1 = _case(6.5)
-    with pytest.raises(UserError, match="need a deeponet-lti model"):
-        closed_loop_matrix(_loaded(ModelKind.DEEPONET_LSTM), lam, k1, g1, sim=SIM)
+    with pytest.raises(UserError, match="need a deeponet-lti or a zero-preserving"):
+        closed_loop_matrix(_loaded(ModelKind.DEEPONET), lam, k1, g1, sim=SIM)
     for bad in (SimConfig(nx=SIM.nx, n_cheb=SIM.n_cheb, T=SIM.T, dt_sample=CFG.data.dt_sample,
                           control_every=CFG.train.stride),  # held by the simulator
                 SimConfig(nx=SIM.nx, n_cheb=SIM.n_cheb, T=SIM.T, dt_sample=DT / 2)):
@@ -127,3 +127,46 @@ def test_only_an_lti_model_at_its_own_period_with_a_scalar_normaliser_is_certifi
         closed_loop_matrix(_loaded(), lam[::2], k1[::2], g1[::2], sim=SIM)
     with pytest.raises(UserError, match="scalar normalisation"):
         closed_loop_matrix(_loaded(floor=1e-2), lam, k1, g1, sim=SIM)
+
+
+def _lstm_last_layer(ld):
+    layers = ld.params["net"]["q"]["layers"]
+    return layers[max(layers.keys())]
+
+
+@pytest.mark.parametrize("amp", [1e-6, 1e-12])
+def test_the_lstm_linearisation_runs_the_simulators_loop_at_small_amplitude(amp):
+    """A zero-preserving DeepONet-LSTM is, near its equilibrium c = h = 0, the linear system
+    (A, b, q) of ``lstm_linearisation``: the matrix iterated from a small u0 gives the
+    simulator's U to float32 rounding (the quadratic terms are amp times smaller), and, with
+    MLP.delta's precise Q(h) - Q(0), this holds at 1e-12 as at 1e-6."""
+    ld = _loaded(ModelKind.DEEPONET_LSTM)
+    last = _lstm_last_layer(ld)
+    last["kernel"][...] = 30.0 * last["kernel"][...]
+    net = ld.params["net"]  # give Q's hidden layer a bias, where Q(h) - Q(0) would cancel
+    first = net["q"]["layers"][0]
+    first["bias"][...] = first["bias"][...] + 1.0
+    lam, k1, g1 = _case(4.3)
+    u0 = amp * (np.sin(np.pi * X) + 0.3 * np.sin(3 * np.pi * X))
+    u0[[0, -1]] = 0.0
+    tr = simulate_with_gains(lam, k1, g1, jnp.asarray(u0), cfg=SIM, controller=ld.controller,
+                             params=ld.params)
+    M = closed_loop_matrix(ld, lam, k1, g1, sim=SIM)
+    m, H = SIM.n_cheb - 1, CFG.model.lstm_hidden
+    assert M.shape == (m + 1 + H,) * 2
+    U = np.asarray(tr.U)[:-1]
+    Ui = iterate(M, u0, sim=SIM, n_steps=SIM.n_samples)
+    assert np.max(np.abs(U)) > 1e-2 * amp
+    np.testing.assert_allclose(Ui, U, atol=1e-4 * np.max(np.abs(U)))
+
+
+def test_an_lstm_without_an_equilibrium_at_zero_has_no_linearisation():
+    ld = _loaded(ModelKind.DEEPONET_LSTM)
+    cfg = replace(CFG, model=replace(CFG.model, zero_preserving=False))
+    g, params = init_params(cfg.model, ModelKind.DEEPONET_LSTM, key=jax.random.key(0))
+    ctrl, pp = neural_controller(g, params, ld.params["norm"], ModelKind.DEEPONET_LSTM)
+    bad = LoadedController(ctrl, pp, DT, CFG.data.nx, cfg, ModelKind.DEEPONET_LSTM, None,
+                           CFG.train.stride, 0, "test")
+    lam, k1, g1 = _case(6.5)
+    with pytest.raises(UserError, match="zero-preserving"):
+        closed_loop_matrix(bad, lam, k1, g1, sim=SIM)

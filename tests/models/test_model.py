@@ -258,3 +258,59 @@ def test_lti_paths_agree_over_a_paper_length_horizon():
 
     U_step = np.asarray(run(params, jnp.asarray(p.T, jnp.float32)), np.float64).T
     np.testing.assert_allclose(U_step, U_seq, atol=1e-5 * np.max(np.abs(U_seq)))
+
+
+def _f64_mlp(mlp, x):
+    """The MLP in float64 (numpy), from its float32 weights."""
+    x = np.asarray(x, np.float64)
+    for layer in mlp.layers[:-1]:
+        a = x @ np.asarray(layer.kernel[...], np.float64) + np.asarray(layer.bias[...], np.float64)
+        x = a / (1.0 + np.exp(-a))
+    return x @ np.asarray(mlp.layers[-1].kernel[...], np.float64)
+
+
+@pytest.mark.parametrize("amp", [1.0, 1e-6])
+def test_mlp_delta_keeps_the_relative_precision_of_a_small_input(amp):
+    """MLP.delta(x) = MLP(x) - MLP(0) without subtracting nearly equal numbers: for an input
+    of 1e-6 the float32 difference of two evaluations is rounding noise (relative error > 1),
+    the delta stays at float32 rounding (the float64 reference is exact to ~1e-10 here)."""
+    from rdjax.models.layers import MLP
+
+    mlp = MLP(16, 24, 2, 1, rngs=nnx.Rngs(0), out_bias=False)
+    for i, layer in enumerate(mlp.layers[:-1]):  # biases of O(1): where the subtraction fails
+        layer.bias[...] = jax.random.normal(jax.random.key(10 + i), layer.bias[...].shape)
+    x = amp * jax.random.normal(jax.random.key(1), (6, 16), jnp.float32)
+    ref = _f64_mlp(mlp, x) - _f64_mlp(mlp, np.zeros((1, 16)))
+    err = lambda got: float(np.max(np.abs(np.asarray(got, np.float64) - ref) / np.abs(ref)))
+    assert err(mlp.delta(x)) < 2e-5
+    naive = mlp(x) - mlp(jnp.zeros((1, 16), jnp.float32))
+    assert (err(naive) > 1.0) == (amp < 1e-3)
+
+
+def test_the_forget_ceiling_bounds_the_lstms_memory_and_1_is_the_paper_cell():
+    """model.lstm_min_decay = d caps the forget gate at exp(-d): with p = 0 after a pulse, every
+    cell state decays at least by exp(-d) per sample once the input gate sees nothing; d = 0
+    gives the same numbers as the uncapped cell."""
+    from rdjax.models.layers import LSTMCell
+
+    lam, p = _inputs(B=2, T=40)
+    m0 = build_model(ZP, ModelKind.DEEPONET_LSTM, key=jax.random.key(3))
+    cap = ModelConfig(**{**ZP.__dict__, "lstm_min_decay": 0.05})
+    m1 = build_model(cap, ModelKind.DEEPONET_LSTM, key=jax.random.key(3))
+    assert m0.lstm.forget_max == 1.0
+    assert m1.lstm.forget_max == pytest.approx(np.exp(-0.05))
+    u0, u1 = np.asarray(m0(lam, p)), np.asarray(m1(lam, p))
+    assert not np.allclose(u0, u1)
+    # the paper's cell: the ceiling at 1 changes nothing, to the bit
+    plain = LSTMCell(5, 7, zero_preserving=True, rngs=nnx.Rngs(0))
+    capped1 = LSTMCell(5, 7, zero_preserving=True, min_decay=0.0, rngs=nnx.Rngs(0))
+    gz = plain.const_gates(jnp.ones((2, 5)))
+    np.testing.assert_array_equal(np.asarray(plain.scan(gz, p)), np.asarray(capped1.scan(gz, p)))
+    # one step of the cell with saturated forget gates and no candidate: c shrinks by the cap
+    c, h = jnp.ones((2, 7)), jnp.zeros((2, 7))
+    big = jnp.zeros_like(gz).at[..., 7:14].set(50.0)  # sigma(f) = 1 to float32
+    capped = LSTMCell(5, 7, zero_preserving=True, min_decay=0.05, rngs=nnx.Rngs(0))
+    (c1, _), _ = capped.step(big, (c, h), jnp.zeros(2))
+    np.testing.assert_allclose(np.asarray(c1), np.exp(-0.05), rtol=1e-6)
+    with pytest.raises(UserError, match="lstm_min_decay"):
+        ModelConfig(lstm_min_decay=1.5)
