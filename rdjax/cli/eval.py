@@ -7,7 +7,7 @@ import sys
 
 from rdjax.cli.common import Progress, add_run_args, config_of, workdir_of
 from rdjax.eval.horizon import summary as horizon_summary
-from rdjax.eval.report import run_eval, stats_markdown, table_markdown
+from rdjax.eval.report import run_eval, stats_markdown, table_markdown, targets_summary
 
 
 def cmd_eval(args) -> None:
@@ -17,6 +17,7 @@ def cmd_eval(args) -> None:
         res = run_eval(cfg, workdir, args.checkpoint, test_split=not args.no_test_split,
                        log=lambda s: print(s, file=sys.stderr), progress=bar.update)
     print(table_markdown(res["rows"]))
+    print(targets_summary(res["rows"]))
     if res["long"] is not None:
         print(horizon_summary(res["long"]))
     if res["stats"] is not None:

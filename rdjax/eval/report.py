@@ -97,6 +97,28 @@ EVAL_FILES = ("table1.json", "table1.md", "test_stats.json", "test_stats.md", "t
               "control.png", "l2.png", "open_loop.png", "loss.png")
 
 
+# issue #5's Table 1 targets: every nu at norm u(T) <= 1e-4 and E_u, E_U <= 1e-2
+TARGETS = {"l2T": 1e-4, "E_u": 1e-2, "E_U": 1e-2}
+REFERENCES = ("backstepping", "sampled-backstepping", "digital-backstepping", "open-loop")
+
+
+def targets_summary(rows: list[dict]) -> str:
+    """One line: which learned controllers meet the Table 1 targets at every nu, and where
+    each of the others misses (the first cell per nu)."""
+    met, missed = [], []
+    for name in dict.fromkeys(r["controller"] for r in rows):
+        if name in REFERENCES:
+            continue
+        miss = []
+        for r in (r for r in rows if r["controller"] == name):
+            bad = [k for k, lim in TARGETS.items() if not (r[k] is not None and r[k] <= lim)]
+            if bad:
+                miss.append(f"{'norm u(T)' if bad[0] == 'l2T' else bad[0]} at nu {r['nu']:g}")
+        (missed.append(f"{name} ({', '.join(miss)})") if miss else met.append(name))
+    return (f"Table 1 targets (norm u(T) <= 1e-4, E_u and E_U <= 1e-2 at every nu): met by "
+            f"{', '.join(met) or 'none'}; missed by {', '.join(missed) or 'none'}.")
+
+
 def run_eval(cfg, workdir: Path, specs: list[str] | None, *, test_split: bool, log,
              progress=None) -> dict:
     """Table 1 (nu in cfg.eval.nus, u0 = sin(pi x)) and the held-out test split for every
@@ -224,6 +246,7 @@ def _report(cfg, sources, rows, stats, bands, figs, long=None) -> str:
                   + "\n")
     report.append("## Table 1 (u0 = sin(pi x)), beside the paper's numbers\n")
     report.append(table_markdown(rows))
+    report.append("\n" + targets_summary(rows) + "\n")
     if long is not None:
         report.append(f"\n## Long horizon (T = {cfg.eval.long_T:g} s, Table 1's cases)\n")
         report.append(horizon_text(long))

@@ -131,3 +131,18 @@ def test_a_model_of_another_config_is_refused_with_its_config_named():
                                             r"--config paper-05ms"):
             build_controllers(cfg, sim_config(cfg.data), Path("."),
                               [f"lti={pre / 'paper-05ms-lti-lead'}"], lambda s: None)
+
+
+def test_the_targets_line_names_who_meets_table1_and_where_the_others_miss():
+    from rdjax.eval.report import targets_summary
+
+    row = lambda nu, c, l2T, E: dict(nu=nu, controller=c, l2T=l2T, E_u=E, E_U=E)
+    rows = [row(4.3, "backstepping", 1e-6, None), row(4.3, "kernel-operator", 1e-6, 3e-3),
+            row(4.3, "mod", 2e-4, 5e-3), row(6.5, "kernel-operator", 1e-7, 1e-2),
+            row(6.5, "mod", 1e-6, 2e-2), row(6.5, "open-loop", 1e9, 1.0)]
+    line = targets_summary(rows)
+    assert "met by kernel-operator;" in line  # 1e-2 itself meets the target
+    assert "missed by mod (norm u(T) at nu 4.3, E_u at nu 6.5)" in line
+    assert "backstepping" not in line and "open-loop" not in line
+    assert targets_summary([row(4.3, "mod", 1.0, 0.5)]).endswith(
+        "met by none; missed by mod (norm u(T) at nu 4.3).")
