@@ -338,9 +338,12 @@ PRESETS: dict[str, Config] = {
     # that the 1 ms hold alone (1.39e-2 / 1.91e-2) already misses; twice the 1 ms cost
     "paper-05ms": Config(name="paper-05ms", data=DataConfig(dt_sample=5e-4),
                          train=TrainConfig(stride=1)),
+    # 200 lam x 2 u0 (not 100 x 4): the same trajectories, so the same training cost, but
+    # twice the training lam; the kernel operator, which learns from lam alone, meets every
+    # Table 1 target on them (docs/results/default-configuration.md)
     "quick": Config(
         name="quick",
-        data=DataConfig(n_lam=100, n_ic=4, chunk_lam=50),
+        data=DataConfig(n_lam=200, n_ic=2, chunk_lam=100),
         model=ModelConfig(width=64, m=32, d_lam=16, lstm_hidden=64, q_width=64),
         train=TrainConfig(epochs=200, batch_size=16, lr=3e-3, warmup_epochs=5, cl_val_every=10),
         eval=EvalConfig(max_test=40),
