@@ -4,38 +4,53 @@ Writes pretrained/long_horizon-<config>.json, which the model cards quote and
 tests/test_pretrained.py checks against a fresh run.
 
     python experiments/long_horizon.py        # about 2.5 min on the 2-core CPU
+
+It also runs every committed DeepONet-LSTM on issue #24's grid (11 nu in [4, 9] x 4 u0, to
+T = 30 s) and writes pretrained/long_horizon_grid.json (``--grid-only``: that part alone).
 """
 
 from __future__ import annotations
 
+import json
+import sys
 import time
+from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 import rdjax  # noqa: F401
 from rdjax.cli.common import run_experiment
 from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
+from rdjax.eval.cases import evaluate_cases
 from rdjax.eval.controllers import build_controllers
-from rdjax.eval.horizon import long_horizon, summary
+from rdjax.eval.horizon import long_horizon, summary, verdict
+from rdjax.eval.robustness import initial_conditions
 from rdjax.io import atomic_write_json
+from rdjax.models.controller import load_neural_controller
+from rdjax.numerics.families import chebyshev_lam
 
 PRE = Path(__file__).resolve().parents[1] / "pretrained"
 T_LONG = 30.0
 NUS = (4.3, 6.5, 8.8)
-# config -> the committed models evaluated together (role=name), as in their Table 1
+# record -> (config, the committed models evaluated together (role=name), as in their Table 1)
 GROUPS = {
-    "paper": ("mse=paper-mse", "mod=paper-mod", "finetuned=paper-finetuned",
-              "deeponet=paper-deeponet", "kernel-operator=paper-kernel-operator"),
-    "paper-05ms": ("lti=paper-05ms-lti-lead", "lti-finetuned=paper-05ms-lti-floor-finetuned",
-                   "finetuned=paper-05ms-finetuned-sm2"),
+    "paper": ("paper", ("mse=paper-mse", "mod=paper-mod", "finetuned=paper-finetuned",
+                        "deeponet=paper-deeponet", "kernel-operator=paper-kernel-operator")),
+    "paper-05ms": ("paper-05ms", ("lti=paper-05ms-lti-lead",
+                                  "lti-finetuned=paper-05ms-lti-floor-finetuned",
+                                  "finetuned=paper-05ms-finetuned-sm2")),
+    "paper-05ms-lstm-ceiling": ("paper-05ms", ("finetuned=paper-05ms-lstm-ceiling",)),
 }
 
 
-def measure(config: str, specs=None) -> dict:
+def measure(record: str, specs=None) -> dict:
+    config, group = GROUPS[record]
     cfg = get_config(config)
     sim = sim_config(cfg.data)
     ctrls, params, sources = build_controllers(cfg, sim, Path("/nonexistent"),
-                                               list(specs or GROUPS[config]), lambda s: None)
+                                               list(specs or group), lambda s: None)
     ctrls = {k: v for k, v in ctrls.items() if k != "open-loop"}
     t0 = time.perf_counter()
     rows = long_horizon(sim, ctrls, params, NUS, T=T_LONG)
@@ -44,16 +59,62 @@ def measure(config: str, specs=None) -> dict:
             "seconds": round(time.perf_counter() - t0, 1)}
 
 
-def path_of(config: str) -> Path:
-    return PRE / f"long_horizon-{config}.json"
+def path_of(record: str) -> Path:
+    return PRE / f"long_horizon-{record}.json"
+
+
+# issue #24's grid for the DeepONet-LSTMs: 11 nu across the training range, u0 = sin(pi x)
+# and the robustness study's three other initial conditions
+GRID_NUS = tuple(float(v) for v in np.linspace(4.0, 9.0, 11))
+GRID_PATH = PRE / "long_horizon_grid.json"
+
+
+def grid_cases(x) -> tuple[np.ndarray, np.ndarray, list[tuple[float, str]]]:
+    """(lams, u0s, [(nu, u0 name)]): every nu of GRID_NUS with each of the four u0."""
+    u0 = {"sin(pi x)": np.sin(np.pi * x), **initial_conditions(x)}
+    u0["sin(pi x)"][[0, -1]] = 0.0
+    keys = [(nu, name) for nu in GRID_NUS for name in u0]
+    lams = np.stack([np.asarray(chebyshev_lam(nu, x)) for nu, _ in keys])
+    return lams, np.stack([u0[name] for _, name in keys]), keys
+
+
+def measure_grid(name: str) -> dict:
+    """The verdict of the committed model ``name`` on every case of the grid, to T = 30 s."""
+    ld = load_neural_controller(name, kind="neural")
+    sim = replace(sim_config(ld.config.data), T=T_LONG)
+    lams, u0s, keys = grid_cases(np.asarray(sim.x))
+    t0 = time.perf_counter()
+    ctrl = {"net": (ld.controller, ld.control_every(sim.dt_sample))}
+    _, tr = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrl, params={"net": ld.params},
+                           chunk=len(keys))
+    t = np.asarray(sim.t)
+    rows = [dict(nu=round(nu, 4), u0=u0, **verdict(t, tr["net"].l2[i]))
+            for i, (nu, u0) in enumerate(keys)]
+    fails = [f"nu {r['nu']:g} {r['u0']}: {r['verdict']}" for r in rows if r["verdict"] != "decays"]
+    return {"model": name, "T": T_LONG, "rows": rows, "decays_everywhere": not fails,
+            "fails": fails, "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def lstm_names() -> list[str]:
+    index = json.loads((PRE / "index.json").read_text())["models"]
+    return [m["name"] for m in index if m["kind"] == "deeponet-lstm"]
 
 
 def main(argv=None) -> list[str]:
+    argv = sys.argv[1:] if argv is None else argv
     lines = []
-    for config in GROUPS:
-        rec = measure(config)
-        atomic_write_json(path_of(config), rec)
-        lines.append(f"{path_of(config).name} ({rec['seconds']:.0f} s): {summary(rec['rows'])}")
+    if "--grid-only" not in argv:
+        for record in GROUPS:
+            rec = measure(record)
+            atomic_write_json(path_of(record), rec)
+            lines.append(f"{path_of(record).name} ({rec['seconds']:.0f} s): "
+                         f"{summary(rec['rows'])}")
+    grid = {name: measure_grid(name) for name in lstm_names()}
+    atomic_write_json(GRID_PATH, grid)
+    for name, rec in grid.items():
+        lines.append(f"{GRID_PATH.name} {name} ({rec['seconds']:.0f} s): "
+                     + ("decays everywhere" if rec["decays_everywhere"]
+                        else "not everywhere: " + "; ".join(rec["fails"])))
     return lines
 
 

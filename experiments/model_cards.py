@@ -31,9 +31,13 @@ TABLES = [
     ("paper-05ms", "table1-05ms-sm2.json", ["paper-05ms-finetuned-sm2"]),
     ("paper-05ms", "table1-05ms-lti-lead.json", ["paper-05ms-lti-lead"]),
     ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", ["paper-05ms-lti-floor-finetuned"]),
+    ("paper-05ms", "table1-05ms-lstm-ceiling.json", ["paper-05ms-lstm-ceiling"]),
 ]
-BLESSED = ("paper-mod", "paper-mse", "paper-deeponet", "paper-finetuned", "paper-kernel-operator",
-           "paper-05ms-finetuned-sm2", "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned")
+# issue #24: a DeepONet-LSTM is blessed only where its loop decays on the whole long-horizon
+# grid (pretrained/long_horizon_grid.json); paper-mod and paper-05ms-finetuned-sm2 do not
+BLESSED = ("paper-mse", "paper-deeponet", "paper-finetuned", "paper-kernel-operator",
+           "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-ceiling")
+GRID = PRE / "long_horizon_grid.json"
 # the models of the studies that left HEAD (issue #21), their tables moved to docs/results/tables/;
 # RETIRED_AT is the last commit that holds them: git checkout RETIRED_AT -- pretrained/<name>
 RETIRED_AT = "66a5245e1b14fd91aa15414728b25da40b7c80ae"
@@ -50,6 +54,7 @@ STUDY = {  # the docs/results page that tells how each family of models was made
     "paper-kernel-operator": "paper-configuration.md",
     "paper-05ms-lti-floor": "decay-floor-finetuning.md", "paper-05ms-lti-lead":
     "lead-and-first-sample.md", "paper-05ms": "controller-05ms.md",
+    "paper-05ms-lstm-ceiling": "lstm-long-horizon.md",
 }
 KIND_TEXT = {
     "deeponet-lstm": "DeepONet-LSTM: a DeepONet encoder of lam (branch and trunk nets), an "
@@ -101,7 +106,9 @@ def describe(name: str, config: str, table: str) -> dict:
             "test_stats": stats if (PRE / stats).is_file() else None,
             "test_bands": bands if (PRE / bands).is_file() else None,
             "study": f"docs/results/{study_of(name)}", "card": f"pretrained/{name}/README.md",
-            "long_horizon": (long_horizon_of(name, config) or (None, None))[1]}
+            "long_horizon": (long_horizon_of(name, config) or (None, None))[1],
+            "long_horizon_grid": (None if kind != "deeponet-lstm" or grid_of(name) is None
+                                  else grid_of(name)["decays_everywhere"])}
 
 
 def _e(v) -> str:
@@ -131,16 +138,30 @@ def reproduce_text(name: str) -> list[str]:
 def long_horizon_of(name: str, config: str) -> tuple[list[dict], str] | None:
     """The model's rows of pretrained/long_horizon-<config>.json (experiments/long_horizon.py)
     and its one-word result: "decays", or e.g. "grows at nu 8.8"."""
-    path = PRE / f"long_horizon-{config}.json"
-    if not path.is_file():
-        return None
-    rec = json.loads(path.read_text())
-    role = next((r for r, n in rec["models"].items() if n == name), None)
-    rows = [r for r in rec["rows"] if r["controller"] == role]
-    if not rows:
-        return None
-    bad = [f"{r['verdict']} at nu {r['nu']:g}" for r in rows if r["verdict"] != "decays"]
-    return rows, ("decays" if not bad else ", ".join(bad))
+    for path in sorted(PRE.glob(f"long_horizon-{config}*.json")):
+        rec = json.loads(path.read_text())
+        role = next((r for r, n in rec["models"].items() if n == name), None)
+        rows = [r for r in rec["rows"] if r["controller"] == role]
+        if rows:
+            bad = [f"{r['verdict']} at nu {r['nu']:g}" for r in rows if r["verdict"] != "decays"]
+            return rows, ("decays" if not bad else ", ".join(bad)), path.name
+    return None
+
+
+def grid_of(name: str) -> dict | None:
+    """The model's record in pretrained/long_horizon_grid.json (11 nu x 4 u0 to T = 30 s)."""
+    return json.loads(GRID.read_text()).get(name) if GRID.is_file() else None
+
+
+# why a DeepONet-LSTM left the blessed list (docs/results/lstm-long-horizon.md)
+UNBLESSED_WHY = {
+    "paper-mod": "its output Q(h) - Q(0) is two float32 evaluations subtracted, a rounding "
+                 "floor that holds norm u near 1.3e-6 at nu = 5 to 5.5, and at nu = 9 its "
+                 "linearised loop decays at only 0.065 s^-1 (a forget gate near 1)",
+    "paper-05ms-finetuned-sm2": "saturated forget gates (10 cells at sigma_f > 0.999 at "
+                                "nu = 8.8) hold its linearised loop at a zero decay rate "
+                                "at nu = 8.5 to 9; `paper-05ms-lstm-ceiling` is its fix",
+}
 
 
 def card(rec: dict) -> str:
@@ -166,10 +187,9 @@ def card(rec: dict) -> str:
                "`docs/numerics.md`).\n")
     lh = long_horizon_of(name, rec["config"])
     if lh is not None:
-        lrows, word = lh
+        lrows, word, lfile = lh
         r0 = lrows[0]
-        out.append(f"## Long horizon (T = {r0['T']:g} s, `pretrained/long_horizon-"
-                   f"{rec['config']}.json`)\n")
+        out.append(f"## Long horizon (T = {r0['T']:g} s, `pretrained/{lfile}`)\n")
         out.append(f"Result: **{word}**. A loop decays when norm u at {r0['T']:g} s is 10x "
                    f"below its value at {r0['t_mid']:g} s or below 1e-6, and, above 1e-6, has "
                    f"not grown since {r0['t_before']:g} s (`rdjax.eval.horizon`; `rdjax eval` "
@@ -180,8 +200,17 @@ def card(rec: dict) -> str:
                 f"{r['l2_end']:.2e} | {r['verdict']} |" for r in lrows]
         if word != "decays":
             out.append("\nThis model is not asymptotically stable in closed loop everywhere "
-                       "on Table 1's cases, whatever norm u(T = 2 s) says; issue #24 is its "
-                       "fix.")
+                       "on Table 1's cases, whatever norm u(T = 2 s) says.")
+        grid = grid_of(name) if rec["kind"] == "deeponet-lstm" else None
+        if grid is not None:
+            out.append("\nOn issue #24's grid (11 nu in [4, 9] x 4 u0, to T = 30 s, "
+                       "`pretrained/long_horizon_grid.json`): "
+                       + ("**decays everywhere**." if grid["decays_everywhere"] else
+                          f"**not everywhere** ({len(grid['fails'])} of {len(grid['rows'])} "
+                          f"cases: " + "; ".join(grid["fails"]) + ")."))
+            if name in UNBLESSED_WHY:
+                out.append(f"\nTaken off the blessed list for it (issue #24): "
+                           f"{UNBLESSED_WHY[name]} (`docs/results/lstm-long-horizon.md`).")
         out.append("")
     if rec["test_stats"]:
         s = json.loads((PRE / rec["test_stats"]).read_text()).get(role)
@@ -224,8 +253,12 @@ def index_markdown(recs: list[dict]) -> str:
     out = ["# Pretrained models\n",
            "Every model here was trained on the 2-core CPU this project is developed on; each "
            "folder has its card (`README.md`: what it is, the recipe, its Table 1 and test "
-           f"split). `index.json` is the machine-readable list that the tests read. All "
-           f"{len(recs)} are **blessed**: the models to use.\n",
+           f"split). `index.json` is the machine-readable list that the tests read. "
+           f"{sum(r['blessed'] for r in recs)} of the {len(recs)} are **blessed**: the models "
+           "to use. A DeepONet-LSTM is blessed only where its closed loop decays on the whole "
+           "long-horizon grid (11 nu x 4 u0 to T = 30 s, `long_horizon_grid.json`, issue "
+           "#24); `paper-mod` (the paper's recipe) and `paper-05ms-finetuned-sm2` stay at "
+           "their paths, unblessed, and their cards say why.\n",
            f"The {len(RETIRED)} earlier models of the studies (" +
            ", ".join(f"`{n}`" for n in RETIRED) +
            f") were removed from HEAD (issue #21). Their tables (Table 1, test split, bands, "
@@ -234,15 +267,16 @@ def index_markdown(recs: list[dict]) -> str:
            f"of them comes back from the last commit that has them: `git checkout {RETIRED_AT} "
            "-- pretrained/<name>` (e.g. `pretrained/paper-05ms-lti`).\n",
            "| model | role | period | config | Table 1 norm u(T) at nu = 4.3 / 6.5 / 8.8 | "
-           "T = 30 s |",
-           "|---|---|---|---|---|---|"]
+           "T = 30 s | blessed |",
+           "|---|---|---|---|---|---|---|"]
     for r in recs:
         rows = [x for x in json.loads((PRE / r["table1"]).read_text())
                 if x["controller"] == r["role"]]
         cells = " / ".join(f"{x['l2T']:.1e}" for x in rows)
         per = "-" if r["period_s"] is None else f"{r['period_s'] * 1e3:g} ms"
         out.append(f"| [`{r['name']}`]({r['name']}/README.md) | {r['role']} | {per} | "
-                   f"`{r['config']}` | {cells} | {r.get('long_horizon') or '-'} |")
+                   f"`{r['config']}` | {cells} | {r.get('long_horizon') or '-'} | "
+                   f"{'yes' if r['blessed'] else 'no'} |")
     bad = [f"`{r['name']}` ({r['long_horizon']})" for r in recs
            if r.get("long_horizon") not in (None, "decays")]
     out.append("\nT = 30 s: the long-horizon check of Table 1's cases "

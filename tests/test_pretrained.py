@@ -39,14 +39,21 @@ CASES = [
 ]
 
 
-def test_the_index_describes_every_committed_model_and_blesses_eight():
+def test_the_index_describes_every_committed_model_and_blesses_seven():
     names = {m["name"] for m in INDEX}
     folders = {d.name for d in PRE.iterdir() if (d / "checkpoints").is_dir()}
     assert names == folders
     blessed = {m["name"] for m in INDEX if m["blessed"]}
-    assert blessed == {"paper-mod", "paper-mse", "paper-deeponet", "paper-finetuned",
-                       "paper-kernel-operator", "paper-05ms-finetuned-sm2",
+    # issue #24: paper-mod and paper-05ms-finetuned-sm2 stay at their paths, unblessed (their
+    # loops do not decay on the whole long-horizon grid)
+    assert blessed == {"paper-mse", "paper-deeponet", "paper-finetuned",
+                       "paper-kernel-operator", "paper-05ms-lstm-ceiling",
                        "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned"}
+    grid = json.loads((PRE / "long_horizon_grid.json").read_text())
+    for m in INDEX:  # a blessed LSTM decays on the whole grid, as its record says
+        if m["kind"] == "deeponet-lstm":
+            assert m["long_horizon_grid"] == grid[m["name"]]["decays_everywhere"], m["name"]
+            assert not m["blessed"] or m["long_horizon_grid"], m["name"]
     for m in INDEX:
         assert (PRE / m["name"] / "README.md").is_file(), m["name"]
         assert (PRE / m["table1"]).is_file(), m["name"]
@@ -312,16 +319,13 @@ def test_a_committed_model_runs_by_its_index_name_at_its_own_period(tmp_path, ca
 
 
 @pytest.mark.slow  # 80 s: every committed model to T = 30 s
-@pytest.mark.parametrize("config", ["paper", "paper-05ms"])
-def test_long_horizon_record_is_what_the_models_do(config):
-    """pretrained/long_horizon-<config>.json (quoted on the cards) is a fresh run's: the same
+@pytest.mark.parametrize("record", ["paper", "paper-05ms", "paper-05ms-lstm-ceiling"])
+def test_long_horizon_record_is_what_the_models_do(record):
+    """pretrained/long_horizon-<record>.json (quoted on the cards) is a fresh run's: the same
     verdicts, and norms to 1e-6 relative where above 1e-30 (the LTI's float floor below)."""
-    spec = importlib.util.spec_from_file_location(
-        "long_horizon", PRE.parent / "experiments" / "long_horizon.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    committed = json.loads((PRE / f"long_horizon-{config}.json").read_text())
-    fresh = mod.measure(config)
+    mod = _experiment("long_horizon.py")
+    committed = json.loads((PRE / f"long_horizon-{record}.json").read_text())
+    fresh = mod.measure(record)
     key = lambda r: (r["nu"], r["controller"])
     old, new = ({key(r): r for r in rec["rows"]} for rec in (committed, fresh))
     assert old.keys() == new.keys() and committed["models"] == fresh["models"]
@@ -332,10 +336,26 @@ def test_long_horizon_record_is_what_the_models_do(config):
                 assert r[f] == pytest.approx(old[k][f], rel=1e-6), (k, f)
     # the DeepONet-LTI models and backstepping decay everywhere; what does not is on its card
     for m in INDEX:
-        if m["config"] == config:
+        if m["name"] in committed["models"].values():
             card = (PRE / m["name"] / "README.md").read_text()
             assert f"Result: **{m['long_horizon']}**" in card, m["name"]
             if m["kind"] == "deeponet-lti":
                 assert m["long_horizon"] == "decays", m["name"]
     assert all(r["verdict"] == "decays" for r in new.values()
                if r["controller"].endswith("backstepping"))
+
+
+@pytest.mark.slow  # about 30 s per 0.5 ms model, 12 s per 2 ms one
+@pytest.mark.parametrize("name", [m["name"] for m in INDEX if m["kind"] == "deeponet-lstm"])
+def test_every_blessed_lstm_decays_on_the_long_horizon_grid(name):
+    """Issue #24: on 11 nu across [4, 9] x 4 u0, norm u at T = 30 s is 10x below its value at
+    5 s or below 1e-6, and, above 1e-6, has not grown over the last 10 s, for every DeepONet-LSTM
+    the index blesses; the committed grid record (quoted on the cards) is a fresh run's."""
+    fresh = _experiment("long_horizon.py").measure_grid(name)
+    committed = json.loads((PRE / "long_horizon_grid.json").read_text())[name]
+    assert [r["verdict"] for r in fresh["rows"]] == [r["verdict"] for r in committed["rows"]]
+    for a, b in zip(fresh["rows"], committed["rows"]):
+        if b["l2_end"] > 1e-30:
+            assert a["l2_end"] == pytest.approx(b["l2_end"], rel=1e-5), (name, b)
+    blessed = next(m["blessed"] for m in INDEX if m["name"] == name)
+    assert fresh["decays_everywhere"] or not blessed, fresh["fails"]
