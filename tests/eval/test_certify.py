@@ -134,7 +134,7 @@ def _lstm_last_layer(ld):
     return layers[max(layers.keys())]
 
 
-@pytest.mark.parametrize("amp", [1e-6, 1e-12])
+@pytest.mark.parametrize("amp", [1e-6, pytest.param(1e-12, marks=pytest.mark.slow)])
 def test_the_lstm_linearisation_runs_the_simulators_loop_at_small_amplitude(amp):
     """A zero-preserving DeepONet-LSTM is, near its equilibrium c = h = 0, the linear system
     (A, b, q) of ``lstm_linearisation``: the matrix iterated from a small u0 gives the
