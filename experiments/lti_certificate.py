@@ -12,7 +12,9 @@
 #
 #     python experiments/lti_certificate.py pretrained/paper-05ms-lti-floor-finetuned --split test
 #
-# (`--workdir` holds the data set; default runs/<the model's config>.)
+# (`--workdir` holds the data set; default runs/<the model's config>.)  A zero-preserving
+# DeepONet-LSTM is accepted too: its rows are those of its loop linearised about c = h = 0
+# (`rdjax.eval.certify.lstm_linearisation`), local stability only.
 #
 # From Python, `main(argv, out=None)` returns the rows: per nu the keys nu, rate_network,
 # rate_plant_modes, rate_backstepping, stable; the summary row has split, n,

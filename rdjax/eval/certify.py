@@ -18,8 +18,10 @@ built in float64 from the network's float32 weights.  The spectral radius rho(M)
 exponential stability of the closed loop; log(rho) / dt is its decay rate (s^-1), a bound
 for the whole state, the controller's filter states included.  ``plant_rate`` is the rate of
 the slowest mode in which the plant takes part (modal participation), which can be faster
-when a filter mode the loop barely drives sets rho.  No such
-statement is available for the DeepONet-LSTM, whose memory is nonlinear.  The same matrix
+when a filter mode the loop barely drives sets rho.  For a zero-preserving DeepONet-LSTM,
+whose memory is nonlinear, the same matrix is built for its linearisation about the equilibrium
+c = h = 0 (``lstm_linearisation``): a statement of local exponential stability only, and the
+place where saturated forget gates show as a zero rate (issue #24).  The same matrix
 iterated from X_0 = [u0, 0, 0] reproduces ``simulate_with_gains`` with the neural controller
 (tested), so the certificate is about the very loop the evaluation runs.
 """
