@@ -3,7 +3,7 @@
 #
 # A short, honest run of what ``rdjax.env`` is for: a policy trained against the plant
 # from outside the simulator, then run in closed loop beside digital backstepping and a
-# blessed network (``paper-mod``, a DeepONet-LSTM at the same 2 ms period).
+# committed network (``paper-mod``, the paper's DeepONet-LSTM recipe at the same 2 ms period).
 #
 # The policy (``ModalPolicy``, 2,793 fitted weights) is a sampled controller of the
 # simulator's ``Controller`` protocol, so the environment runs it like any rdjax controller:
@@ -57,7 +57,7 @@ def parse_args(argv=None):
     ap.add_argument("--rounds", type=int, default=4, help="DAgger rounds (0: expert only)")
     ap.add_argument("--features", type=int, default=48, help="random features of lam")
     ap.add_argument("--test", type=int, default=64, help="held-out random plants")
-    ap.add_argument("--model", default="paper-mod", help="the blessed network beside it")
+    ap.add_argument("--model", default="paper-mod", help="the committed network beside it")
     ap.add_argument("--seed", type=int, default=0)
     return ap.parse_args(argv)
 
