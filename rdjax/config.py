@@ -22,6 +22,21 @@ def _positive_int(name: str, v) -> None:
 
 
 
+def check_families(c, section: str) -> None:
+    """The checks of the lam and u0 families that ``DataConfig`` owns and
+    ``rdjax.env.EnvConfig`` shares (its fields nx, nu_min, nu_max, ic_modes, ic_norm_min,
+    ic_norm_max): a one-line UserError naming ``section``."""
+    if isinstance(c.ic_modes, bool) or not (isinstance(c.ic_modes, int)
+                                            and 1 <= c.ic_modes < c.nx - 1):
+        raise UserError(f"{section}.ic_modes must be an integer in [1, nx-2], got "
+                        f"{c.ic_modes!r}")
+    if c.nu_min > c.nu_max:
+        raise UserError(f"{section}.nu_min={c.nu_min} exceeds {section}.nu_max={c.nu_max}")
+    if not (0 < c.ic_norm_min <= c.ic_norm_max):
+        raise UserError(f"{section} needs 0 < ic_norm_min <= ic_norm_max, got "
+                        f"{c.ic_norm_min}, {c.ic_norm_max}")
+
+
 @dataclass(frozen=True)
 class DataConfig:
     """Closed-loop data set under backstepping output feedback (paper section V)."""
@@ -49,21 +64,14 @@ class DataConfig:
         # make (rdjax.data.sampling.sim_config -> rdjax.numerics.simulate.SimConfig)
         for name in ("n_lam", "n_ic", "chunk_lam"):
             _positive_int(f"data.{name}", getattr(self, name))
-        if not (isinstance(self.ic_modes, int) and 1 <= self.ic_modes < self.nx - 1):
-            raise UserError(f"data.ic_modes must be an integer in [1, nx-2], got "
-                            f"{self.ic_modes!r}")
         for name in ("nu_min", "nu_max", "amplitude", "ic_decay", "ic_norm_min", "ic_norm_max"):
             if not math.isfinite(getattr(self, name)):
                 raise UserError(f"data.{name} must be finite, got {getattr(self, name)!r}")
+        check_families(self, "data")
         if self.lam_file and not (self.lam_file.endswith(".npy")
                                   and Path(self.lam_file).is_file()):
             raise UserError(f"data.lam_file must be an existing .npy file, got "
                             f"{self.lam_file!r}")
-        if self.nu_min > self.nu_max:
-            raise UserError(f"data.nu_min={self.nu_min} exceeds data.nu_max={self.nu_max}")
-        if not (0 < self.ic_norm_min <= self.ic_norm_max):
-            raise UserError(f"need 0 < ic_norm_min <= ic_norm_max, got {self.ic_norm_min}, "
-                            f"{self.ic_norm_max}")
         fr = tuple(self.split)
         if len(fr) != 3 or not all(math.isfinite(f) and f >= 0 for f in fr) or fr[0] <= 0:
             raise UserError(f"data.split must be 3 fractions >= 0 (train > 0), got {fr!r}")

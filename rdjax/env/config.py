@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from rdjax.config import DataConfig, check_families
 from rdjax.errors import UserError
 from rdjax.numerics.kernels import DEFAULT_KERNEL, KernelConfig
 from rdjax.numerics.simulate import SimConfig
@@ -50,14 +51,15 @@ class EnvConfig:
     T: float = 2.0
     dt: float = 1e-3
     kernel: KernelConfig = field(default_factory=lambda: DEFAULT_KERNEL)
-    # families of lam and u0 drawn by reset when none is given
-    nu_min: float = 4.0
-    nu_max: float = 9.0
-    amplitude: float = 50.0
-    ic_modes: int = 6
-    ic_decay: float = 1.5
-    ic_norm_min: float = 0.5
-    ic_norm_max: float = 1.5
+    # families of lam and u0 drawn by reset when none is given: the data set's
+    # (rdjax.config.DataConfig owns their defaults and checks)
+    nu_min: float = DataConfig.nu_min
+    nu_max: float = DataConfig.nu_max
+    amplitude: float = DataConfig.amplitude
+    ic_modes: int = DataConfig.ic_modes
+    ic_decay: float = DataConfig.ic_decay
+    ic_norm_min: float = DataConfig.ic_norm_min
+    ic_norm_max: float = DataConfig.ic_norm_max
     # observation
     history: int = 0
     observe_lam: bool = False
@@ -86,13 +88,7 @@ class EnvConfig:
             raise UserError(f"env.kernel must be a KernelConfig, got {self.kernel!r}")
         if self.history < 0:
             raise UserError(f"env.history must be >= 0 (past samples of p), got {self.history}")
-        if not 1 <= self.ic_modes < self.nx - 1:
-            raise UserError(f"env.ic_modes must be in [1, nx-2], got {self.ic_modes}")
-        if self.nu_min > self.nu_max:
-            raise UserError(f"env.nu_min={self.nu_min} exceeds env.nu_max={self.nu_max}")
-        if not 0 < self.ic_norm_min <= self.ic_norm_max:
-            raise UserError(f"env needs 0 < ic_norm_min <= ic_norm_max, got "
-                            f"{self.ic_norm_min}, {self.ic_norm_max}")
+        check_families(self, "env")
         for name in ("u_max", "success_ratio", "blowup_ratio"):
             if getattr(self, name) <= 0:
                 raise UserError(f"env.{name} must be positive, got {getattr(self, name)}")
