@@ -11,8 +11,12 @@
 #
 #     python experiments/first_sample.py runs/late5/models/deeponet-lti-mod --c 1 0.75 0.5
 #
+# With `--split val --workdir WD --n N` it runs N trajectories of that data split instead
+# (evenly spaced through it) and gives one row per c with the median / p90 of E_U and the
+# median norm u(T): a c chosen there is chosen without looking at Table 1.
+#
 # A network trained under c = 1 has partly absorbed the error into its kernel, so its best c
-# need not be 1/2; `rdjax train --model deeponet-lti --lti-first-weight 0.5` trains the
+# need not be 1/2; `rdjax train --model deeponet-lti --first-weight 0.5` trains the
 # network under the trapezoid weight instead (rdjax.model.DeepONetLTI).
 #
 # From Python, `main(argv, out=None)` returns the rows, with keys c, nu, l2T, E_u, E_U.
@@ -23,10 +27,13 @@ import dataclasses
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
 from rdjax.cli.common import run_experiment, write_rows
-from rdjax.data.sampling import sim_config
+from rdjax.data.sampling import initial_condition, sim_config
+from rdjax.data.store import load_split
+from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
 from rdjax.models.controller import load_neural_controller
 from rdjax.numerics.propagator import Feedback
@@ -53,6 +60,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser()
     ap.add_argument("checkpoint", help="a DeepONet-LSTM or DeepONet-LTI model directory")
     ap.add_argument("--c", type=float, nargs="+", default=[1.0, 0.75, 0.5])
+    ap.add_argument("--split", choices=("table1", "train", "val", "test"), default="table1",
+                    help="Table 1's three cases (default) or N trajectories of a data split")
+    ap.add_argument("--workdir", default=None, help="the data set's workdir (with --split)")
+    ap.add_argument("--n", type=int, default=96, help="trajectories of the split (default 96)")
     ap.add_argument("--json", default=None, metavar="PATH", help="also write the rows here")
     return ap.parse_args(argv)
 
@@ -71,10 +82,37 @@ def first_sample_rows(ld, cs) -> list[dict]:
             for c, name in zip(cs, ctrls, strict=True) for i, nu in enumerate(cfg.eval.nus)]
 
 
+def split_rows(ld, cs, workdir, split: str, n: int) -> list[dict]:
+    """E_U median / p90 and median norm u(T) over n trajectories of a data split, per c."""
+    cfg = ld.config
+    ts = load_split(workdir, cfg, split)
+    if not 1 <= n <= len(ts.nu):
+        raise UserError(f"--n must be in 1..{len(ts.nu)} for the {split} split, got {n}")
+    idx = np.linspace(0, len(ts.nu) - 1, n).round().astype(int)
+    sim = sim_config(cfg.data)
+    u0s = initial_condition(ts.u0_coeffs[idx], ts.x)
+    ctrls = {f"c={c:g}": (FirstScaled(ld.controller, float(c)), ld.control_every(sim.dt_sample))
+             for c in cs}
+    m, _ = evaluate_cases(ts.lam[idx], u0s, cfg=sim, controllers=ctrls,
+                          params={k: ld.params for k in ctrls})
+    return [{"c": c, "split": split, "n": n,
+             "E_U_median": float(np.median(m[name].E_U)),
+             "E_U_p90": float(np.percentile(m[name].E_U, 90)),
+             "l2T_median": float(np.median(m[name].l2T))}
+            for c, name in zip(cs, ctrls, strict=True)]
+
+
 def main(argv: list[str] | None = None, *, out: str | None = None) -> list[dict]:
-    """One row per (c, nu) (see the module docstring); `out` or --json also writes them."""
+    """One row per (c, nu), or per c with --split (see the module docstring); `out` or
+    --json also writes them."""
     args = parse_args(argv)
-    rows = first_sample_rows(load_neural_controller(args.checkpoint), args.c)
+    ld = load_neural_controller(args.checkpoint)
+    if args.split == "table1":
+        rows = first_sample_rows(ld, args.c)
+    elif args.workdir is None:
+        raise UserError("--split needs --workdir (the folder that holds the data set)")
+    else:
+        rows = split_rows(ld, args.c, args.workdir, args.split, args.n)
     return write_rows(rows, out if out is not None else args.json)
 
 

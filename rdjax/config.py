@@ -105,9 +105,11 @@ class ModelConfig:
     #                              sample, so no cell holds a memory slower than this rate; 0
     #                              is the paper's cell (issue #24: saturated forget gates hold
     #                              the 0.5 ms model's loop at a zero rate at nu >= 8.5)
-    lti_first_weight: float = 1.0  # DeepONet-LTI: the weight of the first sample p_0 in its
-    #                                convolution; 0.5 is the trapezoid rule's for a history
-    #                                that starts at t = 0 (rdjax.models.networks.DeepONetLTI)
+    first_weight: float = 1.0  # the weight of the first sample p_0 (DeepONet-LTI: in its
+    #                            convolution, 0.5 the trapezoid rule's for a history that
+    #                            starts at t = 0; DeepONet-LSTM: p_0 enters the cell times it);
+    #                            named lti_first_weight in models stored before it applied
+    #                            to the LSTM (read as first_weight)
 
     def __post_init__(self):
         for name in ("n_sensors", "width", "m", "d_lam", "lstm_hidden", "q_width"):
@@ -122,9 +124,9 @@ class ModelConfig:
         if not (isinstance(self.lstm_min_decay, float) and 0.0 <= self.lstm_min_decay < 1.0):
             raise UserError(f"model.lstm_min_decay must be a number in [0, 1) (per sample), got "
                             f"{self.lstm_min_decay!r}")
-        if not (isinstance(self.lti_first_weight, float) and 0.0 <= self.lti_first_weight <= 1.0):
-            raise UserError(f"model.lti_first_weight must be a number in [0, 1], got "
-                            f"{self.lti_first_weight!r}")
+        if not (isinstance(self.first_weight, float) and 0.0 <= self.first_weight <= 1.0):
+            raise UserError(f"model.first_weight must be a number in [0, 1], got "
+                            f"{self.first_weight!r}")
         if self.n_sensors < 2:
             raise UserError(f"model.n_sensors must be >= 2, got {self.n_sensors}")
 
@@ -389,13 +391,19 @@ SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eva
             "finetune": FinetuneConfig, "dagger": DaggerConfig, "kernel_op": KernelOperatorConfig}
 
 
+# fields renamed since a stored config could have been written: (section, old) -> new
+RENAMED = {("model", "lti_first_weight"): "first_weight"}
+
+
 def from_dict(d: dict) -> Config:
-    """The Config of a stored dict (a section or field missing there takes its default)."""
+    """The Config of a stored dict (a section or field missing there takes its default; a
+    field under its old name (RENAMED) is read under its new one)."""
     sub = SECTIONS
     kw = {k: v for k, v in d.items() if k not in sub}
     for k, cls in sub.items():
         if k in d:
-            vals = {kk: tuple(vv) if isinstance(vv, list) else vv for kk, vv in d[k].items()}
+            vals = {RENAMED.get((k, kk), kk): tuple(vv) if isinstance(vv, list) else vv
+                    for kk, vv in d[k].items()}
             kw[k] = cls(**vals)
     return Config(**kw)
 

@@ -58,7 +58,7 @@ def test_a_stored_config_missing_a_section_or_field_takes_the_defaults():
     (DataConfig, "split", (0.5, 0.2, 0.2), "sum to 1"),
     (DataConfig, "ic_norm_min", -1.0, "ic_norm_min"),
     (ModelConfig, "lstm_hidden", 0, "model.lstm_hidden"),
-    (ModelConfig, "lti_first_weight", 1.5, "model.lti_first_weight"),
+    (ModelConfig, "first_weight", 1.5, "model.first_weight"),
     (TrainConfig, "lr", float("nan"), "train.lr"),
     (TrainConfig, "lead", 2.0, "train.lead"),
     (TrainConfig, "scale_max", 0.5, "train.scale_max"),

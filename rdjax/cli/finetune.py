@@ -31,6 +31,7 @@ from rdjax.learn.finetune import (
     finetune,
     project_decay_floor,
     save_finetuned,
+    set_first_weight,
     single_mode_cases,
 )
 from rdjax.learn.finetune_objective import make_validator, validation_summary
@@ -78,6 +79,9 @@ def cmd_finetune(args) -> None:
                             f"gate), not {loaded.kind.value}")
         loaded = cap_forget_gate(loaded, min_decay_of_rate(args.lstm_min_rate,
                                                            loaded.dt_sample, "--lstm-min-rate"))
+        projected = True
+    if args.first_weight is not None:
+        loaded = set_first_weight(loaded, args.first_weight)
         projected = True
     fc = replace(fc, n_val=lam_v.shape[0], val_every=max(1, min(fc.val_every, fc.steps)))
     sup_data = None
@@ -298,6 +302,10 @@ def register(subparsers) -> None:
                    help="deeponet-lstm: cap the forget gate so that every cell forgets at "
                    "RATE s^-1 at least (stored as the model's lstm_min_decay; saturated "
                    "forget gates can hold the closed loop at a zero decay rate)")
+    p.add_argument("--first-weight", type=float, default=None, metavar="W",
+                   help="before fine-tuning, make the model read its first sample p_0 times W "
+                   "(stored as the model's first_weight; choose W on a data split with "
+                   "experiments/first_sample.py --split val)")
     p.add_argument("--T", type=float, default=None,
                    help="horizon of the training closed loops in s (default 1, or the data "
                    "horizon where that is shorter; truncation bounds cost and memory)")

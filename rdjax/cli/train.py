@@ -52,10 +52,11 @@ def register(subparsers) -> None:
     p.add_argument("--late-rate", type=float, default=None, metavar="RATE",
                    help="override train.late_rate: L_U weights min(exp(2 RATE t), "
                    "train.late_cap) that make the fit after the first 0.2 s count")
-    p.add_argument("--lti-first-weight", type=float, default=None, metavar="W",
-                   help="DeepONet-LTI: weigh the first sample p_0 by W in the convolution "
-                   "(model.lti_first_weight; 0.5: the trapezoid rule for a history that "
-                   "starts at t = 0)")
+    p.add_argument("--first-weight", "--lti-first-weight", dest="first_weight", type=float,
+                   default=None, metavar="W",
+                   help="weigh the first sample p_0 by W (model.first_weight; DeepONet-LTI: in "
+                   "the convolution, 0.5 the trapezoid rule for a history that starts at "
+                   "t = 0; DeepONet-LSTM: p_0 enters the cell times W)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_cluster_args(p)
     p.set_defaults(func=cmd_train)
@@ -78,7 +79,7 @@ def cmd_model_info(args) -> None:
 
 # the flags that set a config field (the rest of the config: --set SECTION.FIELD=VALUE)
 FLAGS = {"epochs": "train.epochs", "lr": "train.lr", "lead": "train.lead",
-         "late_rate": "train.late_rate", "lti_first_weight": "model.lti_first_weight"}
+         "late_rate": "train.late_rate", "first_weight": "model.first_weight"}
 
 
 def cmd_train(args) -> None:
@@ -86,10 +87,11 @@ def cmd_train(args) -> None:
     if args.lti_min_rate is not None:
         cfg = replace(cfg, model=replace(cfg.model, lti_min_decay=min_decay_of_rate(
             args.lti_min_rate, cfg.train.stride * cfg.data.dt_sample)))
-    if args.model != "deeponet-lti" and (args.lti_min_rate is not None
-                                         or args.lti_first_weight is not None):
-        flag = "--lti-min-rate" if args.lti_min_rate is not None else "--lti-first-weight"
-        raise UserError(f"{flag} applies to --model deeponet-lti only")
+    if args.model != "deeponet-lti" and args.lti_min_rate is not None:
+        raise UserError("--lti-min-rate applies to --model deeponet-lti only")
+    if args.model == "deeponet" and args.first_weight is not None:
+        raise UserError("--first-weight applies to a model with memory (deeponet-lstm, "
+                        "deeponet-lti), not the memoryless deeponet")
     workdir = workdir_of(args, cfg)
     if not (workdir / "data").is_dir():
         raise UserError(f"no data set in {workdir / 'data'}; run `rdjax data --config "

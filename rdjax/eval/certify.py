@@ -45,10 +45,10 @@ def closed_loop_matrix(loaded, lam, k1, g1, *, sim: SimConfig, first: bool = Fal
     """M(lam) (float64, (m + 1 + 2K) square) of a loaded DeepONet-LTI controller
     (``rdjax.models.controller.LoadedController``) on the simulator ``sim``, whose sample
     period must be the controller's (control_every = 1).  ``first=True`` gives the matrix of
-    the first step instead, where the controller weighs p_0 by ``model.lti_first_weight``
+    the first step instead, where the controller weighs p_0 by ``model.first_weight``
     (equal to M when that is 1); the spectrum of M alone decides stability."""
     if loaded.kind is ModelKind.DEEPONET_LSTM:
-        return _lstm_matrix(loaded, lam, k1, g1, sim=sim)
+        return _lstm_matrix(loaded, lam, k1, g1, sim=sim, first=first)
     if loaded.kind is not ModelKind.DEEPONET_LTI:
         raise UserError(f"{loaded.path}: closed-loop eigenvalues need a deeponet-lti or a "
                         f"zero-preserving deeponet-lstm model, not {loaded.kind.value}")
@@ -154,7 +154,7 @@ def lstm_linearisation(loaded, lam) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return A, b, q
 
 
-def _lstm_matrix(loaded, lam, k1, g1, *, sim: SimConfig) -> np.ndarray:
+def _lstm_matrix(loaded, lam, k1, g1, *, sim: SimConfig, first: bool = False) -> np.ndarray:
     """M(lam) of the linearised DeepONet-LSTM loop, X_j = [u_j, U_{j-1}, c_{j-1}]; with a time
     weight in the normaliser, the loop after its window (the weight held at its last value)."""
     _check_sim(loaded, lam, sim)
@@ -167,6 +167,8 @@ def _lstm_matrix(loaded, lam, k1, g1, *, sim: SimConfig) -> np.ndarray:
     P = np.zeros(n)  # p~_j over X_j
     P[:m], P[m] = c, c_N
     P *= w / float(nrm.p_scale)
+    if first:  # the cell reads p_0 weighted
+        P *= nnx.merge(loaded.controller.graphdef, loaded.params["net"]).first_weight
     C = np.outer(b, P)  # c_j over X_j
     C[:, m + 1:] += A
     Urow = (float(nrm.U_scale) / w) * (q @ C)

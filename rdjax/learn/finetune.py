@@ -112,7 +112,22 @@ def cap_forget_gate(loaded, min_decay: float):
                         f"{loaded.kind.value}")
     # a new model: with the precise Q(h) - Q(0) too, or the ceiling's decay would stop at
     # the subtraction's floor (MLP.delta)
-    mc = replace(loaded.config.model, lstm_min_decay=float(min_decay), precise_zero=True)
+    return _with_model(loaded, lstm_min_decay=float(min_decay), precise_zero=True)
+
+
+def set_first_weight(loaded, w: float):
+    """``loaded`` (a DeepONet-LSTM or -LTI) reading its first sample p_0 times ``w``
+    (model.first_weight), the weights unchanged: fine-tuning then adapts the network to it."""
+    if loaded.kind not in (ModelKind.DEEPONET_LSTM, ModelKind.DEEPONET_LTI):
+        raise UserError(f"a first-sample weight applies to a model with memory (deeponet-lstm, "
+                        f"deeponet-lti), not {loaded.kind.value}")
+    return _with_model(loaded, first_weight=float(w))
+
+
+def _with_model(loaded, **fields):
+    """``loaded`` with model config fields changed (checked) and its graph rebuilt to match;
+    the parameters are shared."""
+    mc = replace(loaded.config.model, **fields)
     graphdef = abstract_split(mc, loaded.kind).graphdef
     return replace(loaded, controller=replace(loaded.controller, graphdef=graphdef),
                    config=replace(loaded.config, model=mc))

@@ -337,7 +337,7 @@ def init_from(path, cfg, *, kind: str):
     # the DeepONet-LTI's decay floor and first-sample weight act on the same parameters:
     # the new run starts from the source's weights under its own setting
     have, want = to_dict(src_cfg.model), to_dict(cfg.model)
-    for k in ("lti_min_decay", "lti_first_weight", "lstm_min_decay", "precise_zero"):
+    for k in ("lti_min_decay", "first_weight", "lstm_min_decay", "precise_zero"):
         have[k] = want[k]
     if have != want:
         diff = sorted(k for k, v in want.items() if have.get(k) != v)

@@ -11,8 +11,12 @@ DeepONet-LSTM::
     t_i = T(x_i) in R^m        trunk MLP on each sensor coordinate x_i
     eta_i = sum_k b_k t_ik + b0            eta in R^{n_sensors}   (DeepONet encoder D)
     z = E(eta) in R^{d_lam}                embedding MLP (time invariant)
-    (c_j, h_j) = LSTM([z, p_j], (c_{j-1}, h_{j-1})),  (c_{-1}, h_{-1}) = 0
+    (c_j, h_j) = LSTM([z, w_j p_j], (c_{j-1}, h_{j-1})),  (c_{-1}, h_{-1}) = 0
     U_j = Q(h_j)                           output MLP
+
+w_0 = ``cfg.first_weight`` (1, the paper's cell, by default) and w_j = 1 after: the first
+sample's weight, as in the DeepONet-LTI (issue #24: the loop at nu = 6.5 is most sensitive to
+the network's answer to p_0 = u0'(0), which arrives with the observer at rest).
 
 Two paths run the same cell: ``__call__(lam, p)`` over whole sequences (``lax.scan``, for
 training) and ``encode`` + ``step`` one sample at a time (for the closed loop), with z computed
@@ -48,6 +52,7 @@ class DeepONetLSTM(nnx.Module):
                      out_bias=not cfg.zero_preserving)  # a bias would cancel in Q(h) - Q(0)
         self.zero_preserving = cfg.zero_preserving
         self.precise_zero = cfg.precise_zero
+        self.first_weight = float(cfg.first_weight)  # p_0 enters the cell times this
 
     def _out(self, h):
         if self.zero_preserving and self.precise_zero:  # Q(h) - Q(0), precise (MLP.delta)
@@ -62,19 +67,24 @@ class DeepONetLSTM(nnx.Module):
         return self.embed(self.encoder(lam))
 
     def init_state(self, lam):
-        """Controller memory for the one-sample path: (gate constants, zero carry)."""
+        """Controller memory for the one-sample path: (gate constants, zero carry, weight of
+        the next sample)."""
         gz = self.lstm.const_gates(self.encode(lam))
-        return gz, self.lstm.zero_carry(gz.shape[:-1])
+        w = jnp.full(gz.shape[:-1], self.first_weight, F32)
+        return gz, self.lstm.zero_carry(gz.shape[:-1]), w
 
     def step(self, state, p):
         """One sample: state from ``init_state``, p (...,) -> (state, U (...,))."""
-        gz, carry = state
-        carry, h = self.lstm.step(gz, carry, p)
-        return (gz, carry), self._out(h)
+        gz, carry, w = state
+        carry, h = self.lstm.step(gz, carry, w * jnp.asarray(p, F32))
+        return (gz, carry, jnp.ones_like(w)), self._out(h)
 
     def __call__(self, lam, p):
         """Whole sequences: lam (..., n_sensors), p (..., T) -> U (..., T)."""
         gz = self.lstm.const_gates(self.encode(lam))
+        p = jnp.asarray(p, F32)
+        if self.first_weight != 1.0:
+            p = p.at[..., 0].multiply(self.first_weight)
         hs = self.lstm.scan(gz, p)
         return self._out(hs)
 
@@ -169,7 +179,7 @@ class DeepONetLTI(nnx.Module):
         (r_1..r_K, d) = R(z)                       residues (complex) and feedthrough
         U_j = sum_k Re(r_k h_kj) + d p_j           h from ModalFilterBank
 
-    ``cfg.lti_first_weight`` w multiplies the first sample p_0 (in both paths).  The exact
+    ``cfg.first_weight`` w multiplies the first sample p_0 (in both paths).  The exact
     law is a convolution integral from t = 0, int_0^t k(t - s) p(s) ds, and p jumps at t = 0
     (p(0) = u0'(0) with the observer at rest); a sum over the samples with a fixed kernel
     gives p_0 the full weight of an interior sample, where the trapezoid rule gives it half,
@@ -187,7 +197,7 @@ class DeepONetLTI(nnx.Module):
         self.embed = MLP(cfg.n_sensors, cfg.width, cfg.embed_depth, cfg.d_lam, rngs=rngs)
         self.bank = ModalFilterBank(cfg.lstm_hidden, min_decay=cfg.lti_min_decay, rngs=rngs)
         self.r = MLP(cfg.d_lam, cfg.q_width, cfg.q_depth, 2 * cfg.lstm_hidden + 1, rngs=rngs)
-        self.first_weight = float(cfg.lti_first_weight)
+        self.first_weight = float(cfg.first_weight)
         last = self.r.layers[-1]
         last.kernel[...] = 0.1 * last.kernel[...]  # start near U = 0
 

@@ -202,7 +202,8 @@ def test_train_init_from_starts_at_the_source_weights(run_dir, tmp_path):
 def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
     """--lti-min-rate becomes model.lti_min_decay (rate x period) and bounds every mode (and
     in rdjax finetune projects a trained bank onto a higher floor);
-    --lti-first-weight is stored; both are refused for another model or out of range."""
+    --first-weight is stored; each is refused for a model it does not apply to or out of
+    range."""
     from rdjax.models.checkpoint import find_checkpoint_root, load_trained, read_meta
     from rdjax.models.registry import merge
 
@@ -211,16 +212,17 @@ def test_train_lti_options_are_stored_and_checked(run_dir, tmp_path):
     for args, msg in (  # tiny's period is 10 ms: rates below 100 s^-1
         (("--lti-min-rate", "8"), "applies to --model deeponet-lti only"),
         (("--model", "deeponet-lti", "--lti-min-rate", "1e4"), "positive rate below 100 s^-1"),
-        (("--model", "deeponet-lti", "--lti-first-weight", "2"),
-         "--lti-first-weight must be a number in [0, 1]"),
+        (("--model", "deeponet-lti", "--first-weight", "2"),
+         "--first-weight must be a number in [0, 1]"),
+        (("--model", "deeponet", "--first-weight", "0.5"), "applies to a model with memory"),
     ):
         r = rdjax("train", "--config", "tiny", "--workdir", tmp_path, *args, check=False)
         assert r.returncode == 2 and msg in r.stderr, r.stderr
     rdjax("train", "--config", "tiny", "--workdir", tmp_path, "--model", "deeponet-lti",
-          "--epochs", "1", "--lti-min-rate", "20", "--lti-first-weight", "0.5", "--no-progress")
+          "--epochs", "1", "--lti-min-rate", "20", "--first-weight", "0.5", "--no-progress")
     lti = load_trained(tmp_path / "models" / "deeponet-lti-mse", which="latest")
     assert lti[0].model.lti_min_decay == pytest.approx(0.2)  # 20 s^-1 x 10 ms
-    assert lti[0].model.lti_first_weight == 0.5
+    assert lti[0].model.first_weight == 0.5
     net = merge(lti[3], lti[4])
     assert net.first_weight == 0.5
     rates = np.real(np.asarray(net.bank.poles()[0])) / 1e-2

@@ -29,7 +29,7 @@ def _loaded(kind=ModelKind.DEEPONET_LTI, seed=0, floor=1.0, first=1.0):
     U = rng.normal(size=(8, 1)) * np.exp(-5 * t) * 5
     lam = np.asarray(chebyshev_lam(rng.uniform(4, 9, 8), X))
     nrm = fit_normaliser(lam, p, U, n_sensors=CFG.model.n_sensors, dt=DT, floor=floor)
-    mcfg = replace(CFG.model, lti_first_weight=first)
+    mcfg = replace(CFG.model, first_weight=first)
     g, params = init_params(mcfg, kind, key=jax.random.key(seed))
     ctrl, pp = neural_controller(g, params, nrm, kind)
     return LoadedController(ctrl, pp, DT, CFG.data.nx, CFG, kind, None, CFG.train.stride, 0,
@@ -134,18 +134,20 @@ def _lstm_last_layer(ld):
     return layers[max(layers.keys())]
 
 
-@pytest.mark.parametrize("amp", [1e-6, pytest.param(1e-12, marks=pytest.mark.slow)])
-def test_the_lstm_linearisation_runs_the_simulators_loop_at_small_amplitude(amp):
+@pytest.mark.parametrize("amp,first", [(1e-6, 1.0), (1e-6, 0.5),
+                                       pytest.param(1e-12, 1.0, marks=pytest.mark.slow)])
+def test_the_lstm_linearisation_runs_the_simulators_loop_at_small_amplitude(amp, first):
     """A zero-preserving DeepONet-LSTM is, near its equilibrium c = h = 0, the linear system
     (A, b, q) of ``lstm_linearisation``: the matrix iterated from a small u0 gives the
     simulator's U to float32 rounding (the quadratic terms are amp times smaller), and, with
-    MLP.delta's precise Q(h) - Q(0), this holds at 1e-12 as at 1e-6."""
-    ld = _loaded(ModelKind.DEEPONET_LSTM)
+    MLP.delta's precise Q(h) - Q(0), this holds at 1e-12 as at 1e-6; with a first-sample
+    weight, the first step's own matrix gives it."""
+    ld = _loaded(ModelKind.DEEPONET_LSTM, first=first)
     last = _lstm_last_layer(ld)
     last["kernel"][...] = 30.0 * last["kernel"][...]
     net = ld.params["net"]  # give Q's hidden layer a bias, where Q(h) - Q(0) would cancel
-    first = net["q"]["layers"][0]
-    first["bias"][...] = first["bias"][...] + 1.0
+    hidden = net["q"]["layers"][0]
+    hidden["bias"][...] = hidden["bias"][...] + 1.0
     lam, k1, g1 = _case(4.3)
     u0 = amp * (np.sin(np.pi * X) + 0.3 * np.sin(3 * np.pi * X))
     u0[[0, -1]] = 0.0
@@ -155,7 +157,9 @@ def test_the_lstm_linearisation_runs_the_simulators_loop_at_small_amplitude(amp)
     m, H = SIM.n_cheb - 1, CFG.model.lstm_hidden
     assert M.shape == (m + 1 + H,) * 2
     U = np.asarray(tr.U)[:-1]
-    Ui = iterate(M, u0, sim=SIM, n_steps=SIM.n_samples)
+    M0 = closed_loop_matrix(ld, lam, k1, g1, sim=SIM, first=True)
+    assert np.array_equal(M0, M) == (first == 1.0)
+    Ui = iterate(M, u0, sim=SIM, n_steps=SIM.n_samples, M_first=M0)
     assert np.max(np.abs(U)) > 1e-2 * amp
     np.testing.assert_allclose(Ui, U, atol=1e-4 * np.max(np.abs(U)))
 
