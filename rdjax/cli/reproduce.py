@@ -7,8 +7,10 @@ shared data set), so a stage that continues another names it as ``{stage}``; its
 fields are set with ``--set`` (or a ``[stage.set]`` table), never with a hidden default.
 
 The run records each finished stage in ``<workdir>/reproduce.json``; run again, it skips
-them and resumes the unfinished one (training resumes from its latest checkpoint); every
-stage after one that runs runs again too.  At the
+them and resumes the unfinished one (training resumes from its latest checkpoint).  A
+recorded stage whose command the recipe has changed since runs again (a field under its old
+name, ``rdjax.config.RENAMED``, is the same field), and every stage after one that runs runs
+again too.  At the
 end the evaluation's Table 1 and test split are checked against the recipe's targets and set
 beside the committed model's card (``pretrained/index.json``).
 
@@ -28,6 +30,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from rdjax.config import RENAMED
 from rdjax.errors import UserError
 from rdjax.io import atomic_write_json, atomic_write_text, workdir_lock
 from rdjax.models.checkpoint import PRETRAINED, pretrained_index
@@ -106,6 +109,19 @@ def _read_state(path: Path, key: dict) -> dict:
     return st
 
 
+def canonical(argv) -> list[str]:
+    """A stage's argv with every ``--set SECTION.OLD=V`` under the field's current name."""
+    out, prev = [], None
+    for a in argv:
+        if prev == "--set" and "=" in a and "." in a.split("=", 1)[0]:
+            key, val = a.split("=", 1)
+            sec, field = key.split(".", 1)
+            a = f"{sec}.{RENAMED.get((sec, field), field)}={val}"
+        out.append(a)
+        prev = a
+    return out
+
+
 def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
     """Run every unfinished stage of ``rec`` with ``run(argv) -> exit code``; return the state
     (per stage: argv and seconds)."""
@@ -118,10 +134,14 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
     for i, stage in enumerate(rec.stages, 1):
         wd = workdir if stage.name == "data" else workdir / stage.name
         argv = stage.command(config, wd, sets)
-        if stage.name in state["stages"] and not ran:
-            log(f"[{i}/{len(rec.stages)}] {stage.name}: done before "
-                f"({state['stages'][stage.name]['seconds']:.0f} s)")
-            continue
+        before = state["stages"].get(stage.name)
+        if before is not None and not ran:
+            if canonical(before["argv"]) == canonical(argv):
+                log(f"[{i}/{len(rec.stages)}] {stage.name}: done before "
+                    f"({before['seconds']:.0f} s)")
+                continue
+            log(f"[{i}/{len(rec.stages)}] {stage.name}: the recipe changed this stage since "
+                f"it ran; running it again")
         if stage.name != "data":
             wd.mkdir(parents=True, exist_ok=True)
             link = wd / "data"

@@ -84,6 +84,31 @@ def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
     assert capsys.readouterr().err.count("done before") == len(rec.stages)
 
 
+def test_a_stage_whose_command_changed_runs_again_with_every_later_one(tmp_path):
+    """run_recipe skips a recorded stage only while its command is the recipe's (a field
+    under its old name counts as the same); a changed one runs again, and so do those after."""
+    from rdjax.cli.reproduce import run_recipe
+
+    rec = load_recipe("paper-05ms-lti-floor-finetuned", tmp_path)
+    (tmp_path / "data").mkdir()  # what the stages link to
+    ran = []
+    state = run_recipe(rec, tmp_path, tiny=False, run=lambda a: ran.append(a[0]) or 0,
+                       log=lambda s: None)
+    assert len(ran) == len(rec.stages)
+    # the record of an older recipe: the "first" stage under the old field name, the "floor"
+    # stage with another setting
+    for st in state["stages"].values():
+        st["argv"] = [a.replace("model.first_weight", "model.lti_first_weight") for a in st["argv"]]
+    state["stages"]["floor"]["argv"] = [a.replace("w_tail=", "w_tail=9") for a in
+                                        state["stages"]["floor"]["argv"]]
+    (tmp_path / "reproduce.json").write_text(json.dumps(state))
+    ran.clear()
+    run_recipe(rec, tmp_path, tiny=False, run=lambda a: ran.append(a[0]) or 0,
+               log=lambda s: None)
+    names = [s.name for s in rec.stages]
+    assert len(ran) == len(names) - names.index("floor")  # floor and eval, not first
+
+
 def test_floor_config_file_is_the_recipes_floor_stage(tmp_path):
     """experiments/configs/paper-05ms-floor-finetune.toml (make finetune-floor) and the
     recipe's fine-tuning stage set the same finetune fields."""
