@@ -83,6 +83,10 @@ def cmd_finetune(args) -> None:
     if args.first_weight is not None:
         loaded = set_first_weight(loaded, args.first_weight)
         projected = True
+    if args.lead is not None:  # the supervised term's targets U(t_j + lead dt) (train.lead)
+        loaded = replace(loaded, config=replace(loaded.config, train=replace(
+            loaded.config.train, lead=args.lead)))
+        projected = True
     fc = replace(fc, n_val=lam_v.shape[0], val_every=max(1, min(fc.val_every, fc.steps)))
     sup_data = None
     if fc.w_sup > 0:
@@ -306,6 +310,9 @@ def register(subparsers) -> None:
                    help="before fine-tuning, make the model read its first sample p_0 times W "
                    "(stored as the model's first_weight; choose W on a data split with "
                    "experiments/first_sample.py --split val)")
+    p.add_argument("--lead", type=float, default=None, metavar="FRAC",
+                   help="the supervised term's targets U(t_j + FRAC dt) (stored as the "
+                   "model's train.lead; default: the model's own)")
     p.add_argument("--T", type=float, default=None,
                    help="horizon of the training closed loops in s (default 1, or the data "
                    "horizon where that is shorter; truncation bounds cost and memory)")

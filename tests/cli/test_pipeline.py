@@ -123,6 +123,14 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
 
     ld = load_neural_controller(out, kind="neural")
     assert ld.stride >= 1
+    # the LSTM's own options are stored in the model it writes (tiny's period: 10 ms)
+    cap = tmp_path / "cap"
+    rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch", "2",
+          "--T", "0.5", "--n-val", "2", "--out", cap, "--w-sup", "1", "--lstm-min-rate", "2",
+          "--first-weight", "0.75", "--lead", "0.5")
+    c = load_neural_controller(cap, kind="neural").config
+    assert c.model.lstm_min_decay == pytest.approx(0.02) and c.model.precise_zero
+    assert (c.model.first_weight, c.train.lead) == (0.75, 0.5)
     # rdjax blend of the source and the fine-tuned model: the alpha with the lowest
     # validation objective, written as a loadable model with those weights
     src = load_neural_controller(wd / "models" / "deeponet-lstm-mod", kind="neural")
