@@ -31,7 +31,7 @@ from rdjax.errors import UserError
 from rdjax.numerics.families import chebyshev_lam, sample_sine_coeffs, sine_series
 from rdjax.numerics.kernels import gains as solve_gains
 from rdjax.numerics.propagator import Feedback, build_propagator, operators, plant_operators
-from rdjax.numerics.simulate import _output_fns
+from rdjax.numerics.simulate import output_fns
 
 F64 = jnp.float64
 
@@ -195,11 +195,11 @@ class Environment:
         return jnp.asarray(po.c_int) @ z[:mp] + po.c_N * U_held
 
     def _outputs(self, Kobs):
-        """The simulator's own per-sample outputs (``rdjax.numerics.simulate._output_fns``:
+        """The simulator's own per-sample outputs (``rdjax.numerics.simulate.output_fns``:
         l2, l2hat, l2err, U_obs) of a state z with the boundary value U."""
         sim = self.config.sim
         po = plant_operators(sim)
-        return _output_fns(operators(sim), po, _KobsOnly(Kobs), self.config.n_cheb - 1,
+        return output_fns(operators(sim), po, _KobsOnly(Kobs), self.config.n_cheb - 1,
                            po.L_int.shape[0], F64, False)[0]
 
 

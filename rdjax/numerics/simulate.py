@@ -231,7 +231,7 @@ def simulate_with_gains(
     cstate0 = controller.init(params, lam)
     cp_int = f(po.c_int)
     cp_N = po.c_N
-    outputs, full = _output_fns(o, po, prop, m, mp, dtype, save_fields)
+    outputs, full = output_fns(o, po, prop, m, mp, dtype, save_fields)
     bias = None if p_bias is None else jnp.asarray(p_bias, dtype)
 
     def advance(z, v):
@@ -280,9 +280,10 @@ def simulate_with_gains(
                       **{k: outs[k] for k in ("U", "p", "l2", "l2hat", "l2err", "U_obs")})
 
 
-def _output_fns(o, po, prop, m: int, mp: int, dtype, save_fields: bool):
+def output_fns(o, po, prop, m: int, mp: int, dtype, save_fields: bool):
     """(outputs(z, U, p) -> dict of one sample's outputs, full(v_int, U) -> the plant's field
-    on the equispaced grid) of the closed loop's state z = [u (plant, mp), uhat (m)]."""
+    on the equispaced grid) of the closed loop's state z = [u (plant, mp), uhat (m)]: the one
+    definition of the per-sample outputs, shared by ``simulate`` and ``rdjax.env``."""
     f = lambda a: jnp.asarray(a, dtype)
     w_int, to_grid = f(o.w_int), f(o.to_grid)
     pw_int, p_to_grid = f(po.w_int), f(po.to_grid)
