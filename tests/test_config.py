@@ -52,6 +52,18 @@ def test_a_stored_config_missing_a_section_or_field_takes_the_defaults():
     assert cfg.data == get_config("tiny").data
 
 
+def test_a_field_under_its_old_name_is_read_as_the_new_one():
+    """model.lti_first_weight (stored configs and recorded commands before the LSTM had a
+    first-sample weight) is model.first_weight, in a stored dict and in --set alike."""
+    from rdjax.overrides import apply_overrides
+
+    d = to_dict(get_config("tiny"))
+    d["model"]["lti_first_weight"] = d["model"].pop("first_weight") * 0.5
+    assert from_dict(d).model.first_weight == 0.5
+    cfg = apply_overrides(get_config("tiny"), {"model.lti_first_weight": "0.25"})
+    assert cfg.model.first_weight == 0.25
+
+
 @pytest.mark.parametrize("cls, field, bad, match", [
     (DataConfig, "n_lam", 0, "data.n_lam"),
     (DataConfig, "nu_max", 3.0, "nu_min=4.0 exceeds"),
