@@ -218,16 +218,17 @@ def test_lti_decay_floor_bounds_every_mode_and_is_checked():
             build_model(replace(ZP, lti_min_decay=bad), "deeponet-lti", key=jax.random.key(0))
 
 
-def test_lti_first_weight_halves_p0_in_both_paths():
-    """model.first_weight w: the same weights give U(p) = U_1(p with p_0 times w), in the
-    FFT path and in the one-sample recursion alike."""
+@pytest.mark.parametrize("kind,w", [("deeponet-lti", 0.5), ("deeponet-lstm", 0.75)])
+def test_first_weight_scales_p0_in_both_paths(kind, w):
+    """model.first_weight w: the same weights give U(p) = U_1(p with p_0 times w), on the
+    whole-sequence path (the LTI's FFT, the LSTM's scan) and the one-sample path alike."""
     from dataclasses import replace
 
-    a = build_model(ZP, "deeponet-lti", key=jax.random.key(9))
-    b = build_model(replace(ZP, first_weight=0.5), "deeponet-lti", key=jax.random.key(9))
+    a = build_model(ZP, kind, key=jax.random.key(9))
+    b = build_model(replace(ZP, first_weight=w), kind, key=jax.random.key(9))
     lam, p = _inputs(B=2, T=50, seed=4)
     q = np.array(p, np.float32)
-    q[:, 0] *= 0.5
+    q[:, 0] *= w
     Ub = np.asarray(b(lam, p), np.float64)
     np.testing.assert_allclose(Ub, np.asarray(a(lam, q), np.float64), rtol=1e-5, atol=1e-6)
     assert np.max(np.abs(Ub - np.asarray(a(lam, p)))) > 1e-3 * np.max(np.abs(Ub))
@@ -237,27 +238,7 @@ def test_lti_first_weight_halves_p0_in_both_paths():
         steps.append(np.asarray(u))
     np.testing.assert_allclose(np.stack(steps, 1), Ub, atol=1e-5 * np.max(np.abs(Ub)))
     with pytest.raises(UserError, match="first_weight must be a number in"):
-        build_model(replace(ZP, first_weight=1.5), "deeponet-lti", key=jax.random.key(0))
-
-
-def test_lstm_first_weight_scales_p0_in_both_paths():
-    """model.first_weight for the DeepONet-LSTM: the same weights give U(p) = U_1(p with p_0
-    times w) on the whole-sequence path and the one-sample path alike."""
-    from dataclasses import replace
-
-    a = build_model(ZP, "deeponet-lstm", key=jax.random.key(3))
-    b = build_model(replace(ZP, first_weight=0.75), "deeponet-lstm", key=jax.random.key(3))
-    lam, p = _inputs(B=2, T=40, seed=5)
-    q = np.array(p, np.float32)
-    q[:, 0] *= 0.75
-    Ub = np.asarray(b(lam, p), np.float64)
-    np.testing.assert_allclose(Ub, np.asarray(a(lam, q), np.float64), rtol=1e-5, atol=1e-6)
-    assert np.max(np.abs(Ub - np.asarray(a(lam, p)))) > 1e-3 * np.max(np.abs(Ub))
-    state, steps = b.init_state(lam), []
-    for j in range(40):
-        state, u = b.step(state, p[:, j])
-        steps.append(np.asarray(u))
-    np.testing.assert_allclose(np.stack(steps, 1), Ub, atol=1e-5 * np.max(np.abs(Ub)))
+        build_model(replace(ZP, first_weight=1.5), kind, key=jax.random.key(0))
 
 
 def test_lti_paths_agree_over_a_paper_length_horizon():
