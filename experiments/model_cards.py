@@ -32,11 +32,13 @@ TABLES = [
     ("paper-05ms", "table1-05ms-lti-lead.json", ["paper-05ms-lti-lead"]),
     ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", ["paper-05ms-lti-floor-finetuned"]),
     ("paper-05ms", "table1-05ms-lstm-ceiling.json", ["paper-05ms-lstm-ceiling"]),
+    ("paper-05ms", "table1-05ms-lstm-lead.json", ["paper-05ms-lstm-lead"]),
 ]
 # issue #24: a DeepONet-LSTM is blessed only where its loop decays on the whole long-horizon
 # grid (pretrained/long_horizon_grid.json); paper-mod and paper-05ms-finetuned-sm2 do not
 BLESSED = ("paper-mse", "paper-deeponet", "paper-finetuned", "paper-kernel-operator",
-           "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-ceiling")
+           "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-ceiling",
+           "paper-05ms-lstm-lead")
 GRID = PRE / "long_horizon_grid.json"
 # the models of the studies that left HEAD (issue #21), their tables moved to docs/results/tables/;
 # RETIRED_AT is the last commit that holds them: git checkout RETIRED_AT -- pretrained/<name>
@@ -54,7 +56,7 @@ STUDY = {  # the docs/results page that tells how each family of models was made
     "paper-kernel-operator": "paper-configuration.md",
     "paper-05ms-lti-floor": "decay-floor-finetuning.md", "paper-05ms-lti-lead":
     "lead-and-first-sample.md", "paper-05ms": "controller-05ms.md",
-    "paper-05ms-lstm-ceiling": "lstm-long-horizon.md",
+    "paper-05ms-lstm": "lstm-long-horizon.md",
 }
 KIND_TEXT = {
     "deeponet-lstm": "DeepONet-LSTM: a DeepONet encoder of lam (branch and trunk nets), an "
@@ -132,6 +134,8 @@ def reproduce_text(name: str) -> list[str]:
                    f"the command's report):\n")
         body = text.split("\n", 1)[1].strip()  # without its title
         out.append("\n".join("> " + line if line else ">" for line in body.splitlines()) + "\n")
+    else:
+        out.append("Not yet run to the end here: no rebuild of this model has been measured.\n")
     return out
 
 

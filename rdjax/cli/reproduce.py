@@ -5,6 +5,9 @@ commands that made the model: data, every training and fine-tuning stage, the ev
 Each stage after ``data`` runs in its own folder ``<workdir>/<stage>`` (``data`` linked to the
 shared data set), so a stage that continues another names it as ``{stage}``; its config
 fields are set with ``--set`` (or a ``[stage.set]`` table), never with a hidden default.
+A stage may run under its own preset (``config = "paper-1ms"``, the recipe's by default) on
+its own data set: a stage ``run = "data"`` named other than ``data`` writes one in
+``<workdir>/<name>``, and a stage with ``data = "<that name>"`` links to it.
 
 The run records each finished stage in ``<workdir>/reproduce.json``; run again, it skips
 them and resumes the unfinished one (training resumes from its latest checkpoint).  A
@@ -43,6 +46,8 @@ STATE = "reproduce.json"
 class Stage:
     name: str
     argv: tuple[str, ...]  # the rdjax command, placeholders filled, without --config/--workdir
+    config: str | None = None  # its own preset (None: the recipe's)
+    data: str = "data"  # the data stage whose data set it reads
 
     def command(self, config: str, workdir: Path, sets: list[str]) -> list[str]:
         """The full argv: the stage's command in its own folder under ``config``, then
@@ -88,11 +93,16 @@ def load_recipe(name: str, workdir: Path) -> Recipe:
     d = tomllib.loads(resources.files(RECIPES).joinpath(f"{name}.toml").read_text())
     names = [s["name"] for s in d["stage"]]
     where = {n: str(workdir if n == "data" else workdir / n) for n in names}
+    data_stages = {s["name"] for s in d["stage"] if shlex.split(s["run"])[:1] == ["data"]}
     stages = []
     for s in d["stage"]:
         argv = [a.format(**where) for a in shlex.split(s["run"])]
         argv += [a for item in _sets(s.get("set", {})) for a in ("--set", item)]
-        stages.append(Stage(s["name"], tuple(argv)))
+        data = s.get("data", "data")
+        if data not in data_stages or names.index(data) > names.index(s["name"]):
+            raise UserError(f"recipe {name}: stage {s['name']} reads data {data!r}, which is "
+                            f"no earlier data stage")
+        stages.append(Stage(s["name"], tuple(argv), config=s.get("config"), data=data))
     return Recipe(name=name, about=d["about"], config=d["config"],
                   result=d["result"].format(**where), stages=tuple(stages),
                   targets=d.get("targets", {}), tiny_sets=tuple(_sets(d.get("tiny", {}))))
@@ -133,7 +143,7 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
     ran = False  # once a stage runs, every later one runs again too (it reads its outputs)
     for i, stage in enumerate(rec.stages, 1):
         wd = workdir if stage.name == "data" else workdir / stage.name
-        argv = stage.command(config, wd, sets)
+        argv = stage.command(config if tiny else (stage.config or config), wd, sets)
         before = state["stages"].get(stage.name)
         if before is not None and not ran:
             if canonical(before["argv"]) == canonical(argv):
@@ -144,9 +154,11 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
                 f"it ran; running it again")
         if stage.name != "data":
             wd.mkdir(parents=True, exist_ok=True)
+        if stage.argv[0] != "data":
             link = wd / "data"
+            src = workdir / "data" if stage.data == "data" else workdir / stage.data / "data"
             if not link.exists():
-                os.symlink(os.path.relpath(workdir / "data", wd), link)
+                os.symlink(os.path.relpath(src, wd), link)
         ran = True
         log(f"[{i}/{len(rec.stages)}] {stage.name}: rdjax {shlex.join(argv)}")
         t0 = time.perf_counter()

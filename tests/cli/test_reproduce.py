@@ -65,7 +65,8 @@ def test_check_targets_counts_each_cell():
 def test_unknown_recipe_is_one_line(capsys):
     assert main(["reproduce", "paper-nope"]) == 2
     err = capsys.readouterr().err
-    assert "no recipe 'paper-nope'; recipes: paper-05ms-lti-floor-finetuned" in err
+    assert f"no recipe 'paper-nope'; recipes: {', '.join(recipe_names())}" in err
+    assert "paper-05ms-lti-floor-finetuned" in recipe_names()
 
 
 @pytest.mark.slow
@@ -107,6 +108,60 @@ def test_a_stage_whose_command_changed_runs_again_with_every_later_one(tmp_path)
                log=lambda s: None)
     names = [s.name for s in rec.stages]
     assert len(ran) == len(names) - names.index("floor")  # floor and eval, not first
+
+
+def test_a_stage_runs_under_its_own_preset_on_its_own_data(tmp_path):
+    """The LSTM recipe's 1 ms stages: --config paper-1ms, data/ linked to the 1 ms data stage's
+    set; the 0.5 ms stages: the recipe's preset and the main data set.  A stage that names a
+    data stage that is not an earlier one is refused when the recipe is read."""
+    import os
+
+    from rdjax.cli.reproduce import run_recipe
+    from rdjax.errors import UserError
+
+    rec = load_recipe("paper-05ms-lstm-lead", tmp_path)
+    (tmp_path / "data").mkdir()
+    seen = {}
+
+    def run(argv):
+        seen[argv[argv.index("--workdir") + 1]] = argv[argv.index("--config") + 1]
+        return 0
+
+    run_recipe(rec, tmp_path, tiny=False, run=run, log=lambda s: None)
+    assert seen[str(tmp_path / "data1ms")] == "paper-1ms"
+    assert seen[str(tmp_path / "mod1ms")] == seen[str(tmp_path / "eu2")] == "paper-1ms"
+    assert seen[str(tmp_path / "mod")] == "paper-05ms" and seen[str(tmp_path)] == "paper-05ms"
+    assert os.readlink(tmp_path / "mod1ms" / "data") == os.path.join("..", "data1ms", "data")
+    assert os.readlink(tmp_path / "mod" / "data") == os.path.join("..", "data")
+    assert not (tmp_path / "data1ms" / "data").is_symlink()  # a data stage writes its own
+    from rdjax.cli import reproduce as rp
+
+    text = rp.resources.files(rp.RECIPES).joinpath("paper-05ms-lstm-lead.toml").read_text()
+    bad = tmp_path / "recipes"
+    bad.mkdir()
+    (bad / "bad.toml").write_text(text.replace('data = "data1ms"', 'data = "eu"', 1))
+    with pytest.raises(UserError, match="no earlier data stage"):
+        _load_from(bad / "bad.toml", tmp_path)
+
+
+def _load_from(path, workdir):
+    """load_recipe on a recipe file outside the package (its name checked against it)."""
+    from unittest import mock
+
+    from rdjax.cli import reproduce as rp
+
+    class Files:
+        def __init__(self, d):
+            self.d = d
+
+        def iterdir(self):
+            return self.d.iterdir()
+
+        def joinpath(self, n):
+            return self.d / n
+
+    with mock.patch.object(rp.resources, "files", lambda _pkg: Files(path.parent)):
+        return rp.load_recipe(path.stem, workdir)
 
 
 def test_floor_config_file_is_the_recipes_floor_stage(tmp_path):
