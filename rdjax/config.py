@@ -395,6 +395,12 @@ SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eva
 RENAMED = {("model", "lti_first_weight"): "first_weight"}
 
 
+def current_field(section: str, field: str) -> str:
+    """The name a config field has now (``RENAMED``): stored configs, --set, config files and
+    recorded commands all read an old name as the field it became."""
+    return RENAMED.get((section, field), field)
+
+
 def from_dict(d: dict) -> Config:
     """The Config of a stored dict (a section or field missing there takes its default; a
     field under its old name (RENAMED) is read under its new one)."""
@@ -402,7 +408,7 @@ def from_dict(d: dict) -> Config:
     kw = {k: v for k, v in d.items() if k not in sub}
     for k, cls in sub.items():
         if k in d:
-            vals = {RENAMED.get((k, kk), kk): tuple(vv) if isinstance(vv, list) else vv
+            vals = {current_field(k, kk): tuple(vv) if isinstance(vv, list) else vv
                     for kk, vv in d[k].items()}
             kw[k] = cls(**vals)
     return Config(**kw)

@@ -11,7 +11,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from rdjax.config import PRESETS, RENAMED, SECTIONS, Config
+from rdjax.config import PRESETS, SECTIONS, Config, current_field
 from rdjax.errors import UserError
 
 
@@ -80,7 +80,7 @@ def apply_overrides(cfg: Config, changes: dict[str, Any], *, what: str = "--set"
     by_section: dict[str | None, dict[str, Any]] = {}
     for key, val in changes.items():
         sec, _, fld = key.rpartition(".")
-        fld = RENAMED.get((sec, fld), fld)  # a field under its old name is the same field
+        fld = current_field(sec, fld)  # a field under its old name is the same field
         cls = SECTIONS.get(sec) if sec else Config
         if cls is None:
             raise UserError(f"{what}: unknown section {sec!r} in {key!r}; sections are "

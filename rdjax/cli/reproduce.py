@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from rdjax.config import RENAMED
+from rdjax.config import current_field
 from rdjax.errors import UserError
 from rdjax.io import atomic_write_json, atomic_write_text, workdir_lock
 from rdjax.models.checkpoint import PRETRAINED, pretrained_index
@@ -126,7 +126,7 @@ def canonical(argv) -> list[str]:
         if prev == "--set" and "=" in a and "." in a.split("=", 1)[0]:
             key, val = a.split("=", 1)
             sec, field = key.split(".", 1)
-            a = f"{sec}.{RENAMED.get((sec, field), field)}={val}"
+            a = f"{sec}.{current_field(sec, field)}={val}"
         out.append(a)
         prev = a
     return out
