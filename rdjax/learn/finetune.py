@@ -90,16 +90,14 @@ def project_decay_floor(loaded, min_decay: float):
     than the floor"; it changes nothing else."""
     if loaded.kind is not ModelKind.DEEPONET_LTI:
         raise UserError(f"a decay floor applies to a deeponet-lti model, not {loaded.kind.value}")
-    mc = replace(loaded.config.model, lti_min_decay=float(min_decay))
+    out = _with_model(loaded, lti_min_decay=float(min_decay))  # the new floor, checked
     m_old = loaded.config.model.lti_min_decay
     net = jax.tree.map(lambda a: a, loaded.params["net"])  # a new State, the leaves shared
     a = net["bank"]["log_decay"][...]
-    rate = jnp.maximum(jnp.exp(a.astype(jnp.float64)) + m_old - mc.lti_min_decay, FLOOR_EPS)
+    rate = jnp.maximum(jnp.exp(a.astype(jnp.float64)) + m_old - out.config.model.lti_min_decay,
+                       FLOOR_EPS)
     net["bank"]["log_decay"][...] = jnp.log(rate).astype(a.dtype)
-    graphdef = abstract_split(mc, loaded.kind).graphdef
-    return replace(loaded, controller=replace(loaded.controller, graphdef=graphdef),
-                   params={**loaded.params, "net": net},
-                   config=replace(loaded.config, model=mc))
+    return replace(out, params={**loaded.params, "net": net})
 
 
 def cap_forget_gate(loaded, min_decay: float):
