@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +22,8 @@ import rdjax  # noqa: F401
 from rdjax.cli.common import run_experiment
 from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
-from rdjax.eval.cases import evaluate_cases
 from rdjax.eval.controllers import build_controllers
-from rdjax.eval.horizon import long_horizon, summary, verdict
+from rdjax.eval.horizon import long_horizon, summary, verdicts
 from rdjax.eval.robustness import initial_conditions
 from rdjax.io import atomic_write_json
 from rdjax.models.controller import load_neural_controller
@@ -82,15 +80,12 @@ def grid_cases(x) -> tuple[np.ndarray, np.ndarray, list[tuple[float, str]]]:
 def measure_grid(name: str) -> dict:
     """The verdict of the committed model ``name`` on every case of the grid, to T = 30 s."""
     ld = load_neural_controller(name, kind="neural")
-    sim = replace(sim_config(ld.config.data), T=T_LONG)
+    sim = sim_config(ld.config.data)
     lams, u0s, keys = grid_cases(np.asarray(sim.x))
     t0 = time.perf_counter()
     ctrl = {"net": (ld.controller, ld.control_every(sim.dt_sample))}
-    _, tr = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrl, params={"net": ld.params},
-                           chunk=len(keys))
-    t = np.asarray(sim.t)
-    rows = [dict(nu=round(nu, 4), u0=u0, **verdict(t, tr["net"].l2[i]))
-            for i, (nu, u0) in enumerate(keys)]
+    net = verdicts(sim, ctrl, {"net": ld.params}, lams, u0s, T=T_LONG)["net"]
+    rows = [dict(nu=round(nu, 4), u0=u0, **v) for (nu, u0), v in zip(keys, net)]
     fails = [f"nu {r['nu']:g} {r['u0']}: {r['verdict']}" for r in rows if r["verdict"] != "decays"]
     return {"model": name, "T": T_LONG, "rows": rows, "decays_everywhere": not fails,
             "fails": fails, "seconds": round(time.perf_counter() - t0, 1)}

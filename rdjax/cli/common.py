@@ -157,9 +157,10 @@ def run_experiment(main, *, lines=None, code: int = 1):
 
 
 class Progress:
-    """A tqdm bar on stderr, ``update(k, total)`` from the library's callbacks, redrawn every
-    second by a helper thread so that its clock moves during a long compile or chunk.  A
-    context manager; disabled, it does nothing."""
+    """A tqdm bar on stderr, redrawn every second by a helper thread so that its clock moves
+    during a long compile or chunk.  ``update(k, total)`` from the library's progress
+    callbacks; ``training(event, info)`` is ``train_model``'s callback (one tick per optimiser
+    step; epoch, losses and best in the bar).  A context manager; disabled, it does nothing."""
 
     def __init__(self, desc: str, unit: str, *, enabled: bool = True):
         self.desc, self.unit, self.enabled = desc, unit, enabled
@@ -170,18 +171,35 @@ class Progress:
     def __enter__(self):
         return self
 
+    def _open(self, total: int, initial: int = 0) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=initial, unit=self.unit, desc=self.desc,
+                        file=sys.stderr, dynamic_ncols=True)
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        self._thread.start()
+
     def update(self, k: int, total: int) -> None:
         if not self.enabled:
             return
         if self.bar is None:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, unit=self.unit, desc=self.desc, file=sys.stderr,
-                            dynamic_ncols=True)
-            self._thread = threading.Thread(target=self._beat, daemon=True)
-            self._thread.start()
+            self._open(total)
         self.bar.total = total
         self.bar.update(k)
+
+    def training(self, event: str, info: dict) -> None:
+        if not self.enabled:
+            return
+        if event == "start" and self.bar is None:
+            per = info["steps_per_epoch"]
+            self.desc = f"epoch {info['start_epoch']}/{info['epochs']}"
+            self._open(info["epochs"] * per, initial=info["start_epoch"] * per)
+        elif event == "step" and self.bar is not None:
+            self.bar.update(1)
+        elif event == "epoch" and self.bar is not None:
+            self.bar.set_description(f"epoch {info['epoch']}/{info['epochs']}", refresh=False)
+            self.bar.set_postfix(train=f"{info['train_loss']:.3e}", val=f"{info['val_loss']:.3e}",
+                                 best=f"{info['best_val']:.3e}", refresh=False)
 
     def _beat(self) -> None:
         while not self._stop.wait(1.0):

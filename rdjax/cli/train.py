@@ -4,9 +4,8 @@
 from __future__ import annotations
 
 import json
-import sys
 
-from rdjax.cli.common import add_run_args, config_of, workdir_of
+from rdjax.cli.common import Progress, add_run_args, config_of, workdir_of
 from rdjax.cli.data import add_cluster_args, joined
 from rdjax.config import replace
 from rdjax.data.devices import is_primary
@@ -114,45 +113,12 @@ def _train(args, cfg, workdir):
     init = None
     if args.init_from is not None:
         init = init_from(args.init_from, cfg, kind=args.model)
-    bar = _ProgressBar(enabled=not args.no_progress and is_primary())
     try:
-        return train_model(
-            cfg, workdir=workdir, kind=args.model, loss=args.loss, callback=bar, init=init,
-        )
+        with Progress("train", "step", enabled=not args.no_progress and is_primary()) as bar:
+            return train_model(cfg, workdir=workdir, kind=args.model, loss=args.loss,
+                               callback=bar.training, init=init)
     finally:
-        bar.close()
         mdir = workdir / "models" / f"{args.model}-{args.loss}"
         if is_primary() and (mdir / "history.jsonl").is_file():
             plot_history(mdir / "history.jsonl", mdir / "loss.png",
                          title=f"{args.model}, {args.loss} loss ({cfg.name})")
-
-
-class _ProgressBar:
-    """tqdm over all optimiser steps, with epoch, losses and time left."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self.bar = None
-
-    def __call__(self, event: str, info: dict) -> None:
-        if not self.enabled:
-            return
-        if event == "start":
-            from tqdm import tqdm
-
-            total = info["epochs"] * info["steps_per_epoch"]
-            done = info["start_epoch"] * info["steps_per_epoch"]
-            desc = f"epoch {info['start_epoch']}/{info['epochs']}"
-            self.bar = tqdm(total=total, initial=done, unit="step", file=sys.stderr,
-                            dynamic_ncols=True, desc=desc)
-        elif event == "step" and self.bar is not None:
-            self.bar.update(1)
-        elif event == "epoch" and self.bar is not None:
-            self.bar.set_description(f"epoch {info['epoch']}/{info['epochs']}")
-            self.bar.set_postfix(train=f"{info['train_loss']:.3e}", val=f"{info['val_loss']:.3e}",
-                                 best=f"{info['best_val']:.3e}", refresh=False)
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None

@@ -47,19 +47,25 @@ def verdict(t: np.ndarray, l2: np.ndarray, *, floor: float = FLOOR,
                 l2_end=end, verdict=v)
 
 
-def long_horizon(sim, controllers: dict, params: dict, nus, *, T: float) -> list[dict]:
-    """One row per (nu, controller), backstepping and open loop included: the verdict and
-    the norms it read."""
+def verdicts(sim, controllers: dict, params: dict, lams, u0s, *, T: float) -> dict:
+    """{controller: [the verdict dict of case i]} for the cases (lams, u0s) (arrays
+    (N, nx)) run to ``T``: every controller given, and backstepping; controllers in
+    :data:`rdjax.eval.cases.ORDER`'s order, others after them."""
     long = replace(sim, T=T)
-    lams, u0s = table1_cases(sim.x, nus)
     _, tr = evaluate_cases(lams, u0s, cfg=long, controllers=controllers, params=params,
-                           chunk=len(nus))
+                           chunk=len(lams))
     t = np.asarray(long.t)
-    rows = []
-    for i, nu in enumerate(nus):
-        for name in (n for n in ORDER if n in tr):
-            rows.append(dict(nu=float(nu), controller=name, **verdict(t, tr[name].l2[i])))
-    return rows
+    names = [n for n in ORDER if n in tr] + [n for n in tr if n not in ORDER]
+    return {name: [verdict(t, l2) for l2 in tr[name].l2] for name in names}
+
+
+def long_horizon(sim, controllers: dict, params: dict, nus, *, T: float) -> list[dict]:
+    """One row per (nu, controller) on Table 1's cases, backstepping and open loop included:
+    the verdict and the norms it read."""
+    lams, u0s = table1_cases(sim.x, nus)
+    by = verdicts(sim, controllers, params, lams, u0s, T=T)
+    return [dict(nu=float(nu), controller=name, **by[name][i])
+            for i, nu in enumerate(nus) for name in by]
 
 
 def markdown(rows: list[dict]) -> str:

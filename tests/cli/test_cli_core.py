@@ -298,3 +298,26 @@ def test_a_write_that_fails_is_one_line_and_keeps_the_previous_output(fault, tmp
     assert ("No space left on device" if fault == "full disk" else "Permission denied") in err[0]
     assert out.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["s.npz"]
+
+
+def test_progress_counts_training_steps_from_a_resumed_epoch(capsys):
+    """The one progress bar (rdjax.cli.common.Progress): train_model's events tick it once
+    per optimiser step from the resumed epoch, and a disabled bar writes nothing."""
+    from rdjax.cli.common import Progress
+
+    events = [("start", dict(epochs=3, steps_per_epoch=4, start_epoch=1))]
+    for epoch in (2, 3):
+        events += [("step", {})] * 4
+        events.append(("epoch", dict(epoch=epoch, epochs=3, train_loss=1.0, val_loss=2.0,
+                                     best_val=2.0)))
+    with Progress("train", "step") as bar:
+        for ev in events:
+            bar.training(*ev)
+        assert (bar.bar.n, bar.bar.total) == (12, 12)
+        assert bar.bar.desc.startswith("epoch 3/3")
+    assert "12/12" in capsys.readouterr().err
+    with Progress("train", "step", enabled=False) as off:
+        for ev in events:
+            off.training(*ev)
+        off.update(1, 2)
+    assert off.bar is None and capsys.readouterr().err == ""
