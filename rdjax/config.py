@@ -242,6 +242,9 @@ class FinetuneConfig:
     #                           (rdjax.learn.finetune.single_mode_cases)
     val_single_mode: float = 0.0  # the same for the validation set (a fixed seed)
     nu_range: tuple[float, float] | None = None  # train on the cases with nu in [lo, hi] only
+    ema: float = 0.0  # > 0: validate (and keep) the exponential moving average of the
+    #                   iterates, ema <- ema x ema + (1 - ema) x net after every step, in place
+    #                   of the iterate itself (0: the iterate)
     val_every: int = 25
     n_val: int = 32  # validation closed loops (at most the validation split)
     seed: int = 0
@@ -268,6 +271,8 @@ class FinetuneConfig:
             lo, hi = self.nu_range
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
                 raise UserError(f"finetune.nu_range needs LO < HI, got {lo} {hi}")
+        if not (math.isfinite(self.ema) and 0 <= self.ema < 1):
+            raise UserError(f"finetune.ema must be in [0, 1), got {self.ema!r}")
         if self.imit not in IMIT:
             raise UserError(f"imit must be one of {', '.join(IMIT)}, got {self.imit!r}")
         if not (math.isfinite(self.lr_decay_scale) and self.lr_decay_scale > 0):

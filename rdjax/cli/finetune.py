@@ -49,7 +49,7 @@ OBJECTIVE_FLAGS = {f: f"finetune.{f}" for f in (
     "w_effort", "w_sup")}
 FLAGS = {**OBJECTIVE_FLAGS, **{f: f"finetune.{f}" for f in (
     "steps", "batch", "lr", "lr_decay_scale", "T", "detach_plant", "single_mode", "nu_range",
-    "seed")}}
+    "ema", "seed")}}
 
 
 def cmd_finetune(args) -> None:
@@ -294,6 +294,10 @@ def register(subparsers) -> None:
                    help=f"closed loops per step (default {FinetuneConfig.batch})")
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate (default 3e-5; 2e-4 destabilised the quick model)")
+    p.add_argument("--ema", type=float, default=None, metavar="DECAY",
+                   help="validate and keep the moving average of the iterates (decay per step, "
+                   "e.g. 0.99: about the last 100 steps) instead of the iterate itself; it "
+                   "averages out the step-to-step noise of a small batch (default 0: off)")
     p.add_argument("--lr-decay-scale", type=float, default=None, metavar="S",
                    help="deeponet-lti: the filter bank's log decay rates step at S x --lr "
                    "(default 1; a log-rate moves a pole's decay by the fraction lr per step, "

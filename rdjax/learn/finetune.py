@@ -193,6 +193,10 @@ def finetune(
     ``fc.batch`` training sequences per step, the first ``fc.n_val`` (or all) val sequences in
     the validation objective).
 
+    With ``fc.ema`` > 0 the network validated (and so kept as the best) is the moving average
+    of the iterates, ema <- fc.ema x ema + (1 - fc.ema) x net after every step, starting from
+    the source network; the optimiser itself steps the iterate as before.
+
     Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
     validation (record: step, train objective, val objective, val median E_U, val max l2T,
     and with the supervised term its val median E_tf).
@@ -212,12 +216,15 @@ def finetune(
     key = jax.random.key(fc.seed)
     st = [np.asarray(a) for a in sup_data[0]] if fc.w_sup > 0 else None
     ident = _identity(loaded, sim, fc, (lt, ut), val_cases, st) if resume else None
-    templates = {"net": net, "opt": opt, "key": jax.random.key_data(key), "best": net}
+    templates = {"net": net, "opt": opt, "key": jax.random.key_data(key), "best": net,
+                 "ema": net}
     got = load_resume(resume, templates=templates, identity=ident) if resume else None
     step = _make_step(loaded, sim, fc, tx, norm)
     ref_t = map_chunks(make_reference(sim), (lt, ut), 200)
     validate = make_validator(loaded, val_cases, sim=sim, fc=fc,
                               sup_val=sup_data[1] if fc.w_sup > 0 else None)
+    average = _make_average(fc.ema)
+    ema = net  # the validated network: the iterates' moving average, or (ema = 0) the iterate
     if got is None:
         v0, aux0 = validate(net)
         best = (float(v0), net)
@@ -228,6 +235,7 @@ def finetune(
     else:
         trees, rec = got
         net, opt, best = trees["net"], trees["opt"], (rec["best_val"], trees["best"])
+        ema = trees["ema"]
         key = jax.random.wrap_key_data(trees["key"])
         history, s0, elapsed = rec["history"], int(rec["step"]), float(rec["seconds"])
         if log:
@@ -235,7 +243,7 @@ def finetune(
 
     def save(s, seconds):
         save_resume(resume, trees={"net": net, "opt": opt, "key": jax.random.key_data(key),
-                                   "best": best[1]},
+                                   "best": best[1], "ema": ema},
                     record={"identity": ident, "step": s, "best_val": best[0],
                             "history": history, "seconds": seconds})
 
@@ -246,21 +254,31 @@ def finetune(
         key, idx, seqs = _draw_batch(key, lt.shape[0], st, fc.batch)
         net, opt, val, _ = step(net, opt, jnp.asarray(lt[idx]), jnp.asarray(ut[idx]),
                                 jax.tree.map(lambda a, i=idx: jnp.asarray(a[i]), ref_t), seqs)
+        ema = average(ema, net)
         if not np.isfinite(float(val)):
             raise NonFiniteObjective(f"fine-tuning objective is {float(val)} at step {s}",
                                      best_net=best[1], history=history)
         if s % fc.val_every == 0 or s == fc.steps:
-            v, aux = validate(net)
+            v, aux = validate(ema)
             rec = {"step": s, "train": float(val), **validation_summary(v, aux),
                    "seconds": time.perf_counter() - t0}
             history.append(rec)
             if v < best[0]:
-                best = (float(v), net)
+                best = (float(v), ema)
             if on_eval:
-                on_eval(rec, net)
+                on_eval(rec, ema)
         if resume and s % fc.resume_every == 0 and s < fc.steps:
             save(s, time.perf_counter() - t0)
     return best[1], history, time.perf_counter() - t0
+
+
+def _make_average(decay: float):
+    """(ema, net) -> the moving average after one more iterate: decay x ema + (1 - decay) x
+    net, leaf by leaf in float32 (decay 0: net itself)."""
+    if decay == 0:
+        return lambda ema, net: net
+    return jax.jit(lambda ema, net: jax.tree.map(
+        lambda e, n: (decay * e + (1 - decay) * n).astype(n.dtype), ema, net))
 
 
 def _identity(loaded, sim: SimConfig, fc: FinetuneConfig, train_cases, val_cases, sup):

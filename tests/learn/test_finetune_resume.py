@@ -150,6 +150,37 @@ def test_finetune_stopped_and_rerun_ends_as_an_uninterrupted_run(ft_problem, tmp
     assert _same(net_b, net_a)
 
 
+def test_ema_validates_the_moving_average_of_the_iterates(ft_problem, tmp_path, objective):
+    """finetune.ema = 0.5: the network validated (and returned as the best) at step s is
+    e_s = 0.5 e_(s-1) + 0.5 n_s with e_0 the source and n_s the iterate of the run without
+    the average (the optimiser's path does not depend on it); a run stopped and rerun ends
+    as an uninterrupted one, the average included."""
+    ld, tr, va, sim, fc = ft_problem
+    seen = {0.0: [], 0.5: []}
+    for d in seen:
+        finetune(ld, tr, va, sim=sim, fc=replace(fc, ema=d),
+                 on_eval=lambda rec, net, d=d: seen[d].append(_leaves(net)))
+    iterates, validated = seen[0.0], seen[0.5]
+    assert len(iterates) == len(validated) == fc.steps + 1
+    e = iterates[0]
+    for s in range(1, fc.steps + 1):
+        e = [(0.5 * a + 0.5 * b).astype(b.dtype) for a, b in zip(e, iterates[s], strict=True)]
+        assert all(np.allclose(x, y, rtol=1e-6, atol=0) for x, y in zip(validated[s], e))
+    assert not all(np.array_equal(x, y) for x, y in zip(validated[-1], iterates[-1]))
+    fe = replace(fc, ema=0.5)
+    path = resume_path(tmp_path / "out")
+
+    def stop_at_5(rec, _net):
+        if rec["step"] == 5:
+            raise Stop
+
+    with pytest.raises(Stop):
+        finetune(ld, tr, va, sim=sim, fc=fe, resume=path, on_eval=stop_at_5)
+    net_b, hist_b, _ = finetune(ld, tr, va, sim=sim, fc=fe, resume=path)
+    net_a, hist_a, _ = finetune(ld, tr, va, sim=sim, fc=fe)
+    assert _untimed(hist_b) == _untimed(hist_a) and _same(net_b, net_a)
+
+
 def test_kernel_operator_stopped_and_rerun_ends_as_an_uninterrupted_run(tmp_path):
     rng = np.random.default_rng(0)
     lam = np.asarray(chebyshev_lam(jnp.asarray(rng.uniform(4, 9, 10)), X))
