@@ -39,7 +39,6 @@ GROUPS = {
     "paper-05ms": ("paper-05ms", ("lti=paper-05ms-lti-lead",
                                   "lti-finetuned=paper-05ms-lti-floor-finetuned",
                                   "finetuned=paper-05ms-finetuned-sm2")),
-    "paper-05ms-lstm-ceiling": ("paper-05ms", ("finetuned=paper-05ms-lstm-ceiling",)),
     "paper-05ms-lstm-lead": ("paper-05ms", ("finetuned=paper-05ms-lstm-lead",)),
 }
 

@@ -24,21 +24,20 @@ ROOT = Path(__file__).resolve().parents[1]
 PRE = ROOT / "pretrained"
 
 # (config, committed Table 1, models it holds); test_stats-*.json is its test split.  Only the
-# eight blessed models are committed (issue #21): this list is the source of truth of the index
+# blessed models are committed (issue #21), and the two LSTMs that issue #24 unblessed: this
+# list is the source of truth of the index
 TABLES = [
     ("paper", "table1.json", ["paper-mod", "paper-finetuned", "paper-mse", "paper-deeponet",
                               "paper-kernel-operator"]),
     ("paper-05ms", "table1-05ms-sm2.json", ["paper-05ms-finetuned-sm2"]),
     ("paper-05ms", "table1-05ms-lti-lead.json", ["paper-05ms-lti-lead"]),
     ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", ["paper-05ms-lti-floor-finetuned"]),
-    ("paper-05ms", "table1-05ms-lstm-ceiling.json", ["paper-05ms-lstm-ceiling"]),
     ("paper-05ms", "table1-05ms-lstm-lead.json", ["paper-05ms-lstm-lead"]),
 ]
 # issue #24: a DeepONet-LSTM is blessed only where its loop decays on the whole long-horizon
 # grid (pretrained/long_horizon_grid.json); paper-mod and paper-05ms-finetuned-sm2 do not
 BLESSED = ("paper-mse", "paper-deeponet", "paper-finetuned", "paper-kernel-operator",
-           "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-ceiling",
-           "paper-05ms-lstm-lead")
+           "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-lead")
 GRID = PRE / "long_horizon_grid.json"
 # the models of the studies that left HEAD (issue #21), their tables moved to docs/results/tables/;
 # RETIRED_AT is the last commit that holds them: git checkout RETIRED_AT -- pretrained/<name>
@@ -50,6 +49,9 @@ RETIRED = ("paper-dagger", "paper-1ms-mod", "paper-1ms-dagger", "paper-1ms-finet
            "paper-05ms-mod-long", "paper-05ms-finetuned", "paper-05ms-finetuned-sm",
            "paper-05ms-lti", "paper-05ms-lti-long", "paper-05ms-lti-finetuned",
            "paper-05ms-lti-long-finetuned", "paper-05ms-lti-lead-finetuned")
+# retired later, each from its own last commit: paper-05ms-lstm-lead's source, which that model
+# beats on every E_U cell and the test split (issue #24)
+RETIRED_LATER = {"paper-05ms-lstm-ceiling": "9787b70c940a1d8916ff7010323abab3da3f2488"}
 STUDY = {  # the docs/results page that tells how each family of models was made
     "paper-mod": "paper-configuration.md", "paper-mse": "paper-configuration.md",
     "paper-deeponet": "paper-configuration.md", "paper-finetuned": "closed-loop-finetuning.md",
@@ -73,15 +75,25 @@ KIND_TEXT = {
 
 def retired_in(text: str) -> list[str]:
     """The retired models that `text` names (a name, not the prefix of a longer one)."""
-    return [n for n in RETIRED if re.search(rf"(?<![\w-]){re.escape(n)}(?![\w-])", text)]
+    return [n for n in (*RETIRED, *RETIRED_LATER)
+            if re.search(rf"(?<![\w-]){re.escape(n)}(?![\w-])", text)]
 
 
 def restore_text(names) -> str:
-    """One line: where the tables of these retired models are, and how to get one back."""
-    listed = ", ".join(f"`{n}`" for n in names)
-    return (f"Named above and no longer in HEAD (issue #21): {listed}; the tables are in "
-            f"`{RETIRED_TABLES}/`, and `git checkout {RETIRED_AT} -- pretrained/<name>` "
-            f"restores one.\n")
+    """Where the tables of these retired models are, and how to get one back."""
+    early = [n for n in names if n in RETIRED]
+    out = []
+    if early:
+        listed = ", ".join(f"`{n}`" for n in early)
+        out.append(f"Named above and no longer in HEAD (issue #21): {listed}; the tables are "
+                   f"in `{RETIRED_TABLES}/`, and `git checkout {RETIRED_AT} -- "
+                   f"pretrained/<name>` restores one.\n")
+    for n in names:
+        if n in RETIRED_LATER:
+            out.append(f"`{n}`, named above, is no longer in HEAD (issue #24); its tables are "
+                       f"in `{RETIRED_TABLES}/`, and `git checkout {RETIRED_LATER[n]} -- "
+                       f"pretrained/{n}` restores it.\n")
+    return "\n".join(out)
 
 
 def study_of(name: str) -> str:
@@ -164,7 +176,8 @@ UNBLESSED_WHY = {
                  "linearised loop decays at only 0.065 s^-1 (a forget gate near 1)",
     "paper-05ms-finetuned-sm2": "saturated forget gates (10 cells at sigma_f > 0.999 at "
                                 "nu = 8.8) hold its linearised loop at a zero decay rate "
-                                "at nu = 8.5 to 9; `paper-05ms-lstm-ceiling` is its fix",
+                                "at nu = 8.5 to 9; `paper-05ms-lstm-lead` (after a forget-gate "
+                                "ceiling) is its fix",
 }
 
 
@@ -269,7 +282,11 @@ def index_markdown(recs: list[dict]) -> str:
            f"robustness) are in [`{RETIRED_TABLES}/`](../{RETIRED_TABLES}/), and the study "
            "pages in [`docs/results/`](../docs/results/README.md) tell how each was made. Any "
            f"of them comes back from the last commit that has them: `git checkout {RETIRED_AT} "
-           "-- pretrained/<name>` (e.g. `pretrained/paper-05ms-lti`).\n",
+           "-- pretrained/<name>` (e.g. `pretrained/paper-05ms-lti`). " + " ".join(
+               f"`{n}` left later (issue #24): its descendant `paper-05ms-lstm-lead` beats it "
+               "on every E_U and E_u cell and on the test split; "
+               f"its tables are there too, and `git checkout {c} -- pretrained/{n}` restores "
+               "it." for n, c in RETIRED_LATER.items()) + "\n",
            "| model | role | period | config | Table 1 norm u(T) at nu = 4.3 / 6.5 / 8.8 | "
            "T = 30 s | blessed |",
            "|---|---|---|---|---|---|---|"]

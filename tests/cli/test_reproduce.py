@@ -16,12 +16,10 @@ BLESSED = {m["name"] for m in pretrained_index() if m.get("blessed")}
 COMMITTED = {m["name"] for m in pretrained_index()}
 
 
-def test_every_recipe_is_a_committed_model_and_most_blessed_models_have_one():
+def test_every_recipe_is_a_committed_model_and_every_blessed_model_has_one():
     names = set(recipe_names())
     assert names <= COMMITTED  # paper-mod keeps its recipe, unblessed since issue #24
-    # paper-05ms-lstm-ceiling descends from paper-05ms-finetuned-sm2, whose chain of 1 ms
-    # models is no longer in HEAD; its card gives the commands that made it
-    assert BLESSED - names == {"paper-05ms-lstm-ceiling"}
+    assert BLESSED <= names
 
 
 @pytest.mark.parametrize("name", recipe_names())
