@@ -6,6 +6,9 @@ backstepping on the same plant, grid and solver:
     nu           nu = 3, 3.5, 9.5, 10: outside the training range [4, 9] (u0 = sin(pi x))
     ic           unseen initial conditions (the training family is 6 decaying sine modes):
                  a bump 16 x^2 (1 - x)^2, 4 x (1 - x) e^x, and 0.5 sin(8 pi x)
+    amplitude    u0 = a sin(pi x), a = 0.1, 0.3, 3, 10 (nu = 4.3, 6.5, 8.8): the plant and
+                 every backstepping law are linear in u0, so their E_U does not depend on a;
+                 a learned controller's does, by as much as it is not linear
     noise        p_j + N(0, sigma^2) read by the sampled controllers (the networks and digital
                  backstepping, whose observer is fed the same samples), sigma = 0.01, 0.1,
                  0.5 (p(0) = pi for sin(pi x)); backstepping's continuous observer and the
@@ -62,6 +65,7 @@ NU_OFFSETS = (-0.25, 0.25)  # ... or lam(nu + offset)
 DELAYS = (1, 2)  # control periods
 BIASES = (1e-3, 1e-2, 1e-1)  # on p
 LONG_NUS = (3.0, 4.0, 5.0, 6.5, 8.0, 9.0, 10.0)
+AMPLITUDES = (0.1, 0.3, 3.0, 10.0)  # u0 = a sin(pi x)
 LAST = 5.0  # s: does norm u still decrease over the last LAST seconds of the long horizon?
 
 # scenario names of the mismatch rows (each row's ``param`` holds its eps, offset, delay, bias)
@@ -71,6 +75,7 @@ NU = "plant nu+offset"
 DELAY = "input delay"
 BIAS = "bias on p"
 LONG = "long"
+AMPLITUDE = "amplitude"
 
 
 class NoisyState(NamedTuple):
@@ -177,6 +182,16 @@ def run_study(sim: SimConfig, controllers: dict, params: dict, *, log=print,
         m, tr = cases([nu] * len(ics), np.stack(list(ics.values())))
         rows += _rows("unseen u0", [nu] * len(ics), list(ics), m, tr, sim)
     log("robustness: unseen initial conditions done")
+
+    k = len(NOMINAL_NUS)
+    m, tr = cases(NOMINAL_NUS * len(AMPLITUDES),
+                  np.concatenate([a * np.repeat(sin1[None], k, 0) for a in AMPLITUDES]))
+    for j, a in enumerate(AMPLITUDES):
+        sl = slice(j * k, (j + 1) * k)
+        rows += _rows(f"{AMPLITUDE} a={a:g}", NOMINAL_NUS, [f"{a:g} sin(pi x)"] * k,
+                      {n: _take(v, sl) for n, v in m.items()},
+                      {n: _take(v, sl) for n, v in tr.items()}, sim, param=a)
+    log("robustness: amplitudes done")
 
     if sampled:
         for sigma in NOISE_SIGMAS:
@@ -325,6 +340,37 @@ def margins(rows: list[Row]) -> dict[str, dict]:
     return out
 
 
+def amplitude_errors(rows: list[Row]) -> dict[str, dict[float, float]]:
+    """controller -> {a: its largest E_U over nu at u0 = a sin(pi x)}, a = 1 read from the
+    nominal rows (backstepping, the reference, and the open loop left out)."""
+    out: dict[str, dict[float, float]] = {}
+    for r in rows:
+        if r.controller in ("backstepping", "open-loop"):  # the reference; E_U = 1
+            continue
+        if r.scenario.startswith(AMPLITUDE):
+            a = r.param
+        elif r.scenario == "nominal":
+            a = 1.0
+        else:
+            continue
+        d = out.setdefault(r.controller, {})
+        d[a] = max(d.get(a, -np.inf), r.E_U) if np.isfinite(r.E_U) else np.inf
+    return {n: dict(sorted(d.items())) for n, d in out.items() if len(d) > 1}
+
+
+def amplitude_markdown(rows: list[Row]) -> str:
+    amp = amplitude_errors(rows)
+    if not amp:
+        return ""
+    a_s = sorted({a for d in amp.values() for a in d})
+    lines = ["| controller | " + " | ".join(f"E_U at a = {a:g}" for a in a_s) + " |",
+             "|---|" + "---|" * len(a_s)]
+    for name, d in amp.items():
+        lines.append(f"| {name} | " + " | ".join(
+            f"{d[a]:.2e}" if a in d else "-" for a in a_s) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def margins_markdown(rows: list[Row]) -> str:
     mg = margins(rows)
     if not mg:
@@ -377,7 +423,8 @@ def markdown(rows: list[Row]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         # backstepping's E_U is against itself but where it runs on a mismatched plant
-        mine = r.controller != "backstepping" or r.param is not None
+        mine = r.controller != "backstepping" or r.scenario.startswith(
+            (FD, LAM, NU, DELAY, BIAS, LONG))
         lines.append(f"| {r.scenario} | {r.nu:g} | {r.ic} | {r.controller} | {f(r.l2T)} | "
                      f"{f(r.tail_max)} | {f(r.E_U) if mine else '-'} | "
                      f"{f(r.E_u) if mine else '-'} | {yes(r)} | {r.verdict or '-'} |")
@@ -387,6 +434,10 @@ def markdown(rows: list[Row]) -> str:
     for name, where in breaks(rows).items():
         lines.append(f"- **{name}**: "
                      + ("; ".join(where) if where else "stabilised in every case"))
+    amp = amplitude_markdown(rows)
+    if amp:
+        lines += ["", "Amplitude (u0 = a sin(pi x); the law is linear in u0, so a controller "
+                  "that is too has the same E_U at every a):", "", amp.rstrip("\n")]
     mg = margins_markdown(rows)
     if mg:
         lines += ["", "Mismatch margins (stabilised at every nu of the scenario; E_U above is "

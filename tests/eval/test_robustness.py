@@ -15,7 +15,14 @@ import pytest
 from rdjax.config import EvalConfig, get_config
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases
-from rdjax.eval.robustness import NoisyController, Row, breaks, margins, markdown
+from rdjax.eval.robustness import (
+    NoisyController,
+    Row,
+    amplitude_errors,
+    breaks,
+    margins,
+    markdown,
+)
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.propagator import Feedback
@@ -191,6 +198,38 @@ def test_bad_plant_settings_are_one_line_user_errors():
     assert apply_overrides(get_config("tiny"), {"eval.plant": "fd"}).eval.plant == "fd"
 
 
+def test_the_sampled_laws_are_linear_in_u0_and_the_amplitude_table_reads_the_rows():
+    """The amplitude scenario's premise: sampled and digital backstepping (and the plant) are
+    linear in u0, so u0 = a sin(pi x) gives the same E_U and a times the norm u(T) at every a;
+    amplitude_errors gives each controller's worst E_U over nu per a (a = 1: the nominal
+    rows), the reference and the open loop left out."""
+    from rdjax.numerics.digital import DigitalBackstepping
+    from rdjax.numerics.simulate import SAMPLED_BACKSTEPPING
+
+    cfg = dataclasses.replace(_CFG, control_every=1)
+    x = np.asarray(cfg.x)
+    sin1 = np.sin(np.pi * x)
+    sin1[[0, -1]] = 0.0
+    lams = np.repeat(np.asarray(chebyshev_lam(6.5, cfg.x))[None], 3, 0)
+    a = np.array([1.0, 0.1, 10.0])
+    ctrls = {"sampled-backstepping": (SAMPLED_BACKSTEPPING, 1),
+             "digital-backstepping": (DigitalBackstepping(cfg.dt_sample), 1)}
+    m, _ = evaluate_cases(lams, a[:, None] * sin1, cfg=cfg, controllers=ctrls, params={},
+                          chunk=3)
+    for name in ctrls:
+        E_U, l2T = np.asarray(m[name].E_U), np.asarray(m[name].l2T)
+        assert E_U[0] > 1e-4 and E_U[1:] == pytest.approx([E_U[0]] * 2, rel=1e-9), name
+        assert l2T / a == pytest.approx([l2T[0]] * 3, rel=1e-9), name
+    rows = [Row("nominal", 4.3, "sin(pi x)", "mod", 1e-5, 0.01, 0.01, 1e-5),
+            Row("nominal", 6.5, "sin(pi x)", "mod", 1e-5, 0.02, 0.01, 1e-5),
+            Row("amplitude a=3", 4.3, "3 sin(pi x)", "mod", 1e-5, 0.05, 0.01, 1e-5, 3.0),
+            Row("amplitude a=3", 6.5, "3 sin(pi x)", "mod", 1e-5, 0.04, 0.01, 1e-5, 3.0),
+            Row("amplitude a=3", 6.5, "3 sin(pi x)", "open-loop", 1e3, 1.0, 9.0, 1e3, 3.0),
+            Row("noise sigma=0.5", 6.5, "sin(pi x)", "mod", 3.0, 0.9, 0.8, 3.0)]
+    assert amplitude_errors(rows) == {"mod": {1.0: 0.02, 3.0: 0.05}}
+    assert "| mod | 2.00e-02 | 5.00e-02 |" in markdown(rows)
+
+
 def test_breaks_and_markdown():
     rows = [Row("nominal", 6.5, "sin(pi x)", "mod", 1e-5, 0.03, 0.02, 1e-5),
             Row("noise sigma=0.5", 6.5, "sin(pi x)", "mod", 3.0, 0.9, 0.8, 3.0),
@@ -221,7 +260,7 @@ def test_robustness_cli_on_tiny(tmp_path):
     assert {"nominal", "nu outside [4, 9]", "unseen u0", "noise sigma=0.1", "period x2",
             "T=0.6", "plant fd N=201", "plant lam x(1+eps), eps=-0.2", "plant nu+offset, "
             "offset=+0.25", "input delay 1 period (10 ms)", "input delay 2 periods (20 ms)",
-            "bias on p b=0.01", "long T=3"} <= scen
+            "bias on p b=0.01", "long T=3", "amplitude a=0.1", "amplitude a=10"} <= scen
     ctrls = {r["controller"] for r in rows if r["scenario"] == "input delay 1 period (10 ms)"}
     assert {"backstepping", "sampled-backstepping", "digital-backstepping", "mod"} <= ctrls
     long = [r for r in rows if r["scenario"] == "long T=3"]
