@@ -241,6 +241,9 @@ class FinetuneConfig:
     single_mode: float = 0.0  # add this x N training cases whose u0 is one sine mode
     #                           (rdjax.learn.finetune.single_mode_cases)
     val_single_mode: float = 0.0  # the same for the validation set (a fixed seed)
+    scale_max: float = 1.0  # > 1: add a copy of every training case with u0 times a factor
+    #                         log-uniform in [1 / scale_max, scale_max] (rdjax.learn.finetune.
+    #                         scaled_cases); the validation set keeps the data's scale
     nu_range: tuple[float, float] | None = None  # train on the cases with nu in [lo, hi] only
     ema: float = 0.0  # > 0: validate (and keep) the exponential moving average of the
     #                   iterates, ema <- ema x ema + (1 - ema) x net after every step, in place
@@ -271,6 +274,8 @@ class FinetuneConfig:
             lo, hi = self.nu_range
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
                 raise UserError(f"finetune.nu_range needs LO < HI, got {lo} {hi}")
+        if not (math.isfinite(self.scale_max) and self.scale_max >= 1):
+            raise UserError(f"finetune.scale_max must be a number >= 1, got {self.scale_max!r}")
         if not (math.isfinite(self.ema) and 0 <= self.ema < 1):
             raise UserError(f"finetune.ema must be in [0, 1), got {self.ema!r}")
         if self.imit not in IMIT:

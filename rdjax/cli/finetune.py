@@ -31,6 +31,7 @@ from rdjax.learn.finetune import (
     finetune,
     project_decay_floor,
     save_finetuned,
+    scaled_cases,
     set_first_weight,
     single_mode_cases,
 )
@@ -49,7 +50,7 @@ OBJECTIVE_FLAGS = {f: f"finetune.{f}" for f in (
     "w_effort", "w_sup")}
 FLAGS = {**OBJECTIVE_FLAGS, **{f: f"finetune.{f}" for f in (
     "steps", "batch", "lr", "lr_decay_scale", "T", "detach_plant", "single_mode", "nu_range",
-    "ema", "seed")}}
+    "ema", "scale_max", "seed")}}
 
 
 def cmd_finetune(args) -> None:
@@ -131,7 +132,8 @@ def _source(args, workdir: Path) -> Path:
 
 def _training_cases(fc, tr, d):
     """(lams, sine coefficients, mask of the split's cases kept): the training split within
-    finetune.nu_range, plus finetune.single_mode x as many single-mode cases."""
+    finetune.nu_range, plus finetune.single_mode x as many single-mode cases, and with
+    finetune.scale_max > 1 a copy of all of them at another scale of u0."""
     lam_t, u0_t = tr.lam, tr.u0_coeffs
     keep = np.ones(lam_t.shape[0], bool)
     if fc.nu_range is not None:
@@ -145,6 +147,9 @@ def _training_cases(fc, tr, d):
         lam_1, u0_1 = single_mode_cases(lam_t, u0_t, fc.single_mode,
                                         decay=d.ic_decay, seed=fc.seed)
         lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
+    if fc.scale_max > 1:
+        lam_s, u0_s = scaled_cases(lam_t, u0_t, fc.scale_max, seed=fc.seed)
+        lam_t, u0_t = np.concatenate([lam_t, lam_s]), np.concatenate([u0_t, u0_s])
     if lam_t.shape[0] < fc.batch or (fc.w_sup > 0 and int(keep.sum()) < fc.batch):
         raise UserError(f"--batch {fc.batch} exceeds the {int(keep.sum())} training cases")
     return lam_t, u0_t, keep
@@ -294,6 +299,10 @@ def register(subparsers) -> None:
                    help=f"closed loops per step (default {FinetuneConfig.batch})")
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate (default 3e-5; 2e-4 destabilised the quick model)")
+    p.add_argument("--scale-max", type=float, default=None, metavar="S",
+                   help="add a copy of every training case with u0 times a factor "
+                   "log-uniform in [1/S, S]: the network, fitted at the data's scale, is "
+                   "not linear in u0 as the law is (default 1: off)")
     p.add_argument("--ema", type=float, default=None, metavar="DECAY",
                    help="validate and keep the moving average of the iterates (decay per step, "
                    "e.g. 0.99: about the last 100 steps) instead of the iterate itself; it "

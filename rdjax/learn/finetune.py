@@ -153,6 +153,22 @@ def single_mode_cases(lams, coeffs, frac: float, *, decay: float, seed: int = 0)
     return lams[i], c
 
 
+def scaled_cases(lams, coeffs, scale_max: float, *, seed: int = 0):
+    """One more case per (lam, sine coefficients) case: the same lam, its u0 times a factor
+    drawn log-uniformly from [1 / scale_max, scale_max].
+
+    The plant and the law are linear in u0, so a controller that is too gives the same
+    relative errors at every scale; the DeepONet-LSTM, fitted at the data's scale, loses its
+    accuracy away from it and its loop at ten times Table 1's u0
+    (docs/results/robustness.md).  Cases at other scales make the objective see that."""
+    lams, coeffs = np.asarray(lams), np.asarray(coeffs)
+    if not (np.isfinite(scale_max) and scale_max >= 1):
+        raise UserError(f"the scale range must be a number >= 1, got {scale_max}")
+    rng = np.random.default_rng((seed, 0x5CA1E))  # not single_mode_cases' stream
+    f = np.exp(rng.uniform(-np.log(scale_max), np.log(scale_max), lams.shape[0]))
+    return lams, coeffs * f[:, None]
+
+
 class NonFiniteObjective(UserError):
     """The training objective became NaN or infinite: the run stops.  Carries the best network
     so far (on the validation objective) and the validation history up to the stop, so that

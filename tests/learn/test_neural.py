@@ -430,6 +430,31 @@ def test_single_mode_cases_keep_the_norm_on_one_mode():
         single_mode_cases(lams, coeffs, -0.1, decay=1.5)
 
 
+def test_scaled_cases_are_the_same_cases_at_log_uniform_scales():
+    """--scale-max S: one copy per case, the same lam and u0 times a factor in [1/S, S],
+    log-uniform (the log factors' mean near 0, both ends reached), the same for the same seed;
+    S < 1 is refused, and the config refuses it with the field's name."""
+    from rdjax.config import FinetuneConfig
+    from rdjax.learn.finetune import scaled_cases
+
+    rng = np.random.default_rng(2)
+    lams = rng.normal(size=(4000, 5))
+    coeffs = rng.normal(size=(4000, 6))
+    lam_s, c_s = scaled_cases(lams, coeffs, 10.0, seed=3)
+    assert np.array_equal(lam_s, lams)
+    f = c_s / coeffs
+    assert np.allclose(f, f[:, :1], rtol=1e-12)  # one factor per case
+    lf = np.log10(f[:, 0])
+    assert lf.min() >= -1 and lf.max() <= 1 and lf.min() < -0.99 and lf.max() > 0.99
+    assert abs(lf.mean()) < 0.05 and abs(np.mean(np.abs(lf)) - 0.5) < 0.03  # uniform in log
+    assert np.array_equal(scaled_cases(lams, coeffs, 10.0, seed=3)[1], c_s)
+    assert not np.array_equal(scaled_cases(lams, coeffs, 10.0, seed=4)[1], c_s)
+    with pytest.raises(UserError, match="scale range"):
+        scaled_cases(lams, coeffs, 0.5)
+    with pytest.raises(UserError, match="finetune.scale_max"):
+        FinetuneConfig(scale_max=0.9)
+
+
 def test_blend_interpolates_every_weight_and_refuses_other_networks():
     """blend(a, b, alpha) = (1 - alpha) a + alpha b leaf by leaf, in the leaves' dtype; a
     network of another structure is refused."""
