@@ -206,14 +206,15 @@ def test_the_sampled_laws_are_linear_in_u0_and_the_amplitude_table_reads_the_row
     from rdjax.numerics.digital import DigitalBackstepping
     from rdjax.numerics.simulate import SAMPLED_BACKSTEPPING
 
-    cfg = dataclasses.replace(_CFG, control_every=1)
+    cfg = SimConfig(nx=41, n_cheb=16, T=0.1, dt_sample=2e-3)
     x = np.asarray(cfg.x)
     sin1 = np.sin(np.pi * x)
     sin1[[0, -1]] = 0.0
     lams = np.repeat(np.asarray(chebyshev_lam(6.5, cfg.x))[None], 3, 0)
     a = np.array([1.0, 0.1, 10.0])
     ctrls = {"sampled-backstepping": (SAMPLED_BACKSTEPPING, 1),
-             "digital-backstepping": (DigitalBackstepping(cfg.dt_sample), 1)}
+             "digital-backstepping": (DigitalBackstepping(cfg.dt_sample, nx=cfg.nx,
+                                                          n_cheb=cfg.n_cheb), 1)}
     m, _ = evaluate_cases(lams, a[:, None] * sin1, cfg=cfg, controllers=ctrls, params={},
                           chunk=3)
     for name in ctrls:
