@@ -243,7 +243,7 @@ class FinetuneConfig:
     val_single_mode: float = 0.0  # the same for the validation set (a fixed seed)
     scale_max: float = 1.0  # > 1: add a copy of every training case with u0 times a factor
     #                         log-uniform in [1 / scale_max, scale_max] (rdjax.learn.finetune.
-    #                         scaled_cases); the validation set keeps the data's scale
+    #                         scaled_cases), and of every validation case (a fixed seed)
     nu_range: tuple[float, float] | None = None  # train on the cases with nu in [lo, hi] only
     ema: float = 0.0  # > 0: validate (and keep) the exponential moving average of the
     #                   iterates, ema <- ema x ema + (1 - ema) x net after every step, in place

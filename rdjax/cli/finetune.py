@@ -170,7 +170,8 @@ def _projected(lti_min_rate, lr_decay_scale, loaded):
 def _validation_cases(fc, d, va):
     """(lams, sine coefficients, n_val): the first finetune.n_val val cases (at most the
     whole split), plus finetune.val_single_mode x as many single-mode ones (a fixed seed: every
-    run selects on the same cases)."""
+    run selects on the same cases), and with finetune.scale_max > 1 a copy of all of them at
+    another scale of u0."""
     n = va.lam.shape[0]
     n_val = min(fc.n_val, n) if fc.n_val == FinetuneConfig.n_val else fc.n_val
     if n_val > n:
@@ -180,6 +181,9 @@ def _validation_cases(fc, d, va):
         lam_1, u0_1 = single_mode_cases(lam_v, u0_v, fc.val_single_mode,
                                         decay=d.ic_decay, seed=VAL_SEED)
         lam_v, u0_v = np.concatenate([lam_v, lam_1]), np.concatenate([u0_v, u0_1])
+    if fc.scale_max > 1:  # the same scales as training, a fixed seed
+        lam_s, u0_s = scaled_cases(lam_v, u0_v, fc.scale_max, seed=VAL_SEED)
+        lam_v, u0_v = np.concatenate([lam_v, lam_s]), np.concatenate([u0_v, u0_s])
     return lam_v, u0_v, n_val
 
 
@@ -302,7 +306,8 @@ def register(subparsers) -> None:
     p.add_argument("--scale-max", type=float, default=None, metavar="S",
                    help="add a copy of every training case with u0 times a factor "
                    "log-uniform in [1/S, S]: the network, fitted at the data's scale, is "
-                   "not linear in u0 as the law is (default 1: off)")
+                   "not linear in u0 as the law is; the validation set gets the same copies, "
+                   "a fixed seed (default 1: off)")
     p.add_argument("--ema", type=float, default=None, metavar="DECAY",
                    help="validate and keep the moving average of the iterates (decay per step, "
                    "e.g. 0.99: about the last 100 steps) instead of the iterate itself; it "

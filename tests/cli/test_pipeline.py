@@ -127,10 +127,13 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     cap = tmp_path / "cap"
     rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "1", "--batch", "2",
           "--T", "0.5", "--n-val", "2", "--out", cap, "--w-sup", "1", "--lstm-min-rate", "2",
-          "--first-weight", "0.75", "--lead", "0.5")
+          "--first-weight", "0.75", "--lead", "0.5", "--scale-max", "3", "--ema", "0.5")
     c = load_neural_controller(cap, kind="neural").config
     assert c.model.lstm_min_decay == pytest.approx(0.02) and c.model.precise_zero
     assert (c.model.first_weight, c.train.lead) == (0.75, 0.5)
+    # --scale-max and --ema are in the run's record; the validation set has a scaled copy too
+    fcap = read_meta(find_checkpoint_root(cap), "best")[0]["finetune"]["config"]
+    assert (fcap["scale_max"], fcap["ema"], fcap["n_val"]) == (3.0, 0.5, 4)
     # rdjax blend of the source and the fine-tuned model: the alpha with the lowest
     # validation objective, written as a loadable model with those weights
     src = load_neural_controller(wd / "models" / "deeponet-lstm-mod", kind="neural")
