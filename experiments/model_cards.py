@@ -14,6 +14,8 @@ from pathlib import Path
 import rdjax  # noqa: F401
 from rdjax.cli.common import run_experiment
 from rdjax.cli.reproduce import recipe_names
+from rdjax.eval.metrics import stabilised
+from rdjax.eval.robustness import Row, amplitude_errors
 from rdjax.io import atomic_write_json, atomic_write_text
 from rdjax.models.checkpoint import model_role
 from rdjax.models.controller import load_neural_controller
@@ -164,6 +166,37 @@ def long_horizon_of(name: str, config: str) -> tuple[list[dict], str] | None:
     return None
 
 
+# the committed robustness studies and the models in their roles (the commands in
+# docs/results/robustness.md)
+ROBUSTNESS = {
+    "robustness-mismatch-paper.json": {"mse": "paper-mse", "mod": "paper-mod",
+                                       "finetuned": "paper-finetuned",
+                                       "deeponet": "paper-deeponet",
+                                       "kernel-operator": "paper-kernel-operator"},
+    "robustness-mismatch-05ms.json": {"lti": "paper-05ms-lti-lead",
+                                      "lti-finetuned": "paper-05ms-lti-floor-finetuned",
+                                      "finetuned": "paper-05ms-lstm-lead",
+                                      "mod": "paper-05ms-finetuned-sm2"},
+}
+
+
+def amplitude_of(name: str) -> tuple[str, dict, list[str]] | None:
+    """(study file, {a: worst E_U over nu}, ["a=10 at nu 4.3", ...] where not stabilised)
+    of the model's rows in a committed robustness study's amplitude scenario."""
+    for fname, roles in ROBUSTNESS.items():
+        role = next((r for r, n in roles.items() if n == name), None)
+        if role is None:
+            continue
+        rows = [Row(**r) for r in json.loads((PRE / fname).read_text())]
+        mine = [r for r in rows if r.controller == role]
+        worst = amplitude_errors(mine).get(role)
+        if worst:
+            lost = [f"a = {r.param:g} at nu {r.nu:g}" for r in mine
+                    if r.scenario.startswith("amplitude") and not stabilised(r.l2T)]
+            return fname, worst, lost
+    return None
+
+
 def grid_of(name: str) -> dict | None:
     """The model's record in pretrained/long_horizon_grid.json (11 nu x 4 u0 to T = 30 s)."""
     return json.loads(GRID.read_text()).get(name) if GRID.is_file() else None
@@ -229,6 +262,16 @@ def card(rec: dict) -> str:
                 out.append(f"\nTaken off the blessed list for it (issue #24): "
                            f"{UNBLESSED_WHY[name]} (`docs/results/lstm-long-horizon.md`).")
         out.append("")
+    amp = amplitude_of(name)
+    if amp is not None:
+        fname, worst, lost = amp
+        out.append(f"## Amplitude (u0 = a sin(pi x) at Table 1's nu, `pretrained/{fname}`)\n")
+        out.append("The plant and the law are linear in u0, so a controller that is too has "
+                   "the same E_U at every a (`docs/results/robustness.md`).\n")
+        out += ["| a | " + " | ".join(f"{a:g}" for a in worst) + " |",
+                "|---|" + "---|" * len(worst),
+                "| worst E_U over nu | " + " | ".join(_e(v) for v in worst.values()) + " |"]
+        out.append("\nNot stabilised: " + ("; ".join(lost) if lost else "none") + ".\n")
     if rec["test_stats"]:
         s = json.loads((PRE / rec["test_stats"]).read_text()).get(role)
         if s:

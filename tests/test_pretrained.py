@@ -106,6 +106,37 @@ def test_pretrained_reproduces_table1(config, table, role, dirname, kind):
         np.testing.assert_allclose(m[role].l2T[i], r["l2T"], rtol=1e-1, err_msg=f"l2T nu={r['nu']}")
 
 
+def test_robustness_studies_name_their_models_and_the_cards_quote_their_amplitude_rows():
+    """experiments/model_cards.py's ROBUSTNESS says which committed model holds each role of
+    pretrained/robustness-mismatch-*.json: each role's nominal rows are that model's committed
+    Table 1 (E_U to 2e-3); every committed model is in one study, and its card quotes the
+    amplitude scenario's worst E_U per a and where the loop was lost."""
+    cards = _experiment("model_cards.py")
+    seen = set()
+    for fname, roles in cards.ROBUSTNESS.items():
+        rows = json.loads((PRE / fname).read_text())
+        for role, name in roles.items():
+            m = next(m for m in INDEX if m["name"] == name)
+            t1 = {r["nu"]: r for r in json.loads((PRE / m["table1"]).read_text())
+                  if r["controller"] == m["role"]}
+            nominal = [r for r in rows if r["scenario"] == "nominal" and r["controller"] == role]
+            # (the study runs its cases in other batches: float32 sums in another order)
+            assert len(nominal) == 3 and all(r["E_U"] == pytest.approx(t1[r["nu"]]["E_U"],
+                                                                       rel=2e-3)
+                                             for r in nominal), (fname, role, name)
+            fname_, worst, lost = cards.amplitude_of(name)
+            assert fname_ == fname and list(worst) == [0.1, 0.3, 1.0, 3.0, 10.0]
+            assert worst[1.0] == pytest.approx(max(t1[nu]["E_U"] for nu in t1), rel=2e-3)
+            card = (PRE / name / "README.md").read_text()
+            assert "| worst E_U over nu | " + " | ".join(f"{v:.3e}" for v in worst.values()) \
+                in card, name
+            assert ("Not stabilised: " + ("; ".join(lost) if lost else "none") + ".") in card
+            seen.add(name)
+    assert seen == {m["name"] for m in INDEX}
+    lead = cards.amplitude_of("paper-05ms-lstm-lead")
+    assert lead[2] == ["a = 10 at nu 4.3"]  # docs/results/robustness.md, "Amplitude"
+
+
 def test_pretrained_kernel_operator_reproduces_table1():
     """The committed kernel operator, in the one checkpoint format, loads and gives its rows of
     the committed Table 1 (its gains feed the exact float64 law: tight tolerances)."""
