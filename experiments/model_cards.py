@@ -15,7 +15,7 @@ import rdjax  # noqa: F401
 from rdjax.cli.common import run_experiment
 from rdjax.cli.reproduce import recipe_names
 from rdjax.eval.metrics import stabilised
-from rdjax.eval.robustness import Row, amplitude_errors
+from rdjax.eval.robustness import AMPLITUDE, Row, amplitude_errors
 from rdjax.io import atomic_write_json, atomic_write_text
 from rdjax.models.checkpoint import model_role
 from rdjax.models.controller import load_neural_controller
@@ -192,7 +192,7 @@ def amplitude_of(name: str) -> tuple[str, dict, list[str]] | None:
         worst = amplitude_errors(mine).get(role)
         if worst:
             lost = [f"a = {r.param:g} at nu {r.nu:g}" for r in mine
-                    if r.scenario.startswith("amplitude") and not stabilised(r.l2T)]
+                    if r.scenario.startswith(AMPLITUDE) and not stabilised(r.l2T)]
             return fname, worst, lost
     return None
 

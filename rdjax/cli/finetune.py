@@ -143,13 +143,8 @@ def _training_cases(fc, tr, d):
             raise UserError(f"--nu-range {lo:g} {hi:g} leaves {int(keep.sum())} training "
                             f"cases, fewer than --batch {fc.batch}")
         lam_t, u0_t = lam_t[keep], u0_t[keep]
-    if fc.single_mode:
-        lam_1, u0_1 = single_mode_cases(lam_t, u0_t, fc.single_mode,
-                                        decay=d.ic_decay, seed=fc.seed)
-        lam_t, u0_t = np.concatenate([lam_t, lam_1]), np.concatenate([u0_t, u0_1])
-    if fc.scale_max > 1:
-        lam_s, u0_s = scaled_cases(lam_t, u0_t, fc.scale_max, seed=fc.seed)
-        lam_t, u0_t = np.concatenate([lam_t, lam_s]), np.concatenate([u0_t, u0_s])
+    lam_t, u0_t = _with_extra_cases(lam_t, u0_t, fc.single_mode, fc.scale_max,
+                                    decay=d.ic_decay, seed=fc.seed)
     if lam_t.shape[0] < fc.batch or (fc.w_sup > 0 and int(keep.sum()) < fc.batch):
         raise UserError(f"--batch {fc.batch} exceeds the {int(keep.sum())} training cases")
     return lam_t, u0_t, keep
@@ -177,14 +172,22 @@ def _validation_cases(fc, d, va):
     if n_val > n:
         raise UserError(f"--n-val must be in [1, {n}] (the validation split), got {n_val}")
     lam_v, u0_v = va.lam[:n_val], va.u0_coeffs[:n_val]
-    if fc.val_single_mode:
-        lam_1, u0_1 = single_mode_cases(lam_v, u0_v, fc.val_single_mode,
-                                        decay=d.ic_decay, seed=VAL_SEED)
-        lam_v, u0_v = np.concatenate([lam_v, lam_1]), np.concatenate([u0_v, u0_1])
-    if fc.scale_max > 1:  # the same scales as training, a fixed seed
-        lam_s, u0_s = scaled_cases(lam_v, u0_v, fc.scale_max, seed=VAL_SEED)
-        lam_v, u0_v = np.concatenate([lam_v, lam_s]), np.concatenate([u0_v, u0_s])
+    lam_v, u0_v = _with_extra_cases(lam_v, u0_v, fc.val_single_mode, fc.scale_max,
+                                    decay=d.ic_decay, seed=VAL_SEED)
     return lam_v, u0_v, n_val
+
+
+def _with_extra_cases(lams, coeffs, single_mode: float, scale_max: float, *, decay: float,
+                      seed: int):
+    """The cases plus single_mode x as many single-mode ones, then (scale_max > 1) a copy of
+    all of them at another scale of u0: the training and the validation set alike."""
+    if single_mode:
+        lam_1, c_1 = single_mode_cases(lams, coeffs, single_mode, decay=decay, seed=seed)
+        lams, coeffs = np.concatenate([lams, lam_1]), np.concatenate([coeffs, c_1])
+    if scale_max > 1:
+        lam_s, c_s = scaled_cases(lams, coeffs, scale_max, seed=seed)
+        lams, coeffs = np.concatenate([lams, lam_s]), np.concatenate([coeffs, c_s])
+    return lams, coeffs
 
 
 def _sequences(loaded, d, split, rows):
