@@ -15,7 +15,8 @@ import rdjax  # noqa: F401
 from rdjax.cli.common import run_experiment
 from rdjax.cli.reproduce import recipe_names
 from rdjax.eval.metrics import stabilised
-from rdjax.eval.robustness import AMPLITUDE, Row, amplitude_errors
+from rdjax.eval.robustness import AMPLITUDE, Row
+from rdjax.eval.robustness_report import amplitude_errors
 from rdjax.io import atomic_write_json, atomic_write_text
 from rdjax.models.checkpoint import model_role
 from rdjax.models.controller import load_neural_controller

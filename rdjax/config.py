@@ -209,6 +209,7 @@ class EvalConfig:
 
 IMIT = ("sq", "abs", "log")  # the imitation terms I(E_U) (rdjax.learn.finetune_objective)
 TAIL_REF = ("total", "bs")  # what the late state energy is measured against
+SELECT = ("objective", "median")  # what picks the kept fine-tuning checkpoint
 
 
 @dataclass(frozen=True)
@@ -250,6 +251,9 @@ class FinetuneConfig:
     #                   of the iterate itself (0: the iterate)
     val_every: int = 25
     n_val: int = 32  # validation closed loops (at most the validation split)
+    select: str = "objective"  # the checkpoint kept: the lowest validation objective, or
+    #                            ("median") the lowest validation median E_U among those that
+    #                            stabilise every validation loop (norm u(T) <= 1e-2)
     seed: int = 0
     resume_every: int = 10  # steps between resume states (a killed run continues from one)
 
@@ -285,6 +289,9 @@ class FinetuneConfig:
                             f"{self.lr_decay_scale}")
         if not 0.0 <= self.tail_from < 1.0:
             raise UserError(f"tail_from must be in [0, 1), got {self.tail_from}")
+        if self.select not in SELECT:
+            raise UserError(f"finetune.select must be one of {', '.join(SELECT)}, got "
+                            f"{self.select!r}")
         if self.tail_ref not in TAIL_REF:
             raise UserError(f"tail_ref must be one of {', '.join(TAIL_REF)}, got "
                             f"{self.tail_ref!r}")

@@ -35,7 +35,7 @@ from rdjax.learn.finetune import (
     set_first_weight,
     single_mode_cases,
 )
-from rdjax.learn.finetune_objective import make_validator, validation_summary
+from rdjax.learn.finetune_objective import make_validator, selection_score, validation_summary
 from rdjax.models.checkpoint import write_model_config
 from rdjax.models.controller import load_neural_controller
 from rdjax.models.registry import min_decay_of_rate
@@ -113,13 +113,16 @@ def cmd_finetune(args) -> None:
     except NonFiniteObjective as e:
         write(e.best_net, e.history)
         clear_resume(resume)
-        k = min(e.history, key=lambda h: h["val"])["step"]
+        k = min(e.history, key=lambda h: selection_score(h, fc.select))["step"]
         raise UserError(f"{e}; stopped, and wrote the best network so far (validation at step "
                         f"{k}) to {out}") from None
     write(net, hist)
     clear_resume(resume)
-    print(f"fine-tuned {fc.steps} steps in {sec:.0f} s; best validation objective "
-          f"{min(h['val'] for h in hist):.4g} (start {hist[0]['val']:.4g}); wrote {out}")
+    kept = min(hist, key=lambda h: selection_score(h, fc.select))
+    what = "objective" if fc.select == "objective" else "median E_U"
+    print(f"fine-tuned {fc.steps} steps in {sec:.0f} s; kept step {kept['step']}, validation "
+          f"{what} {selection_score(kept, fc.select):.4g} (start "
+          f"{selection_score(hist[0], fc.select):.4g}); wrote {out}")
 
 
 def _source(args, workdir: Path) -> Path:

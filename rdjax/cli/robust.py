@@ -13,7 +13,8 @@ from rdjax.errors import UserError
 from rdjax.eval import plots
 from rdjax.eval.cases import eval_sim
 from rdjax.eval.controllers import build_controllers
-from rdjax.eval.robustness import markdown, mismatch_study, run_study
+from rdjax.eval.robustness import mismatch_study, run_study
+from rdjax.eval.robustness_report import markdown
 from rdjax.io import atomic_write_json, atomic_write_text, staged_files
 
 MARK = "<!-- robustness -->"

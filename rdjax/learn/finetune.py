@@ -40,7 +40,8 @@ reference of each case is computed inside the same jitted step (no gradient).  M
 bounded by rematerialising each control period (``simulate_with_gains(..., remat=True)``).
 
 The output uses the training stage's orbax checkpoint format, the network with the best
-validation objective written as both its best and its latest checkpoint (the weights of the
+validation score (``finetune.select``: the objective, or the median E_U) written as both its
+best and its latest checkpoint (the weights of the
 last step are not kept), so a fine-tuned model loads like any other:
 ``rdjax simulate --controller neural --checkpoint runs/paper/models/deeponet-lstm-finetuned``.
 """
@@ -67,6 +68,7 @@ from rdjax.learn.finetune_objective import (
     make_reference,
     make_supervised_loss,
     make_validator,
+    selection_score,
     validation_summary,
 )
 from rdjax.learn.optim import for_finetuning
@@ -171,7 +173,7 @@ def scaled_cases(lams, coeffs, scale_max: float, *, seed: int = 0):
 
 class NonFiniteObjective(UserError):
     """The training objective became NaN or infinite: the run stops.  Carries the best network
-    so far (on the validation objective) and the validation history up to the stop, so that
+    so far (on the validation score) and the validation history up to the stop, so that
     the caller can keep them (``rdjax finetune`` writes them, as ``rdjax train`` keeps its last
     good checkpoint)."""
 
@@ -215,7 +217,8 @@ def finetune(
 
     Returns (best_net, history, seconds); ``on_eval(record, net)`` is called at every
     validation (record: step, train objective, val objective, val median E_U, val max l2T,
-    and with the supervised term its val median E_tf).
+    and with the supervised term its val median E_tf).  The network kept is the validated one
+    with the lowest ``selection_score`` (fc.select: the objective, or the median E_U).
 
     ``resume``: a resume state's path (rdjax.models.resume): written every
     ``fc.resume_every`` steps (weights, optimiser state, the batch RNG key, the best network
@@ -243,8 +246,8 @@ def finetune(
     ema = net  # the validated network: the iterates' moving average, or (ema = 0) the iterate
     if got is None:
         v0, aux0 = validate(net)
-        best = (float(v0), net)
         history = [{"step": 0, **validation_summary(v0, aux0)}]
+        best = (selection_score(history[-1], fc.select), net)
         s0, elapsed = 0, 0.0
         if on_eval:
             on_eval(history[-1], net)
@@ -279,8 +282,8 @@ def finetune(
             rec = {"step": s, "train": float(val), **validation_summary(v, aux),
                    "seconds": time.perf_counter() - t0}
             history.append(rec)
-            if v < best[0]:
-                best = (float(v), ema)
+            if (score := selection_score(rec, fc.select)) < best[0]:
+                best = (score, ema)
             if on_eval:
                 on_eval(rec, ema)
         if resume and s % fc.resume_every == 0 and s < fc.steps:

@@ -28,7 +28,7 @@ import numpy as np
 from rdjax.config import FinetuneConfig
 from rdjax.data.sequences import map_chunks
 from rdjax.errors import UserError
-from rdjax.eval.metrics import rel_error_sq, trapezoid
+from rdjax.eval.metrics import STABLE_TOL, rel_error_sq, trapezoid
 from rdjax.models.controller import predict
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.simulate import BACKSTEPPING, SimConfig, simulate_with_gains
@@ -165,3 +165,13 @@ def validation_summary(v, aux) -> dict:
     if "E_tf" in aux:
         rec["val_E_tf_median"] = float(np.median(aux["E_tf"]))
     return rec
+
+
+def selection_score(rec: dict, select: str) -> float:
+    """The score (lower is better) that picks the kept checkpoint from a validation record
+    (validation_summary): its objective (``select="objective"``), or its median E_U where every
+    validation loop ends stabilised, norm u(T) <= STABLE_TOL, and +inf where one does not
+    (``"median"``: the statistic the test split is judged on)."""
+    if select == "objective":
+        return float(rec["val"])
+    return float(rec["val_E_U_median"]) if rec["val_l2T_max"] <= STABLE_TOL else float("inf")

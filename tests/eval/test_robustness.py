@@ -15,14 +15,8 @@ import pytest
 from rdjax.config import EvalConfig, get_config
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases
-from rdjax.eval.robustness import (
-    NoisyController,
-    Row,
-    amplitude_errors,
-    breaks,
-    margins,
-    markdown,
-)
+from rdjax.eval.robustness import NoisyController, Row
+from rdjax.eval.robustness_report import amplitude_errors, breaks, margins, markdown
 from rdjax.numerics.families import chebyshev_lam
 from rdjax.numerics.kernels import gains
 from rdjax.numerics.propagator import Feedback

@@ -223,3 +223,37 @@ def test_a_dagger_work_folder_of_another_run_is_refused(tmp_path):
     assert log == [f"resumed from {work}: rounds finished [1]"]
     with pytest.raises(UserError, match=r"dagger.lr=0.0001, but this run has dagger.lr=0.001"):
         _open_work(work, {"dagger": {"lr": 1e-3}}, log.append)
+
+
+@pytest.mark.parametrize("select, kept", [("objective", 5), ("median", 2)])
+def test_select_keeps_the_validation_with_the_lowest_score(ft_problem, monkeypatch, select,
+                                                           kept):
+    """finetune.select: the network returned is the one validated at the step with the lowest
+    objective ("objective"), or with the lowest median E_U among the validations that end every
+    loop stabilised ("median": step 3 has the lowest median but a loop at norm u(T) 0.5)."""
+    import importlib
+
+    ft = importlib.import_module("rdjax.learn.finetune")
+    obj = importlib.import_module("rdjax.learn.finetune_objective")
+    _surrogate_objective(monkeypatch, ft, obj)
+    objective = [9.0, 8.0, 7.0, 6.0, 5.0, 1.0, 2.0, 3.0]
+    medians = [9.0, 5.0, 2.0, 1.0, 4.0, 6.0, 7.0, 8.0]
+    l2T_max = [1e-3, 1e-3, 1e-3, 0.5, 1e-3, 1e-3, 1e-3, 1e-3]
+    calls = iter(range(8))
+
+    def make_validator(ld, va, *, sim, fc, sup_val):
+        def validate(net):
+            k = next(calls)
+            e = np.array([medians[k] - 1, medians[k], medians[k] + 1])
+            return objective[k], {"E_U": e, "track": e, "tail": e,
+                                  "l2T": np.array([0.0, l2T_max[k], 0.0])}
+        return validate
+
+    monkeypatch.setattr(ft, "make_validator", make_validator)
+    ld, tr, va, sim, fc = ft_problem
+    seen = []
+    best, hist, _ = finetune(ld, tr, va, sim=sim, fc=replace(fc, select=select),
+                             on_eval=lambda rec, net: seen.append(net))
+    assert [h["val_E_U_median"] for h in hist] == medians
+    assert _same(best, seen[kept])
+    assert not _same(best, seen[5 if kept == 2 else 2])
