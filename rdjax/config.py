@@ -221,6 +221,8 @@ class FinetuneConfig:
     T: float | None = None  # horizon of the training closed loops in s (None: 1, or the data
     #                         horizon where that is shorter; truncation bounds cost and memory)
     lr: float = 3e-5  # 2e-4 destabilised the quick model within 20 steps (val x170)
+    lr_end_frac: float = 0.05  # the cosine schedule ends at this x lr (a stage's best
+    #                            validation is mostly near its end, where the step is small)
     clip_norm: float = 1.0
     w_imit: float = 1.0
     imit: str = "sq"  # I(E_U): "sq" E_U^2, "abs" E_U, "log" log10 E_U^2
@@ -262,6 +264,8 @@ class FinetuneConfig:
             _positive_int(f"finetune.{name}", getattr(self, name))
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise UserError(f"finetune.lr must be a positive number, got {self.lr!r}")
+        if not (math.isfinite(self.lr_end_frac) and 0 <= self.lr_end_frac <= 1):
+            raise UserError(f"finetune.lr_end_frac must be in [0, 1], got {self.lr_end_frac!r}")
         for name in ("w_imit", "w_track", "w_tail", "w_effort", "w_sup"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):

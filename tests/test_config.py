@@ -78,6 +78,7 @@ def test_a_field_under_its_old_name_is_read_as_the_new_one():
     (FinetuneConfig, "w_sup", -1.0, "finetune.w_sup"),
     (FinetuneConfig, "imit", "l1", "imit must be one of"),
     (FinetuneConfig, "select", "mean", "finetune.select must be one of"),
+    (FinetuneConfig, "lr_end_frac", 1.5, "finetune.lr_end_frac"),
     (FinetuneConfig, "tail_from", 1.0, "tail_from"),
     (DaggerConfig, "rounds", 0, "dagger.rounds"),
     (KernelOperatorConfig, "lr", 0.0, "kernel_op.lr"),

@@ -390,3 +390,26 @@ def test_every_blessed_lstm_decays_on_the_long_horizon_grid(name):
             assert a["l2_end"] == pytest.approx(b["l2_end"], rel=1e-5), (name, b)
     blessed = next(m["blessed"] for m in INDEX if m["name"] == name)
     assert fresh["decays_everywhere"] or not blessed, fresh["fails"]
+
+
+def test_weight_noise_moves_the_network_along_one_line_per_draw():
+    """experiments/weight_noise.py: draw d is one direction, scaled by sigma (2 sigma moves
+    every weight twice as far), another key another direction, and the normaliser is not
+    touched."""
+    import jax
+
+    perturbed = _experiment("weight_noise.py").perturbed
+    ld = load_neural_controller(PRE / "paper-05ms-lstm-lead")
+    key = jax.random.key(3)
+    one, two = (perturbed(ld.params, s, key) for s in (3e-5, 6e-5))
+    other = perturbed(ld.params, 3e-5, jax.random.key(4))
+    d1, d2, d3 = ([np.asarray(a) - np.asarray(b) for a, b in zip(
+        jax.tree.leaves(p["net"]), jax.tree.leaves(ld.params["net"]), strict=True)]
+        for p in (one, two, other))
+    flat = lambda d: np.concatenate([a.ravel() for a in d])  # noqa: E731
+    np.testing.assert_allclose(flat(d2), 2 * flat(d1), rtol=1e-2, atol=1e-6)  # float32 ulps
+    assert 0.9 * 3e-5 < np.std(flat(d1)) < 1.1 * 3e-5
+    assert abs(np.corrcoef(flat(d1), flat(d3))[0, 1]) < 0.05
+    for a, b in zip(jax.tree.leaves(one["norm"]), jax.tree.leaves(ld.params["norm"]),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -56,11 +56,11 @@ def for_training(t: TrainConfig, n_steps_epoch: int, epochs: int):
 def for_finetuning(net, fc: FinetuneConfig):
     """Fine-tuning: a linear warm-up from 0 (a fresh Adam moves every weight by ~lr from the
     first step, which destabilised an already fine-tuned paper model within 25 steps: val
-    norm u(T) 7e-5 -> 6e13), cosine to 5 % of fc.lr; the bank's log decay rates step at
+    norm u(T) 7e-5 -> 6e13), cosine to fc.lr_end_frac x fc.lr; the bank's log decay rates step at
     fc.lr_decay_scale x the rest."""
     warm = max(1, min(50, fc.steps // 10))
     sched = warmup_cosine(fc.lr, total=max(fc.steps, warm + 1), warmup=warm, init_frac=0.0,
-                          end_frac=0.05)
+                          end_frac=fc.lr_end_frac)
     return make_optimizer(sched, clip_norm=fc.clip_norm,
                           leaf_scale=decay_step_scale(net, fc.lr_decay_scale))
 

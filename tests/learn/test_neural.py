@@ -539,3 +539,26 @@ def test_eval_roles_take_only_their_kind_of_model(trained, tmp_path):
                                            f"mod={trained['deeponet-lstm']}"])
     assert found["lti"][1].kind is ModelKind.DEEPONET_LTI
     assert found["mod"][1].kind is ModelKind.DEEPONET_LSTM
+
+
+@pytest.mark.parametrize("end_frac", [0.05, 0.0])
+def test_finetuning_steps_follow_warmup_then_cosine_to_lr_end_frac(end_frac):
+    """A constant gradient makes Adam's bias-corrected step exactly the schedule's lr_t: zero at
+    step 0, lr at the end of the warm-up (steps // 10), lr_end_frac x lr at the last step and
+    halfway between at the cosine's midpoint."""
+    from rdjax.config import FinetuneConfig
+    from rdjax.learn.optim import for_finetuning
+
+    net = {"w": jnp.zeros((3,), jnp.float32)}
+    fc = FinetuneConfig(steps=200, lr=1e-3, lr_end_frac=end_frac)
+    tx = for_finetuning(net, fc)
+    opt, g, steps = tx.init(net), {"w": jnp.full((3,), 0.1, jnp.float32)}, []
+    for _ in range(fc.steps + 1):
+        u, opt = tx.update(g, opt, net)
+        steps.append(-float(u["w"][0]))
+    warm = fc.steps // 10
+    np.testing.assert_allclose(steps[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(steps[warm], fc.lr, rtol=1e-4)
+    np.testing.assert_allclose(steps[(warm + fc.steps) // 2], fc.lr * (1 + end_frac) / 2,
+                               rtol=1e-3)
+    np.testing.assert_allclose(steps[fc.steps], fc.lr * end_frac, rtol=1e-3, atol=1e-9)
