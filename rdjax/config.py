@@ -110,6 +110,11 @@ class ModelConfig:
     #                            starts at t = 0; DeepONet-LSTM: p_0 enters the cell times it);
     #                            named lti_first_weight in models stored before it applied
     #                            to the LSTM (read as first_weight)
+    homogeneous: bool = False  # DeepONet-LSTM: the cell reads p_j / s_j and the output is
+    #                            s_j Q(h_j), s_j the signed running peak of |p| (the jumps
+    #                            log(s_j / s_{j-1}) an input, the cell state rescaled with
+    #                            them): U is exactly linear in the amplitude of p, as the law
+    #                            (rdjax.models.networks.DeepONetLSTM)
 
     def __post_init__(self):
         for name in ("n_sensors", "width", "m", "d_lam", "lstm_hidden", "q_width"):

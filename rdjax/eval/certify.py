@@ -133,6 +133,9 @@ def lstm_linearisation(loaded, lam) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         raise UserError(f"{loaded.path}: the linearisation about the origin needs a "
                         f"zero-preserving LSTM (model.zero_preserving); this one has no "
                         f"equilibrium at zero")
+    if getattr(model, "homogeneous", False):
+        raise UserError(f"{loaded.path}: a homogeneous LSTM (model.homogeneous) reads p over "
+                        f"its running peak, so it has no linearisation about c = h = 0")
     nrm = loaded.params["norm"]
     H = model.lstm.hidden
     gz = np.asarray(model.lstm.const_gates(model.encode(nrm.lam(jnp.asarray(lam)))), np.float64)

@@ -95,6 +95,9 @@ class LSTMCell(nnx.Module):
     """Standard LSTM cell (gates i, f, g, o), input projection split into a constant part
     (the embedding z) and the scalar measurement p.  Forget-gate bias starts at 1.
 
+    ``jump_input``: a second scalar input r_j with its own weights (zero at the start), the
+    homogeneous DeepONet-LSTM's log scale jumps.
+
     ``zero_preserving``: the cell candidate g sees only [p, h] (no z weights, no bias), so a
     zero measurement history leaves the state at exactly zero whatever z_lam does to the
     gates i, f, o.  With the output taken as Q(h) - Q(0) the network then maps p = 0 to U = 0
@@ -102,7 +105,7 @@ class LSTMCell(nnx.Module):
     closed loop to integrate late in the horizon."""
 
     def __init__(self, d_const: int, hidden: int, *, zero_preserving: bool = False,
-                 min_decay: float = 0.0, rngs: nnx.Rngs):
+                 min_decay: float = 0.0, jump_input: bool = False, rngs: nnx.Rngs):
         H = hidden
         n_in = d_const + 1
         glorot = nnx.initializers.glorot_uniform()
@@ -119,6 +122,9 @@ class LSTMCell(nnx.Module):
         self.w_p = nnx.Param(wx[d_const])
         wh = jnp.concatenate([ortho(rngs.params(), (H, H), F32) for _ in range(4)], axis=1)
         self.w_h = nnx.Param(wh)
+        if jump_input:  # a second scalar input r (the homogeneous LSTM's scale jumps), from 0
+            self.w_r = nnx.Param(jnp.zeros((4 * H,), F32))
+        self.jump_input = jump_input
         self.hidden = H
         self.zero_preserving = zero_preserving
         # the forget gate's ceiling exp(-min_decay) (ModelConfig.lstm_min_decay): 1 is the
@@ -134,9 +140,11 @@ class LSTMCell(nnx.Module):
             gz = jnp.concatenate([gz[..., : 2 * H], zero, gz[..., 2 * H :]], axis=-1)
         return gz
 
-    def _cell(self, w_p, w_h, gz, carry, p):
+    def _cell(self, w_p, w_h, gz, carry, p, r=None):
         c, h = carry
         gates = gz + p[..., None] * w_p + h @ w_h
+        if r is not None:
+            gates = gates + r[..., None] * self.w_r[...]
         i, f, g, o = jnp.split(gates, 4, axis=-1)
         forget = jax.nn.sigmoid(f)
         if self.forget_max < 1.0:
@@ -145,8 +153,10 @@ class LSTMCell(nnx.Module):
         h = jax.nn.sigmoid(o) * jnp.tanh(c)
         return (c, h), h
 
-    def step(self, gz, carry, p):
-        return self._cell(self.w_p[...], self.w_h[...], gz, carry, jnp.asarray(p, F32))
+    def step(self, gz, carry, p, r=None):
+        """One sample p (...,) (and, with jump_input, r (...,)) -> (carry, h)."""
+        return self._cell(self.w_p[...], self.w_h[...], gz, carry, jnp.asarray(p, F32),
+                          None if r is None else jnp.asarray(r, F32))
 
     def scan(self, gz, p_seq):
         """gz (..., 4H); p_seq (..., T) -> h (..., T, H) from the zero state."""

@@ -14,6 +14,11 @@ DeepONet-LSTM::
     (c_j, h_j) = LSTM([z, w_j p_j], (c_{j-1}, h_{j-1})),  (c_{-1}, h_{-1}) = 0
     U_j = Q(h_j)                           output MLP
 
+Homogeneous (``cfg.homogeneous``): with m_j the running peak of |w_j p_j| and s_j = sign x m_j
+(the sign of the first nonzero sample), the cell reads [z, p_j / s_j, log(m_j / m_{j-1})], its
+state c is multiplied by m_{j-1} / m_j when the peak grows, and U_j = s_j Q(h_j): a history
+times a gives U times a exactly (``_rescale``), as the exact law's U is linear in u0.
+
 w_0 = ``cfg.first_weight`` (1, the paper's cell, by default) and w_j = 1 after: the first
 sample's weight, as in the DeepONet-LTI (issue #24: the loop at nu = 6.5 is most sensitive to
 the network's answer to p_0 = u0'(0), which arrives with the observer at rest).
@@ -46,13 +51,14 @@ class DeepONetLSTM(nnx.Module):
         self.encoder = DeepONetEncoder(cfg, rngs=rngs)
         self.embed = MLP(cfg.n_sensors, cfg.width, cfg.embed_depth, cfg.d_lam, rngs=rngs)
         self.lstm = LSTMCell(cfg.d_lam, cfg.lstm_hidden, zero_preserving=cfg.zero_preserving,
-                             min_decay=cfg.lstm_min_decay,
+                             min_decay=cfg.lstm_min_decay, jump_input=cfg.homogeneous,
                              rngs=rngs)
         self.q = MLP(cfg.lstm_hidden, cfg.q_width, cfg.q_depth, 1, rngs=rngs,
                      out_bias=not cfg.zero_preserving)  # a bias would cancel in Q(h) - Q(0)
         self.zero_preserving = cfg.zero_preserving
         self.precise_zero = cfg.precise_zero
         self.first_weight = float(cfg.first_weight)  # p_0 enters the cell times this
+        self.homogeneous = cfg.homogeneous  # the cell reads p / s_j, U = s_j Q(h) (_rescale)
 
     def _out(self, h):
         if self.zero_preserving and self.precise_zero:  # Q(h) - Q(0), precise (MLP.delta)
@@ -68,16 +74,30 @@ class DeepONetLSTM(nnx.Module):
 
     def init_state(self, lam):
         """Controller memory for the one-sample path: (gate constants, zero carry, weight of
-        the next sample)."""
+        the next sample), and for the homogeneous cell the running peak and its sign (0, 0)."""
         gz = self.lstm.const_gates(self.encode(lam))
         w = jnp.full(gz.shape[:-1], self.first_weight, F32)
-        return gz, self.lstm.zero_carry(gz.shape[:-1]), w
+        carry = self.lstm.zero_carry(gz.shape[:-1])
+        if self.homogeneous:
+            zero = jnp.zeros(gz.shape[:-1], F32)
+            carry = (carry, zero, zero)
+        return gz, carry, w
 
     def step(self, state, p):
         """One sample: state from ``init_state``, p (...,) -> (state, U (...,))."""
         gz, carry, w = state
-        carry, h = self.lstm.step(gz, carry, w * jnp.asarray(p, F32))
-        return (gz, carry, jnp.ones_like(w)), self._out(h)
+        carry, U = self._sample(gz, carry, w * jnp.asarray(p, F32))
+        return (gz, carry, jnp.ones_like(w)), U
+
+    def _sample(self, gz, carry, p):
+        """The cell and output on one (weighted) sample: (carry, U)."""
+        if not self.homogeneous:
+            carry, h = self.lstm.step(gz, carry, p)
+            return carry, self._out(h)
+        (c, h), peak, sign = carry
+        peak, sign, q, r, s = _rescale(peak, sign, p)
+        (c, h), h = self.lstm.step(gz, (c * jnp.exp(-r)[..., None], h), q, r)
+        return ((c, h), peak, sign), s * self._out(h)
 
     def __call__(self, lam, p):
         """Whole sequences: lam (..., n_sensors), p (..., T) -> U (..., T)."""
@@ -85,8 +105,32 @@ class DeepONetLSTM(nnx.Module):
         p = jnp.asarray(p, F32)
         if self.first_weight != 1.0:
             p = p.at[..., 0].multiply(self.first_weight)
-        hs = self.lstm.scan(gz, p)
-        return self._out(hs)
+        if not self.homogeneous:
+            return self._out(self.lstm.scan(gz, p))
+        zero = jnp.zeros(gz.shape[:-1], F32)
+        carry0 = (self.lstm.zero_carry(gz.shape[:-1]), zero, zero)
+        _, U = jax.lax.scan(lambda cr, pj: self._sample(gz, cr, pj), carry0,
+                            jnp.moveaxis(p, -1, 0))
+        return jnp.moveaxis(U, 0, -1)
+
+
+TINY = 1e-30  # the homogeneous cell's scale below which a history counts as zero
+
+
+def _rescale(peak, sign, p):
+    """The homogeneous DeepONet-LSTM's input map on one sample p (...,): the running peak
+    m_j = max(m_{j-1}, |p_j|), the sign of the first nonzero sample, the scale
+    s_j = sign max(m_j, TINY), the cell's input q_j = p_j / s_j in [-1, 1] and the log jump
+    r_j = log(m_j / m_{j-1}) (0 until a nonzero sample has been seen).  Multiplying every p by
+    a != 0 multiplies s by a and leaves q and r unchanged, so U = s Q(h) is linear in a;
+    p = 0 throughout gives sign 0 and U = 0.  Returns (peak, sign, q, r, s)."""
+    new_peak = jnp.maximum(peak, jnp.abs(p))
+    sign = jnp.where(sign == 0, jnp.sign(p), sign)
+    s = sign * jnp.maximum(new_peak, TINY)
+    q = jnp.where(sign == 0, 0.0, p / jnp.where(sign == 0, 1.0, s))
+    r = jnp.where(peak > TINY, jnp.log(jnp.maximum(new_peak, TINY) / jnp.maximum(peak, TINY)),
+                  0.0)
+    return new_peak, sign, q.astype(F32), r.astype(F32), s.astype(F32)
 
 
 class DeepONet(nnx.Module):

@@ -58,16 +58,22 @@ _CLASSES = {ModelKind.DEEPONET_LSTM: DeepONetLSTM, ModelKind.DEEPONET: DeepONet,
             ModelKind.DEEPONET_LTI: DeepONetLTI}
 
 
+def _model_class(cfg: ModelConfig, kind: ModelKind):
+    if cfg.homogeneous and kind is not ModelKind.DEEPONET_LSTM:
+        raise UserError(f"model.homogeneous applies to a deeponet-lstm model, not {kind.value}")
+    return _CLASSES[kind]
+
+
 def build_model(cfg: ModelConfig, kind: ModelKind | str, *, key: jax.Array) -> nnx.Module:
     """A freshly initialised model (float32 parameters) from an explicit PRNG key."""
     kind = model_kind(kind)
-    return _CLASSES[kind](cfg, rngs=nnx.Rngs(params=key))
+    return _model_class(cfg, kind)(cfg, rngs=nnx.Rngs(params=key))
 
 
 @functools.lru_cache(maxsize=32)
 def _jitted_init(cfg: ModelConfig, kind: ModelKind):
-    return jax.jit(lambda key: nnx.split(_CLASSES[kind](cfg, rngs=nnx.Rngs(params=key)),
-                                         nnx.Param)[1])
+    cls = _model_class(cfg, kind)
+    return jax.jit(lambda key: nnx.split(cls(cfg, rngs=nnx.Rngs(params=key)), nnx.Param)[1])
 
 
 def init_params(cfg: ModelConfig, kind: ModelKind | str, *, key: jax.Array) -> Split:

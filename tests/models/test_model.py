@@ -18,12 +18,13 @@ from rdjax.models.registry import ModelKind, build_model, model_kind, param_coun
 SMALL = ModelConfig(n_sensors=11, width=12, depth=2, m=6, embed_depth=1, d_lam=5,
                     lstm_hidden=7, q_width=9, q_depth=1, zero_preserving=False)
 ZP = ModelConfig(**{**SMALL.__dict__, "zero_preserving": True})
+HOM = ModelConfig(**{**ZP.__dict__, "homogeneous": True})
 # the presets' zero-preserving form in the default tier, the paper's unconstrained one in slow
 VARIANTS = [
     pytest.param(k, c, id=f"{k.value}{'-zp' if c.zero_preserving else ''}",
                  marks=() if c.zero_preserving else pytest.mark.slow)
     for k in ModelKind for c in (SMALL, ZP)
-]
+] + [pytest.param(ModelKind.DEEPONET_LSTM, HOM, id="deeponet-lstm-homogeneous")]
 
 
 def _inputs(B=3, T=17, n_s=11, seed=0):
@@ -315,3 +316,42 @@ def test_the_forget_ceiling_bounds_the_lstms_memory_and_1_is_the_paper_cell():
     np.testing.assert_allclose(np.asarray(c1), np.exp(-0.05), rtol=1e-6)
     with pytest.raises(UserError, match="lstm_min_decay"):
         ModelConfig(lstm_min_decay=1.5)
+
+
+def _both_paths(m, lam, p):
+    """U over whole sequences and sample by sample (the closed loop's path)."""
+    state, outs = m.init_state(lam), []
+    for j in range(p.shape[1]):
+        state, u = m.step(state, p[:, j])
+        outs.append(np.asarray(u))
+    return np.asarray(m(lam, p)), np.stack(outs, axis=1)
+
+
+def test_homogeneous_lstm_is_linear_in_the_amplitude_of_p():
+    """model.homogeneous: a history times a gives U times a on both paths, for a from 1e-3 to
+    1e3 and negative a, where the same cell without it is far from linear; a zero history
+    gives U = 0 and the first sample's weight still applies; other kinds refuse the field."""
+    lam, p = _inputs(B=3, T=30, seed=7)
+    p[:, 5] *= 4.0  # the running peak jumps inside the horizon
+    for cfg, linear in ((HOM, True), (ZP, False)):
+        m = build_model(cfg, ModelKind.DEEPONET_LSTM, key=jax.random.key(8))
+        U_seq, U_step = _both_paths(m, lam, p)
+        for a in (1e-3, 0.1, 10.0, 1e3, -2.5):
+            Ua_seq, Ua_step = _both_paths(m, lam, a * p)
+            dev = np.max(np.abs(Ua_seq - a * U_seq)) / np.max(np.abs(a * U_seq))
+            if linear:
+                assert dev < 1e-5, (a, dev)
+                np.testing.assert_allclose(Ua_step, a * U_step, rtol=1e-4,
+                                           atol=1e-5 * np.max(np.abs(a * U_step)))
+            else:
+                assert dev > 1e-2, (a, dev)
+    m = build_model(HOM, ModelKind.DEEPONET_LSTM, key=jax.random.key(8))
+    np.testing.assert_array_equal(np.asarray(m(lam, np.zeros_like(p))), 0.0)
+    w = build_model(ModelConfig(**{**HOM.__dict__, "first_weight": 0.5}),
+                    ModelKind.DEEPONET_LSTM, key=jax.random.key(8))
+    p_half = p.copy()
+    p_half[:, 0] *= 0.5
+    np.testing.assert_allclose(np.asarray(w(lam, p)), np.asarray(m(lam, p_half)), rtol=1e-6,
+                               atol=1e-7)
+    with pytest.raises(UserError, match="model.homogeneous applies to a deeponet-lstm"):
+        build_model(HOM, ModelKind.DEEPONET_LTI, key=jax.random.key(0))
