@@ -96,7 +96,8 @@ class LSTMCell(nnx.Module):
     (the embedding z) and the scalar measurement p.  Forget-gate bias starts at 1.
 
     ``jump_input``: a second scalar input r_j with its own weights (zero at the start), the
-    homogeneous DeepONet-LSTM's log scale jumps.
+    homogeneous DeepONet-LSTM's log scale jumps; the cell state c is multiplied by exp(-r_j)
+    before sample j, so that it stays in the units of the current scale.
 
     ``zero_preserving``: the cell candidate g sees only [p, h] (no z weights, no bias), so a
     zero measurement history leaves the state at exactly zero whatever z_lam does to the
@@ -144,6 +145,7 @@ class LSTMCell(nnx.Module):
         c, h = carry
         gates = gz + p[..., None] * w_p + h @ w_h
         if r is not None:
+            c = c * jnp.exp(-r)[..., None]
             gates = gates + r[..., None] * self.w_r[...]
         i, f, g, o = jnp.split(gates, 4, axis=-1)
         forget = jax.nn.sigmoid(f)
@@ -158,12 +160,18 @@ class LSTMCell(nnx.Module):
         return self._cell(self.w_p[...], self.w_h[...], gz, carry, jnp.asarray(p, F32),
                           None if r is None else jnp.asarray(r, F32))
 
-    def scan(self, gz, p_seq):
-        """gz (..., 4H); p_seq (..., T) -> h (..., T, H) from the zero state."""
+    def scan(self, gz, p_seq, r_seq=None):
+        """gz (..., 4H); p_seq (..., T) (and, with jump_input, r_seq (..., T)) -> h (..., T, H)
+        from the zero state."""
         w_p, w_h = self.w_p[...], self.w_h[...]
         carry0 = self.zero_carry(gz.shape[:-1])
         ps = jnp.moveaxis(jnp.asarray(p_seq, F32), -1, 0)
-        _, hs = jax.lax.scan(lambda cr, p: self._cell(w_p, w_h, gz, cr, p), carry0, ps)
+        if r_seq is None:
+            _, hs = jax.lax.scan(lambda cr, p: self._cell(w_p, w_h, gz, cr, p), carry0, ps)
+        else:
+            rs = jnp.moveaxis(jnp.asarray(r_seq, F32), -1, 0)
+            _, hs = jax.lax.scan(lambda cr, pr: self._cell(w_p, w_h, gz, cr, *pr), carry0,
+                                 (ps, rs))
         return jnp.moveaxis(hs, 0, -2)
 
     def zero_carry(self, batch_shape=()):

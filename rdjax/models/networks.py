@@ -94,10 +94,10 @@ class DeepONetLSTM(nnx.Module):
         if not self.homogeneous:
             carry, h = self.lstm.step(gz, carry, p)
             return carry, self._out(h)
-        (c, h), peak, sign = carry
+        ch, peak, sign = carry
         peak, sign, q, r, s = _rescale(peak, sign, p)
-        (c, h), h = self.lstm.step(gz, (c * jnp.exp(-r)[..., None], h), q, r)
-        return ((c, h), peak, sign), s * self._out(h)
+        ch, h = self.lstm.step(gz, ch, q, r)
+        return (ch, peak, sign), s * self._out(h)
 
     def __call__(self, lam, p):
         """Whole sequences: lam (..., n_sensors), p (..., T) -> U (..., T)."""
@@ -107,11 +107,8 @@ class DeepONetLSTM(nnx.Module):
             p = p.at[..., 0].multiply(self.first_weight)
         if not self.homogeneous:
             return self._out(self.lstm.scan(gz, p))
-        zero = jnp.zeros(gz.shape[:-1], F32)
-        carry0 = (self.lstm.zero_carry(gz.shape[:-1]), zero, zero)
-        _, U = jax.lax.scan(lambda cr, pj: self._sample(gz, cr, pj), carry0,
-                            jnp.moveaxis(p, -1, 0))
-        return jnp.moveaxis(U, 0, -1)
+        q, r, s = _rescale_seq(p)  # the scales of the whole history at once (cummax)
+        return s * self._out(self.lstm.scan(gz, q, r))
 
 
 TINY = 1e-30  # the homogeneous cell's scale below which a history counts as zero
@@ -131,6 +128,19 @@ def _rescale(peak, sign, p):
     r = jnp.where(peak > TINY, jnp.log(jnp.maximum(new_peak, TINY) / jnp.maximum(peak, TINY)),
                   0.0)
     return new_peak, sign, q.astype(F32), r.astype(F32), s.astype(F32)
+
+
+def _rescale_seq(p):
+    """``_rescale`` over a whole history p (..., T) at once: (q, r, s), each (..., T)."""
+    peak = jax.lax.cummax(jnp.abs(p), axis=p.ndim - 1)
+    prev = jnp.concatenate([jnp.zeros_like(peak[..., :1]), peak[..., :-1]], axis=-1)
+    seen = peak > 0  # a nonzero sample at or before j
+    first = jnp.argmax(p != 0, axis=-1)[..., None]  # the first nonzero sample (0 if none)
+    sign = jnp.where(seen, jnp.sign(jnp.take_along_axis(p, first, axis=-1)), 0.0)
+    s = sign * jnp.maximum(peak, TINY)
+    q = jnp.where(sign == 0, 0.0, p / jnp.where(sign == 0, 1.0, s))
+    r = jnp.where(prev > TINY, jnp.log(jnp.maximum(peak, TINY) / jnp.maximum(prev, TINY)), 0.0)
+    return q.astype(F32), r.astype(F32), s.astype(F32)
 
 
 class DeepONet(nnx.Module):
