@@ -1,7 +1,7 @@
 """The package's layering, read from the source with ``ast`` (imports inside functions count).
 
-Layers import downward only: base (``rdjax``, ``rdjax.errors``, ``rdjax.io``, ``rdjax.config``,
-``rdjax.overrides``)
+Layers import downward only: base (``rdjax``, ``rdjax.errors``, ``rdjax.io``, ``rdjax.config``
+and its two section modules, ``rdjax.overrides``)
 < numerics < data < models < eval < env < learn < cli < bench.  ``rdjax.numerics`` (float64,
 numpy / jax) imports no flax, optax, orbax or matplotlib, and the import graph of the package
 has no cycle.  A module outside this list is an error: every module belongs to a layer."""
@@ -13,7 +13,8 @@ import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "rdjax"
 LAYERS = ("base", "numerics", "data", "models", "eval", "env", "learn", "cli", "bench")
-BASE = {"rdjax", "rdjax.errors", "rdjax.io", "rdjax.config", "rdjax.overrides"}
+BASE = {"rdjax", "rdjax.errors", "rdjax.io", "rdjax.config", "rdjax.config.sections",
+        "rdjax.config.stages", "rdjax.overrides"}
 FORBIDDEN_IN_NUMERICS = ("flax", "optax", "orbax", "matplotlib")
 
 
