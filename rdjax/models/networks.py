@@ -123,11 +123,7 @@ def _rescale(peak, sign, p):
     p = 0 throughout gives sign 0 and U = 0.  Returns (peak, sign, q, r, s)."""
     new_peak = jnp.maximum(peak, jnp.abs(p))
     sign = jnp.where(sign == 0, jnp.sign(p), sign)
-    s = sign * jnp.maximum(new_peak, TINY)
-    q = jnp.where(sign == 0, 0.0, p / jnp.where(sign == 0, 1.0, s))
-    r = jnp.where(peak > TINY, jnp.log(jnp.maximum(new_peak, TINY) / jnp.maximum(peak, TINY)),
-                  0.0)
-    return new_peak, sign, q.astype(F32), r.astype(F32), s.astype(F32)
+    return (new_peak, sign) + _scaled(p, new_peak, peak, sign)
 
 
 def _rescale_seq(p):
@@ -137,6 +133,13 @@ def _rescale_seq(p):
     seen = peak > 0  # a nonzero sample at or before j
     first = jnp.argmax(p != 0, axis=-1)[..., None]  # the first nonzero sample (0 if none)
     sign = jnp.where(seen, jnp.sign(jnp.take_along_axis(p, first, axis=-1)), 0.0)
+    return _scaled(p, peak, prev, sign)
+
+
+def _scaled(p, peak, prev, sign):
+    """(q, r, s) of samples p given the running peak m_j (``peak``), m_{j-1} (``prev``) and the
+    sign: the scale s = sign max(m_j, TINY), q = p / s (0 while sign = 0) and the log jump
+    r = log(m_j / m_{j-1}) (0 until m_{j-1} > TINY), all float32."""
     s = sign * jnp.maximum(peak, TINY)
     q = jnp.where(sign == 0, 0.0, p / jnp.where(sign == 0, 1.0, s))
     r = jnp.where(prev > TINY, jnp.log(jnp.maximum(peak, TINY) / jnp.maximum(prev, TINY)), 0.0)
