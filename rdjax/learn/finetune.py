@@ -41,8 +41,8 @@ bounded by rematerialising each control period (``simulate_with_gains(..., remat
 
 The output uses the training stage's orbax checkpoint format, the network with the best
 validation score (``finetune.select``: the objective, or the median E_U) written as both its
-best and its latest checkpoint (the weights of the
-last step are not kept), so a fine-tuned model loads like any other:
+best and its latest checkpoint (the weights of the last step are not kept), so a fine-tuned
+model loads like any other:
 ``rdjax simulate --controller neural --checkpoint runs/paper/models/deeponet-lstm-finetuned``.
 """
 
