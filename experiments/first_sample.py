@@ -27,12 +27,10 @@ import dataclasses
 from typing import Any
 
 import jax.numpy as jnp
-import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.cli.common import run_experiment, write_rows
-from rdjax.data.sampling import initial_condition, sim_config
-from rdjax.data.store import load_split
+from rdjax.cli.common import run_experiment, split_cases, spread, write_rows
+from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases, table1_cases
 from rdjax.models.controller import load_neural_controller
@@ -84,21 +82,13 @@ def first_sample_rows(ld, cs) -> list[dict]:
 
 def split_rows(ld, cs, workdir, split: str, n: int) -> list[dict]:
     """E_U median / p90 and median norm u(T) over n trajectories of a data split, per c."""
-    cfg = ld.config
-    ts = load_split(workdir, cfg, split)
-    if not 1 <= n <= len(ts.nu):
-        raise UserError(f"--n must be in 1..{len(ts.nu)} for the {split} split, got {n}")
-    idx = np.linspace(0, len(ts.nu) - 1, n).round().astype(int)
-    sim = sim_config(cfg.data)
-    u0s = initial_condition(ts.u0_coeffs[idx], ts.x)
+    lams, u0s = split_cases(workdir, ld.config, split, n)
+    sim = sim_config(ld.config.data)
     ctrls = {f"c={c:g}": (FirstScaled(ld.controller, float(c)), ld.control_every(sim.dt_sample))
              for c in cs}
-    m, _ = evaluate_cases(ts.lam[idx], u0s, cfg=sim, controllers=ctrls,
+    m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls,
                           params={k: ld.params for k in ctrls})
-    return [{"c": c, "split": split, "n": n,
-             "E_U_median": float(np.median(m[name].E_U)),
-             "E_U_p90": float(np.percentile(m[name].E_U, 90)),
-             "l2T_median": float(np.median(m[name].l2T))}
+    return [{"c": c, "split": split, "n": n, **spread(m[name])}
             for c, name in zip(cs, ctrls, strict=True)]
 
 

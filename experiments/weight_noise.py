@@ -22,12 +22,10 @@ import argparse
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import rdjax  # noqa: F401  (float64 for the numerics)
-from rdjax.cli.common import run_experiment, write_rows
-from rdjax.data.sampling import initial_condition, sim_config
-from rdjax.data.store import load_split
+from rdjax.cli.common import run_experiment, split_cases, spread, write_rows
+from rdjax.data.sampling import sim_config
 from rdjax.errors import UserError
 from rdjax.eval.cases import evaluate_cases
 from rdjax.models.controller import load_neural_controller
@@ -58,26 +56,18 @@ def perturbed(params, sigma: float, key):
 
 
 def noise_rows(ld, workdir, split: str, n: int, sigmas, draws: int, seed: int) -> list[dict]:
-    cfg = ld.config
-    ts = load_split(workdir, cfg, split)
-    if not 1 <= n <= len(ts.nu):
-        raise UserError(f"--n must be in 1..{len(ts.nu)} for the {split} split, got {n}")
+    lams, u0s = split_cases(workdir, ld.config, split, n)
     if draws < 1:
         raise UserError(f"--draws must be >= 1, got {draws}")
-    idx = np.linspace(0, len(ts.nu) - 1, n).round().astype(int)
-    sim = sim_config(cfg.data)
-    u0s = initial_condition(ts.u0_coeffs[idx], ts.x)
+    sim = sim_config(ld.config.data)
     key = jax.random.key(seed)
     runs = [(s, d) for s in sigmas for d in range(draws if s > 0 else 1)]
     names = [f"sigma={s:g}#{d}" for s, d in runs]
     params = {nm: perturbed(ld.params, s, jax.random.fold_in(key, d)) if s > 0 else ld.params
               for nm, (s, d) in zip(names, runs, strict=True)}
     ctrls = {nm: (ld.controller, ld.control_every(sim.dt_sample)) for nm in names}
-    m, _ = evaluate_cases(ts.lam[idx], u0s, cfg=sim, controllers=ctrls, params=params)
-    return [{"sigma": s, "draw": d, "split": split, "n": n,
-             "E_U_median": float(np.median(m[nm].E_U)),
-             "E_U_p90": float(np.percentile(m[nm].E_U, 90)),
-             "l2T_median": float(np.median(m[nm].l2T))}
+    m, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls, params=params)
+    return [{"sigma": s, "draw": d, "split": split, "n": n, **spread(m[nm])}
             for (s, d), nm in zip(runs, names, strict=True)]
 
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from rdjax.config import PRESETS, Config, default_workdir
-from rdjax.data.sampling import read_profiles
+from rdjax.data.sampling import initial_condition, read_profiles
+from rdjax.data.store import load_split
 from rdjax.errors import UserError
 from rdjax.io import atomic_write_json
 from rdjax.numerics.families import chebyshev_lam, sine_series
@@ -134,6 +135,23 @@ def refuse_overwrite(out: Path, overwrite: bool) -> None:
     """UserError unless ``out`` is new or --overwrite was given."""
     if Path(out).exists() and not overwrite:
         raise UserError(f"{out} exists; pass --overwrite to replace it")
+
+
+def split_cases(workdir, cfg: Config, split: str, n: int):
+    """(lam (n, nx), u0 (n, nx)) of n trajectories evenly spaced through a data split, for the
+    experiments that run a controller on part of one (``--split S --n N``)."""
+    ts = load_split(workdir, cfg, split)
+    if not 1 <= n <= len(ts.nu):
+        raise UserError(f"--n must be in 1..{len(ts.nu)} for the {split} split, got {n}")
+    idx = np.linspace(0, len(ts.nu) - 1, n).round().astype(int)
+    return ts.lam[idx], initial_condition(ts.u0_coeffs[idx], ts.x)
+
+
+def spread(m) -> dict:
+    """The median / p90 of E_U and the median norm u(T) of one controller's Metrics."""
+    return {"E_U_median": float(np.median(m.E_U)),
+            "E_U_p90": float(np.percentile(m.E_U, 90)),
+            "l2T_median": float(np.median(m.l2T))}
 
 
 def write_rows(rows: list[dict], path) -> list[dict]:

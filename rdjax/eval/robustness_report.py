@@ -10,6 +10,8 @@ import numpy as np
 from rdjax.eval.metrics import stabilised
 from rdjax.eval.robustness import AMPLITUDE, BIAS, DELAY, FD, LAM, LONG, NU, Row
 
+MISMATCH = (FD, LAM, NU, DELAY, BIAS, LONG)  # the scenarios run on a plant other than the told one
+
 
 def margins(rows: list[Row]) -> dict[str, dict]:
     """Per controller, the mismatch each survives (stabilised at every nu of the scenario):
@@ -35,7 +37,7 @@ def margins(rows: list[Row]) -> dict[str, dict]:
 
     for name in dict.fromkeys(r.controller for r in rows):
         mine = {key[1]: v for key, v in ok.items() if key[0] == name}
-        if not any(s.startswith((FD, LAM, NU, DELAY, BIAS, LONG)) for s in mine):
+        if not any(s.startswith(MISMATCH) for s in mine):
             continue
         params = lambda prefix, name=name, mine=mine: sorted({by[(name, s)][0].param for s in mine
                                         if s.startswith(prefix)})
@@ -124,8 +126,7 @@ def markdown(rows: list[Row]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         # backstepping's E_U is against itself but where it runs on a mismatched plant
-        mine = r.controller != "backstepping" or r.scenario.startswith(
-            (FD, LAM, NU, DELAY, BIAS, LONG))
+        mine = r.controller != "backstepping" or r.scenario.startswith(MISMATCH)
         lines.append(f"| {r.scenario} | {r.nu:g} | {r.ic} | {r.controller} | {f(r.l2T)} | "
                      f"{f(r.tail_max)} | {f(r.E_U) if mine else '-'} | "
                      f"{f(r.E_u) if mine else '-'} | {yes(r)} | {r.verdict or '-'} |")
