@@ -26,6 +26,7 @@ from rdjax.errors import UserError
 from rdjax.io import atomic_dir
 from rdjax.learn.finetune import (
     NonFiniteObjective,
+    average,
     blend,
     cap_forget_gate,
     finetune,
@@ -119,10 +120,11 @@ def cmd_finetune(args) -> None:
     write(net, hist)
     clear_resume(resume)
     kept = min(hist, key=lambda h: selection_score(h, fc.select))
-    what = "objective" if fc.select == "objective" else "median E_U"
+    shown = "median" if fc.select == "median" else "objective"  # "last" keeps the final step
     print(f"fine-tuned {fc.steps} steps in {sec:.0f} s; kept step {kept['step']}, validation "
-          f"{what} {selection_score(kept, fc.select):.4g} (start "
-          f"{selection_score(hist[0], fc.select):.4g}); wrote {out}")
+          f"{'median E_U' if shown == 'median' else 'objective'} "
+          f"{selection_score(kept, shown):.4g} (start {selection_score(hist[0], shown):.4g}); "
+          f"wrote {out}")
 
 
 def _source(args, workdir: Path) -> Path:
@@ -201,23 +203,25 @@ def _sequences(loaded, d, split, rows):
         d.dt_sample), **target_options(loaded.config.train))
 
 
-def cmd_blend(args) -> None:
-    cfg = config_of(args, OBJECTIVE_FLAGS)
-    workdir = workdir_of(args, cfg)
-    out = Path(args.out)
-    refuse_overwrite(out, args.overwrite)
-    if not all(0.0 <= a <= 1.0 for a in args.alphas):
-        raise UserError(f"--alphas must lie in [0, 1], got {args.alphas}")
-    a = load_neural_controller(args.a, kind="neural")
-    b = load_neural_controller(args.b, kind="neural")
-    if (a.config.model, a.stride) != (b.config.model, b.stride):
-        raise UserError(f"{args.a} and {args.b} differ in network or control period")
+def _one_lineage(paths) -> list:
+    """The models at ``paths``, loaded; refused unless they share the network, the control
+    period and the input normaliser (a supervised model and its fine-tuned descendants)."""
+    lds = [load_neural_controller(p, kind="neural") for p in paths]
+    a = lds[0]
+    for p, b in zip(paths[1:], lds[1:], strict=True):
+        if (a.config.model, a.stride) != (b.config.model, b.stride):
+            raise UserError(f"{paths[0]} and {p} differ in network or control period")
+        same_norm = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+                        zip(jax.tree.leaves(a.params["norm"]), jax.tree.leaves(b.params["norm"]),
+                            strict=True))
+        if not same_norm:
+            raise UserError(f"{paths[0]} and {p} have different input normalisers")
+    return lds
 
-    same_norm = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
-                    zip(jax.tree.leaves(a.params["norm"]), jax.tree.leaves(b.params["norm"]),
-                        strict=True))
-    if not same_norm:
-        raise UserError(f"{args.a} and {args.b} have different input normalisers")
+
+def _combination_validator(cfg, workdir: Path, a):
+    """(fc, validate): the fine-tuning validation set and objective (cfg.finetune's options)
+    for networks of ``a``'s lineage, over the data horizon."""
     d = cfg.data
     sim = sim_config(d)
     va = load_split(workdir, cfg, "val")
@@ -226,6 +230,25 @@ def cmd_blend(args) -> None:
     validate = make_validator(a, (lam_v, np.asarray(initial_condition(u0_v, sim.x))), sim=sim,
                               fc=fc, sup_val=_sequences(a, d, va, n_val)
                               if fc.w_sup > 0 else None)
+    return fc, validate
+
+
+def _write_combination(src, out: Path, net, hist, fc, info: dict) -> None:
+    with atomic_dir(out) as tmp:
+        save_finetuned(src, tmp, net, hist, fc, blend_info=info)
+        if (Path(src) / "config.json").is_file():
+            shutil.copy2(Path(src) / "config.json", tmp / "config.json")
+
+
+def cmd_blend(args) -> None:
+    cfg = config_of(args, OBJECTIVE_FLAGS)
+    workdir = workdir_of(args, cfg)
+    out = Path(args.out)
+    refuse_overwrite(out, args.overwrite)
+    if not all(0.0 <= a <= 1.0 for a in args.alphas):
+        raise UserError(f"--alphas must lie in [0, 1], got {args.alphas}")
+    a, b = _one_lineage([args.a, args.b])
+    fc, validate = _combination_validator(cfg, workdir, a)
     hist, best = [], None
     for alpha in args.alphas:
         net = blend(a.params["net"], b.params["net"], alpha)
@@ -237,14 +260,36 @@ def cmd_blend(args) -> None:
             best = (v, alpha, net)
     if best is None:
         raise UserError("no blend has a finite validation objective")
-    with atomic_dir(out) as tmp:
-        save_finetuned(args.a, tmp, best[2], hist, fc,
-                       blend_info={"a": str(args.a), "b": str(args.b), "alpha": best[1]})
-        if (Path(args.a) / "config.json").is_file():
-            shutil.copy2(Path(args.a) / "config.json", tmp / "config.json")
+    _write_combination(args.a, out, best[2], hist, fc,
+                       {"a": str(args.a), "b": str(args.b), "alpha": best[1]})
     scores = ", ".join(f"{r['alpha']:g}: {r['val']:.4g}" for r in hist)
     print(f"blend alpha = {best[1]:g} (validation objective {best[0]:.4g}; by alpha "
           f"{scores}); wrote {out}")
+
+
+def cmd_average(args) -> None:
+    cfg = config_of(args, OBJECTIVE_FLAGS)
+    workdir = workdir_of(args, cfg)
+    out = Path(args.out)
+    refuse_overwrite(out, args.overwrite)
+    if len(args.models) < 2:
+        raise UserError(f"rdjax average needs two models or more, got {len(args.models)}")
+    lds = _one_lineage(args.models)
+    fc, validate = _combination_validator(cfg, workdir, lds[0])
+    net = average([ld.params["net"] for ld in lds])
+    hist = []
+    for name, n in [*zip(args.models, (ld.params["net"] for ld in lds), strict=True),
+                    ("average", net)]:
+        v, aux = validate(n)
+        hist.append({"model": str(name), **validation_summary(v, aux)})
+        print(json.dumps(hist[-1]), file=sys.stderr, flush=True)
+    if not np.isfinite(hist[-1]["val"]):
+        raise UserError("the average has no finite validation objective; nothing written")
+    _write_combination(args.models[0], out, net, hist, fc,
+                       {"average": [str(m) for m in args.models]})
+    inputs = ", ".join(f"{r['val']:.4g}" for r in hist[:-1])
+    print(f"average of {len(lds)} models: validation objective {hist[-1]['val']:.4g}, median "
+          f"E_U {hist[-1]['val_E_U_median']:.4g} (the inputs: {inputs}); wrote {out}")
 
 
 def _add_objective_args(p) -> None:
@@ -375,3 +420,22 @@ def register(subparsers) -> None:
     _add_objective_args(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_blend)
+
+    p = subparsers.add_parser(
+        "average",
+        help="the uniform weight average of models of one lineage (fine-tuning cycle ends)",
+        description=(
+            "Networks of one lineage (same architecture, normaliser and control period), "
+            "e.g. the ends of fine-tuning cycles run with --set finetune.select=last "
+            "--set finetune.lr_end_frac=0, each from the one before (stochastic weight "
+            "averaging): write their leaf-by-leaf mean as an rdjax model directory, with "
+            "every input's and the average's validation record (the same options as rdjax "
+            "finetune) in blend_history.jsonl. The first model gives the metadata."
+        ),
+    )
+    add_run_args(p)
+    p.add_argument("models", nargs="+", help="model directories (two or more)")
+    p.add_argument("--out", required=True, help="output model directory")
+    _add_objective_args(p)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=cmd_average)

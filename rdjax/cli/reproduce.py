@@ -17,6 +17,10 @@ again too.  At the
 end the evaluation's Table 1 and test split are checked against the recipe's targets and set
 beside the committed model's card (``pretrained/index.json``).
 
+A recipe with ``extends = "BASE"`` is BASE's stages but its evaluation, then its own (the
+preset and [tiny] BASE's unless it sets them): it continues a workdir where BASE has run,
+whose finished stages count as its own.
+
 ``--tiny`` runs the same stages on the ``tiny`` config with the recipe's ``[tiny]`` settings
 (a few epochs and steps): the check that the recipe runs, in the test suite.
 """
@@ -65,6 +69,7 @@ class Recipe:
     stages: tuple[Stage, ...]
     targets: dict
     tiny_sets: tuple[str, ...]
+    extends: tuple[str, ...] = ()  # the recipes it continues, nearest first
 
 
 def recipe_names() -> list[str]:
@@ -86,12 +91,33 @@ def _sets(table: dict) -> list[str]:
     return [f"{sec}.{k}={_text(v)}" for sec, fields in table.items() for k, v in fields.items()]
 
 
+def _read_toml(name: str, seen: tuple[str, ...] = ()) -> tuple[dict, tuple[str, ...]]:
+    """A recipe's table with ``extends = "BASE"`` resolved: BASE's stages but its
+    evaluation, then its own; the preset and the [tiny] settings BASE's where it sets none.
+    Returns (table, the recipes it extends, nearest first)."""
+    if name not in recipe_names():
+        what = f"recipe {seen[-1]} extends" if seen else "no recipe"
+        raise UserError(f"{what} {name!r}; recipes: {', '.join(recipe_names())}")
+    if name in seen:
+        raise UserError(f"recipe {name} extends itself (through {' -> '.join(seen)})")
+    d = tomllib.loads(resources.files(RECIPES).joinpath(f"{name}.toml").read_text())
+    if "extends" not in d:
+        return d, ()
+    base, chain = _read_toml(d["extends"], (*seen, name))
+    own = d.get("stage", [])
+    stages = [s for s in base["stage"] if shlex.split(s["run"])[:1] != ["eval"]] + own
+    for key in ("config", "tiny"):
+        if key not in d and key in base:
+            d[key] = base[key]
+    return {**d, "stage": stages}, (d["extends"], *chain)
+
+
 def load_recipe(name: str, workdir: Path) -> Recipe:
     """The recipe ``name`` with its ``{stage}`` placeholders pointing into ``workdir``."""
-    if name not in recipe_names():
-        raise UserError(f"no recipe {name!r}; recipes: {', '.join(recipe_names())}")
-    d = tomllib.loads(resources.files(RECIPES).joinpath(f"{name}.toml").read_text())
+    d, extends = _read_toml(name)
     names = [s["name"] for s in d["stage"]]
+    if len(set(names)) != len(names):
+        raise UserError(f"recipe {name}: stage names repeat ({', '.join(names)})")
     where = {n: str(workdir if n == "data" else workdir / n) for n in names}
     data_stages = {s["name"] for s in d["stage"] if shlex.split(s["run"])[:1] == ["data"]}
     stages = []
@@ -105,13 +131,19 @@ def load_recipe(name: str, workdir: Path) -> Recipe:
         stages.append(Stage(s["name"], tuple(argv), config=s.get("config"), data=data))
     return Recipe(name=name, about=d["about"], config=d["config"],
                   result=d["result"].format(**where), stages=tuple(stages),
-                  targets=d.get("targets", {}), tiny_sets=tuple(_sets(d.get("tiny", {}))))
+                  targets=d.get("targets", {}), tiny_sets=tuple(_sets(d.get("tiny", {}))),
+                  extends=extends)
 
 
-def _read_state(path: Path, key: dict) -> dict:
+def _read_state(path: Path, key: dict, bases: tuple[str, ...] = ()) -> dict:
+    """The run's record in ``path`` (empty where there is none); refused unless it is a run of
+    the same recipe and preset, or of a recipe in ``bases`` (which this one continues: its
+    finished stages count, and the record becomes this recipe's)."""
     if not path.is_file():
         return {**key, "stages": {}}
     st = json.loads(path.read_text())
+    if st.get("recipe") in bases:
+        st["recipe"] = key["recipe"]
     for k, v in key.items():
         if st.get(k) != v:
             raise UserError(f"{path.parent} holds a reproduce run with {k}={st.get(k)!r}, not "
@@ -139,7 +171,7 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
     sets = list(rec.tiny_sets) if tiny else []
     workdir.mkdir(parents=True, exist_ok=True)
     state_path = workdir / STATE
-    state = _read_state(state_path, {"recipe": rec.name, "config": config})
+    state = _read_state(state_path, {"recipe": rec.name, "config": config}, rec.extends)
     ran = False  # once a stage runs, every later one runs again too (it reads its outputs)
     for i, stage in enumerate(rec.stages, 1):
         wd = workdir if stage.name == "data" else workdir / stage.name

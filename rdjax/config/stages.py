@@ -12,7 +12,7 @@ from rdjax.errors import UserError
 
 IMIT = ("sq", "abs", "log")  # the imitation terms I(E_U) (rdjax.learn.finetune_objective)
 TAIL_REF = ("total", "bs")  # what the late state energy is measured against
-SELECT = ("objective", "median")  # what picks the kept fine-tuning checkpoint
+SELECT = ("objective", "median", "last")  # what picks the kept fine-tuning checkpoint
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,9 @@ class FinetuneConfig:
     n_val: int = 32  # validation closed loops (at most the validation split)
     select: str = "objective"  # the checkpoint kept: the lowest validation objective, or
     #                            ("median") the lowest validation median E_U among those that
-    #                            stabilise every validation loop (norm u(T) <= 1e-2)
+    #                            stabilise every validation loop (norm u(T) <= 1e-2), or
+    #                            ("last") the final step's (the end of an anneal cycle, for
+    #                            an average of cycle ends: rdjax average)
     seed: int = 0
     resume_every: int = 10  # steps between resume states (a killed run continues from one)
 

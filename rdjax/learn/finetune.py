@@ -191,6 +191,16 @@ def blend(net_a, net_b, alpha: float):
     return jax.tree.map(lambda x, y: ((1 - alpha) * x + alpha * y).astype(x.dtype), net_a, net_b)
 
 
+def average(nets):
+    """The uniform average of networks of one structure, leaf by leaf in the leaves' dtype
+    (an average of fine-tuning cycle ends: stochastic weight averaging)."""
+    if len(nets) < 1:
+        raise UserError("nothing to average")
+    for n in nets[1:]:
+        blend(nets[0], n, 0.0)  # refuses another structure or shape
+    return jax.tree.map(lambda *a: (sum(a[1:], a[0]) / len(a)).astype(a[0].dtype), *nets)
+
+
 def finetune(
     loaded,
     train_cases: tuple[np.ndarray, np.ndarray],

@@ -169,9 +169,12 @@ def validation_summary(v, aux) -> dict:
 
 def selection_score(rec: dict, select: str) -> float:
     """The score (lower is better) that picks the kept checkpoint from a validation record
-    (validation_summary): its objective (``select="objective"``), or its median E_U where every
+    (validation_summary): its objective (``select="objective"``), its median E_U where every
     validation loop ends stabilised, norm u(T) <= STABLE_TOL, and +inf where one does not
-    (``"median"``: the statistic the test split is judged on)."""
+    (``"median"``: the statistic the test split is judged on), or minus its step (``"last"``:
+    the final validation, whatever its score)."""
     if select == "objective":
         return float(rec["val"])
+    if select == "last":
+        return -float(rec["step"])
     return float(rec["val_E_U_median"]) if rec["val_l2T_max"] <= STABLE_TOL else float("inf")

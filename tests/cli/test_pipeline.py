@@ -150,6 +150,30 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
                                                        got)), strict=True):
         np.testing.assert_allclose(np.asarray(z), (1 - best) * np.asarray(x)
                                    + best * np.asarray(y), rtol=1e-6, atol=1e-7)
+    # finetune.select=last keeps the final step; rdjax average writes the leafwise mean of
+    # the source and that cycle end, with each input's and the average's validation record
+    last = tmp_path / "last"
+    r = rdjax("finetune", "--config", "tiny", "--workdir", wd, "--steps", "2", "--batch", "2",
+              "--T", "0.5", "--n-val", "2", "--out", last, "--from", out,
+              "--set", "finetune.select=last", "--set", "finetune.val_every=1")
+    hist_last = [json.loads(x) for x in (last / "finetune_history.jsonl").read_text().splitlines()]
+    assert [h["step"] for h in hist_last] == [0, 1, 2] and "kept step 2," in r.stdout
+    av = tmp_path / "av"
+    r = rdjax("average", "--config", "tiny", "--workdir", wd, out, last, "--n-val", "2",
+              "--out", av)
+    recs = [json.loads(line) for line in (av / "blend_history.jsonl").read_text().splitlines()]
+    assert [h["model"] for h in recs] == [str(out), str(last), "average"]
+    assert "average of 2 models" in r.stdout
+    assert recs[0]["val"] == pytest.approx(hist_last[0]["val"], rel=1e-5)  # out, validated
+    got = load_neural_controller(av, kind="neural").params["net"]
+    lastnet = load_neural_controller(last, kind="neural").params["net"]
+    for x, y, z in zip(*(jax.tree.leaves(t) for t in (ld.params["net"], lastnet, got)),
+                       strict=True):
+        np.testing.assert_allclose(np.asarray(z), (np.asarray(x) + np.asarray(y)) / 2,
+                                   rtol=1e-6, atol=1e-7)
+    r = rdjax("average", "--config", "tiny", "--workdir", wd, out, "--out", tmp_path / "bad",
+              check=False)
+    assert r.returncode == 2 and "two models or more" in r.stderr
     r = rdjax("blend", "--config", "tiny", "--workdir", wd, "--a", out, "--b", out,
               "--alphas", "1.5", "--out", tmp_path / "bad", check=False)
     assert r.returncode == 2 and "--alphas must lie in [0, 1]" in r.stderr

@@ -142,6 +142,47 @@ def test_a_stage_runs_under_its_own_preset_on_its_own_data(tmp_path):
         _load_from(bad / "bad.toml", tmp_path)
 
 
+def test_a_recipe_that_extends_another_continues_its_run(tmp_path):
+    """extends = "base": base's stages but its eval, then the recipe's own, under base's
+    preset; a workdir where base has run is continued (its stages done), and a cycle of
+    extends or a missing base is refused in one line."""
+    from rdjax.cli.reproduce import run_recipe
+    from rdjax.errors import UserError
+
+    d = tmp_path / "recipes"
+    d.mkdir()
+    (d / "base.toml").write_text(
+        'about = "b"\nconfig = "paper"\nresult = "{ft}/model"\n'
+        '[[stage]]\nname = "data"\nrun = "data"\n'
+        '[[stage]]\nname = "ft"\nrun = "train"\n'
+        '[[stage]]\nname = "eval"\nrun = "eval --checkpoint finetuned={ft}/model"\n'
+        '[tiny]\ntrain = {epochs = 1}\n')
+    (d / "child.toml").write_text(
+        'about = "c"\nextends = "base"\nresult = "{avg}/model"\n'
+        '[[stage]]\nname = "avg"\nrun = "average {ft}/model {ft}/model --out {avg}/model"\n'
+        '[[stage]]\nname = "eval"\nrun = "eval --checkpoint finetuned={avg}/model"\n')
+    wd = tmp_path / "wd"
+    base, child = _load_from(d / "base.toml", wd), _load_from(d / "child.toml", wd)
+    assert [s.name for s in child.stages] == ["data", "ft", "avg", "eval"]
+    assert child.stages[-1].argv[-1] == f"finetuned={wd / 'avg'}/model"
+    assert (child.config, child.tiny_sets, child.extends) == ("paper", ("train.epochs=1",),
+                                                              ("base",))
+    (wd / "data").mkdir(parents=True)
+    ran = []
+    run_recipe(base, wd, tiny=False, run=lambda a: ran.append(a[0]) or 0, log=lambda s: None)
+    assert ran == ["data", "train", "eval"]
+    ran.clear()
+    run_recipe(child, wd, tiny=False, run=lambda a: ran.append(a[0]) or 0, log=lambda s: None)
+    assert ran == ["average", "eval"]
+    assert json.loads((wd / "reproduce.json").read_text())["recipe"] == "child"
+    (d / "base.toml").write_text('extends = "child"\n' + (d / "base.toml").read_text())
+    with pytest.raises(UserError, match="extends itself"):
+        _load_from(d / "child.toml", wd)
+    (d / "base.toml").unlink()
+    with pytest.raises(UserError, match="recipe child extends 'base'"):
+        _load_from(d / "child.toml", wd)
+
+
 def _load_from(path, workdir):
     """load_recipe on a recipe file outside the package (its name checked against it)."""
     from unittest import mock

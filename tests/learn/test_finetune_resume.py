@@ -225,12 +225,13 @@ def test_a_dagger_work_folder_of_another_run_is_refused(tmp_path):
         _open_work(work, {"dagger": {"lr": 1e-3}}, log.append)
 
 
-@pytest.mark.parametrize("select, kept", [("objective", 5), ("median", 2)])
+@pytest.mark.parametrize("select, kept", [("objective", 5), ("median", 2), ("last", 7)])
 def test_select_keeps_the_validation_with_the_lowest_score(ft_problem, monkeypatch, select,
                                                            kept):
     """finetune.select: the network returned is the one validated at the step with the lowest
     objective ("objective"), or with the lowest median E_U among the validations that end every
-    loop stabilised ("median": step 3 has the lowest median but a loop at norm u(T) 0.5)."""
+    loop stabilised ("median": step 3 has the lowest median but a loop at norm u(T) 0.5), or
+    the final step's whatever its scores ("last")."""
     import importlib
 
     ft = importlib.import_module("rdjax.learn.finetune")

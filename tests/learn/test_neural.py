@@ -473,6 +473,27 @@ def test_blend_interpolates_every_weight_and_refuses_other_networks():
         blend(a, pd["net"], 0.5)
 
 
+def test_average_is_the_leafwise_mean_and_refuses_other_networks():
+    """average([a, b]) = blend(a, b, 1/2); average([a, b, c]) = (a + b + c) / 3 leaf by leaf
+    in the leaves' dtype; a network of another structure is refused."""
+    from rdjax.learn.finetune import average, blend
+
+    a, b, c = (_controller(seed=s)[1]["net"] for s in (0, 1, 2))
+    for x, y in zip(*(jax.tree.leaves(t) for t in (average([a, b]), blend(a, b, 0.5))),
+                    strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+    m = average([a, b, c])
+    for x, y, z, w in zip(*(jax.tree.leaves(t) for t in (a, b, c, m)), strict=True):
+        assert w.dtype == x.dtype
+        np.testing.assert_allclose(np.asarray(w), (np.asarray(x, np.float64) + np.asarray(y)
+                                                   + np.asarray(z)) / 3, rtol=1e-6, atol=1e-7)
+    assert not all(np.allclose(np.asarray(w), np.asarray(x))
+                   for w, x in zip(jax.tree.leaves(m), jax.tree.leaves(a), strict=True))
+    _, pd = _controller(kind=ModelKind.DEEPONET)
+    with pytest.raises(UserError, match="cannot be blended"):
+        average([a, pd["net"]])
+
+
 @pytest.mark.slow  # default-tier budget: ~20-35 s of its own
 def test_supervised_finetune_lowers_the_teacher_forced_error():
     """With the supervised term alone, the fine-tuning loop fits the recorded sequences:
