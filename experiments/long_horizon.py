@@ -40,6 +40,7 @@ GROUPS = {
                                   "lti-finetuned=paper-05ms-lti-floor-finetuned",
                                   "finetuned=paper-05ms-finetuned-sm2")),
     "paper-05ms-lstm-lead": ("paper-05ms", ("finetuned=paper-05ms-lstm-lead",)),
+    "paper-05ms-lstm-swa": ("paper-05ms", ("finetuned=paper-05ms-lstm-swa",)),
 }
 
 

@@ -36,11 +36,13 @@ TABLES = [
     ("paper-05ms", "table1-05ms-lti-lead.json", ["paper-05ms-lti-lead"]),
     ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", ["paper-05ms-lti-floor-finetuned"]),
     ("paper-05ms", "table1-05ms-lstm-lead.json", ["paper-05ms-lstm-lead"]),
+    ("paper-05ms", "table1-05ms-lstm-swa.json", ["paper-05ms-lstm-swa"]),
 ]
 # issue #24: a DeepONet-LSTM is blessed only where its loop decays on the whole long-horizon
 # grid (pretrained/long_horizon_grid.json); paper-mod and paper-05ms-finetuned-sm2 do not
 BLESSED = ("paper-mse", "paper-deeponet", "paper-finetuned", "paper-kernel-operator",
-           "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-lead")
+           "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-lead",
+           "paper-05ms-lstm-swa")
 GRID = PRE / "long_horizon_grid.json"
 # the models of the studies that left HEAD (issue #21), their tables moved to docs/results/tables/;
 # RETIRED_AT is the last commit that holds them: git checkout RETIRED_AT -- pretrained/<name>
@@ -178,6 +180,7 @@ ROBUSTNESS = {
                                       "lti-finetuned": "paper-05ms-lti-floor-finetuned",
                                       "finetuned": "paper-05ms-lstm-lead",
                                       "mod": "paper-05ms-finetuned-sm2"},
+    "robustness-mismatch-05ms-swa.json": {"finetuned": "paper-05ms-lstm-swa"},
 }
 
 

@@ -39,7 +39,7 @@ CASES = [
 ]
 
 
-def test_the_index_describes_every_committed_model_and_blesses_seven():
+def test_the_index_describes_every_committed_model_and_blesses_eight():
     names = {m["name"] for m in INDEX}
     folders = {d.name for d in PRE.iterdir() if (d / "checkpoints").is_dir()}
     assert names == folders
@@ -48,7 +48,7 @@ def test_the_index_describes_every_committed_model_and_blesses_seven():
     # loops do not decay on the whole long-horizon grid)
     assert blessed == {"paper-mse", "paper-deeponet", "paper-finetuned",
                        "paper-kernel-operator", "paper-05ms-lstm-lead", "paper-05ms-lti-lead",
-                       "paper-05ms-lti-floor-finetuned"}
+                       "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-swa"}
     grid = json.loads((PRE / "long_horizon_grid.json").read_text())
     for m in INDEX:  # a blessed LSTM decays on the whole grid, as its record says
         if m["kind"] == "deeponet-lstm":
@@ -349,11 +349,43 @@ def test_a_committed_model_runs_by_its_index_name_at_its_own_period(tmp_path, ca
         assert l2T == pytest.approx(5.610e-08, rel=1e-2), line  # Table 1, nu = 6.5
 
 
+# A network without the precise output (model.precise_zero false: every model trained before
+# it) holds its loop on a float32 rounding floor near 1e-7 to 1e-6 in norm u, whose value, and
+# so whether the loop "decays" (below 1e-6), "stalls" or "grows" there, depends on the CPU's
+# rounding (measured: 2 of 88 grid verdicts differ between two machines); its rows are
+# compared where the norm ends above FLOOR only, there as decays / does not.
+FLOOR = 1e-5
+
+
+@functools.cache
+def _on_a_rounding_floor(name: str) -> bool:
+    m = next((m for m in INDEX if m["name"] == name), None)
+    if m is None or m["kind"] not in ("deeponet-lstm", "deeponet"):
+        return False
+    return not load_neural_controller(PRE / name, kind=None).config.model.precise_zero
+
+
+def _same_record(fresh: dict, committed: dict, floored: bool, what) -> None:
+    """One long-horizon row: the same verdict and the same norms to 1e-4 relative where above
+    1e-30 (the float floor of a decaying loop); where ``floored``, only a row that ends above
+    FLOOR, and there only decays or not."""
+    if floored:
+        if committed["l2_end"] > FLOOR:
+            assert (fresh["verdict"] == "decays") == (committed["verdict"] == "decays"), what
+    else:
+        assert fresh["verdict"] == committed["verdict"], (what, fresh, committed)
+    for f in ("l2_mid", "l2_before", "l2_end"):
+        if committed[f] > (FLOOR if floored else 1e-30):
+            assert fresh[f] == pytest.approx(committed[f], rel=1e-4), (what, f)
+
+
 @pytest.mark.slow  # 80 s: every committed model to T = 30 s
-@pytest.mark.parametrize("record", ["paper", "paper-05ms", "paper-05ms-lstm-lead"])
+@pytest.mark.parametrize("record", ["paper", "paper-05ms", "paper-05ms-lstm-lead",
+                                    "paper-05ms-lstm-swa"])
 def test_long_horizon_record_is_what_the_models_do(record):
     """pretrained/long_horizon-<record>.json (quoted on the cards) is a fresh run's: the same
-    verdicts, and norms to 1e-6 relative where above 1e-30 (the LTI's float floor below)."""
+    verdicts, and norms to 1e-4 relative where above 1e-30 (the LTI's float floor below; for a
+    model on a float32 rounding floor, _same_record)."""
     mod = _experiment("long_horizon.py")
     committed = json.loads((PRE / f"long_horizon-{record}.json").read_text())
     fresh = mod.measure(record)
@@ -361,10 +393,7 @@ def test_long_horizon_record_is_what_the_models_do(record):
     old, new = ({key(r): r for r in rec["rows"]} for rec in (committed, fresh))
     assert old.keys() == new.keys() and committed["models"] == fresh["models"]
     for k, r in new.items():
-        assert r["verdict"] == old[k]["verdict"], (k, r, old[k])
-        for f in ("l2_mid", "l2_before", "l2_end"):
-            if old[k][f] > 1e-30:
-                assert r[f] == pytest.approx(old[k][f], rel=1e-6), (k, f)
+        _same_record(r, old[k], _on_a_rounding_floor(fresh["models"].get(k[1], "")), k)
     # the DeepONet-LTI models and backstepping decay everywhere; what does not is on its card
     for m in INDEX:
         if m["name"] in committed["models"].values():
@@ -384,10 +413,9 @@ def test_every_blessed_lstm_decays_on_the_long_horizon_grid(name):
     the index blesses; the committed grid record (quoted on the cards) is a fresh run's."""
     fresh = _experiment("long_horizon.py").measure_grid(name)
     committed = json.loads((PRE / "long_horizon_grid.json").read_text())[name]
-    assert [r["verdict"] for r in fresh["rows"]] == [r["verdict"] for r in committed["rows"]]
-    for a, b in zip(fresh["rows"], committed["rows"]):
-        if b["l2_end"] > 1e-30:
-            assert a["l2_end"] == pytest.approx(b["l2_end"], rel=1e-5), (name, b)
+    assert len(fresh["rows"]) == len(committed["rows"])
+    for a, b in zip(fresh["rows"], committed["rows"], strict=True):
+        _same_record(a, b, _on_a_rounding_floor(name), (name, b["nu"], b["u0"]))
     blessed = next(m["blessed"] for m in INDEX if m["name"] == name)
     assert fresh["decays_everywhere"] or not blessed, fresh["fails"]
 

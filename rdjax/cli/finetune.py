@@ -233,10 +233,15 @@ def _combination_validator(cfg, workdir: Path, a):
     return fc, validate
 
 
-def _write_combination(src, out: Path, net, hist, fc, info: dict) -> None:
+def _write_combination(src, out: Path, net, hist, fc, info: dict, changed=None) -> None:
+    """Write ``net`` as a model beside ``src``'s metadata; ``changed``: the loaded model whose
+    config it has where that is not ``src``'s (a first-sample weight set)."""
     with atomic_dir(out) as tmp:
-        save_finetuned(src, tmp, net, hist, fc, blend_info=info)
-        if (Path(src) / "config.json").is_file():
+        save_finetuned(src, tmp, net, hist, fc, blend_info=info,
+                       config=None if changed is None else changed.config)
+        if changed is not None:
+            write_model_config(tmp, changed.kind, changed.loss, changed.config)
+        elif (Path(src) / "config.json").is_file():
             shutil.copy2(Path(src) / "config.json", tmp / "config.json")
 
 
@@ -277,16 +282,20 @@ def cmd_average(args) -> None:
     lds = _one_lineage(args.models)
     fc, validate = _combination_validator(cfg, workdir, lds[0])
     net = average([ld.params["net"] for ld in lds])
+    # the average as written: with --first-weight W it reads p_0 times W (its own graph)
+    weighted = None if args.first_weight is None else set_first_weight(lds[0], args.first_weight)
+    validate_avg = validate if weighted is None else _combination_validator(
+        cfg, workdir, weighted)[1]
     hist = []
-    for name, n in [*zip(args.models, (ld.params["net"] for ld in lds), strict=True),
-                    ("average", net)]:
-        v, aux = validate(n)
+    for name, n, check in [*((m, ld.params["net"], validate) for m, ld in
+                             zip(args.models, lds, strict=True)), ("average", net, validate_avg)]:
+        v, aux = check(n)
         hist.append({"model": str(name), **validation_summary(v, aux)})
         print(json.dumps(hist[-1]), file=sys.stderr, flush=True)
     if not np.isfinite(hist[-1]["val"]):
         raise UserError("the average has no finite validation objective; nothing written")
-    _write_combination(args.models[0], out, net, hist, fc,
-                       {"average": [str(m) for m in args.models]})
+    info = {"average": [str(m) for m in args.models], "first_weight": args.first_weight}
+    _write_combination(args.models[0], out, net, hist, fc, info, changed=weighted)
     inputs = ", ".join(f"{r['val']:.4g}" for r in hist[:-1])
     print(f"average of {len(lds)} models: validation objective {hist[-1]['val']:.4g}, median "
           f"E_U {hist[-1]['val_E_U_median']:.4g} (the inputs: {inputs}); wrote {out}")
@@ -435,6 +444,10 @@ def register(subparsers) -> None:
     )
     add_run_args(p)
     p.add_argument("models", nargs="+", help="model directories (two or more)")
+    p.add_argument("--first-weight", type=float, default=None, metavar="W",
+                   help="the average reads its first sample p_0 times W (stored as its "
+                   "first_weight; choose W on the validation split with "
+                   "experiments/first_sample.py --split val)")
     p.add_argument("--out", required=True, help="output model directory")
     _add_objective_args(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
