@@ -171,6 +171,16 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
                        strict=True):
         np.testing.assert_allclose(np.asarray(z), (np.asarray(x) + np.asarray(y)) / 2,
                                    rtol=1e-6, atol=1e-7)
+    # --first-weight: the same weights, read with p_0 times W (stored in the model written)
+    avw = tmp_path / "avw"
+    rdjax("average", "--config", "tiny", "--workdir", wd, out, last, "--n-val", "2",
+          "--first-weight", "0.5", "--out", avw)
+    w = load_neural_controller(avw, kind="neural")
+    assert w.config.model.first_weight == 0.5
+    assert load_neural_controller(av, kind="neural").config.model.first_weight == \
+        ld.config.model.first_weight
+    for x, y in zip(jax.tree.leaves(w.params["net"]), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     r = rdjax("average", "--config", "tiny", "--workdir", wd, out, "--out", tmp_path / "bad",
               check=False)
     assert r.returncode == 2 and "two models or more" in r.stderr
