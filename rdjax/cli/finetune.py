@@ -16,6 +16,7 @@ from rdjax.cli.common import (
     config_of,
     float_list,
     refuse_overwrite,
+    split_cases,
     workdir_of,
 )
 from rdjax.config import IMIT, TAIL_REF, FinetuneConfig
@@ -29,6 +30,7 @@ from rdjax.learn.finetune import (
     average,
     blend,
     cap_forget_gate,
+    choose_first_weight,
     finetune,
     project_decay_floor,
     save_finetuned,
@@ -279,11 +281,27 @@ def cmd_average(args) -> None:
     refuse_overwrite(out, args.overwrite)
     if len(args.models) < 2:
         raise UserError(f"rdjax average needs two models or more, got {len(args.models)}")
+    if args.first_weight is not None and args.first_weight_search is not None:
+        raise UserError("give --first-weight or --first-weight-search, not both")
     lds = _one_lineage(args.models)
     fc, validate = _combination_validator(cfg, workdir, lds[0])
     net = average([ld.params["net"] for ld in lds])
-    # the average as written: with --first-weight W it reads p_0 times W (its own graph)
-    weighted = None if args.first_weight is None else set_first_weight(lds[0], args.first_weight)
+    w, search = args.first_weight, None
+    if args.first_weight_search is not None:
+        n_all = len(load_split(workdir, cfg, "val").nu)
+        n = n_all if args.search_n is None else args.search_n
+        if not 1 <= n <= n_all:
+            raise UserError(f"--search-n must be in 1..{n_all} (the validation split), got {n}")
+        lams, u0s = split_cases(workdir, cfg, "val", n)
+        w, search = choose_first_weight(lds[0], net, lams, u0s, sim_config(cfg.data),
+                                        args.first_weight_search)
+        for r in search:
+            print(json.dumps({"first_weight_search": r}), file=sys.stderr, flush=True)
+        print(f"first weight {w:.6g} (x {w / lds[0].config.model.first_weight:g}): the lowest "
+              f"median E_U on {n} validation loops, " + ", ".join(
+                  f"x {r['factor']:g}: {r['E_U_median']:.4g}" for r in search))
+    # the average as written: with a first weight W it reads p_0 times W (its own graph)
+    weighted = None if w is None else set_first_weight(lds[0], w)
     validate_avg = validate if weighted is None else _combination_validator(
         cfg, workdir, weighted)[1]
     hist = []
@@ -294,7 +312,8 @@ def cmd_average(args) -> None:
         print(json.dumps(hist[-1]), file=sys.stderr, flush=True)
     if not np.isfinite(hist[-1]["val"]):
         raise UserError("the average has no finite validation objective; nothing written")
-    info = {"average": [str(m) for m in args.models], "first_weight": args.first_weight}
+    info = {"average": [str(m) for m in args.models], "first_weight": w,
+            "first_weight_search": search}
     _write_combination(args.models[0], out, net, hist, fc, info, changed=weighted)
     inputs = ", ".join(f"{r['val']:.4g}" for r in hist[:-1])
     print(f"average of {len(lds)} models: validation objective {hist[-1]['val']:.4g}, median "
@@ -447,7 +466,14 @@ def register(subparsers) -> None:
     p.add_argument("--first-weight", type=float, default=None, metavar="W",
                    help="the average reads its first sample p_0 times W (stored as its "
                    "first_weight; choose W on the validation split with "
-                   "experiments/first_sample.py --split val)")
+                   "experiments/first_sample.py --split val, or use --first-weight-search)")
+    p.add_argument("--first-weight-search", type=float_list, default=None, metavar="C,C,...",
+                   help="choose the average's first-sample weight as C x the models' own: the C "
+                   "with the lowest median E_U on the validation split among those that "
+                   "stabilise every loop (the rows go to the model's record)")
+    p.add_argument("--search-n", type=int, default=None, metavar="N",
+                   help="validation loops for --first-weight-search, evenly spaced (default: "
+                   "the whole split)")
     p.add_argument("--out", required=True, help="output model directory")
     _add_objective_args(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")

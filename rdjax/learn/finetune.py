@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -122,6 +123,35 @@ def set_first_weight(loaded, w: float):
         raise UserError(f"a first-sample weight applies to a model with memory (deeponet-lstm, "
                         f"deeponet-lti), not {loaded.kind.value}")
     return _with_model(loaded, first_weight=float(w))
+
+
+def choose_first_weight(loaded, net, lams, u0s, sim: SimConfig, factors) -> tuple[float, list]:
+    """(W, rows): the first-sample weight c x (``loaded``'s own) for ``net``, c among
+    ``factors``, with the lowest median E_U over the closed loops (lams, u0s) among the c that
+    stabilise every one of them (norm u(T) <= 1e-2; where none does, among all); a row per c
+    with its median / p90 E_U and max norm u(T).  The weight is a model field
+    (model.first_weight), so each c is a graph of its own."""
+    from rdjax.eval.cases import evaluate_cases  # eval sits below learn; imported at use
+    from rdjax.eval.metrics import stabilised
+
+    if not factors or not all(math.isfinite(c) and c > 0 for c in factors):
+        raise UserError(f"the first-weight factors must be positive numbers, got {factors}")
+    w0 = loaded.config.model.first_weight
+    names = [f"c={c:g}" for c in factors]
+    ctrls, params = {}, {}
+    for nm, c in zip(names, factors, strict=True):
+        m = set_first_weight(loaded, w0 * c)
+        ctrls[nm] = (m.controller, m.control_every(sim.dt_sample))
+        params[nm] = {**loaded.params, "net": net}
+    res, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls, params=params)
+    rows = [{"factor": float(c), "first_weight": float(w0 * c),
+             "E_U_median": float(np.median(res[nm].E_U)),
+             "E_U_p90": float(np.percentile(res[nm].E_U, 90)),
+             "l2T_max": float(np.max(res[nm].l2T)),
+             "stabilises_all": bool(np.all(stabilised(res[nm].l2T)))}
+            for nm, c in zip(names, factors, strict=True)]
+    ok = [r for r in rows if r["stabilises_all"]] or rows  # (none: the lowest median of all)
+    return min(ok, key=lambda r: r["E_U_median"])["first_weight"], rows
 
 
 def _with_model(loaded, **fields):

@@ -181,6 +181,26 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
         ld.config.model.first_weight
     for x, y in zip(jax.tree.leaves(w.params["net"]), jax.tree.leaves(got), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # --first-weight-search: the factor with the lowest validation median, every row recorded
+    avs = tmp_path / "avs"
+    r = rdjax("average", "--config", "tiny", "--workdir", wd, out, last, "--n-val", "2",
+              "--first-weight-search", "1,0.5", "--search-n", "2", "--out", avs)
+    rec = read_meta(find_checkpoint_root(avs), "best")[0]["blend"]
+    rows = rec["first_weight_search"]
+    assert [x["factor"] for x in rows] == [1.0, 0.5] and f"first weight {rec['first_weight']:.6g}" \
+        in r.stdout
+    w0 = ld.config.model.first_weight
+    ok = [x for x in rows if x["stabilises_all"]] or rows
+    assert rec["first_weight"] == pytest.approx(min(ok, key=lambda x: x["E_U_median"])["factor"]
+                                                * w0)
+    assert load_neural_controller(avs, kind="neural").config.model.first_weight == \
+        pytest.approx(rec["first_weight"])
+    r = rdjax("average", "--config", "tiny", "--workdir", wd, out, last, "--first-weight", "1",
+              "--first-weight-search", "1,0.5", "--out", tmp_path / "bad", check=False)
+    assert r.returncode == 2 and "not both" in r.stderr
+    r = rdjax("average", "--config", "tiny", "--workdir", wd, out, last, "--search-n", "3",
+              "--first-weight-search", "1,0.5", "--out", tmp_path / "bad", check=False)
+    assert r.returncode == 2 and "--search-n must be in 1..2" in r.stderr
     r = rdjax("average", "--config", "tiny", "--workdir", wd, out, "--out", tmp_path / "bad",
               check=False)
     assert r.returncode == 2 and "two models or more" in r.stderr

@@ -258,3 +258,42 @@ def test_select_keeps_the_validation_with_the_lowest_score(ft_problem, monkeypat
     assert [h["val_E_U_median"] for h in hist] == medians
     assert _same(best, seen[kept])
     assert not _same(best, seen[5 if kept == 2 else 2])
+
+
+def test_choose_first_weight_takes_the_lowest_median_among_the_stabilising(ft_problem,
+                                                                          monkeypatch):
+    """choose_first_weight: one graph per factor c (model.first_weight = c x the model's own),
+    every one run on the same loops with the network given; the c with the lowest median E_U
+    among those that stabilise every loop wins (c = 0.5 has a lower median but a loop at norm
+    u(T) 0.5), and where none stabilises every loop, the lowest median of all."""
+    import importlib
+    from types import SimpleNamespace
+
+    from rdjax.learn.finetune import choose_first_weight
+
+    cases = importlib.import_module("rdjax.eval.cases")
+    ld, _, (lams, u0s), sim, _ = ft_problem
+    w0 = ld.config.model.first_weight
+    table = {"c=1": ([3.0, 2.0, 4.0], 1e-3), "c=0.9": ([2.0, 1.5, 3.0], 1e-3),
+             "c=0.5": ([1.0, 1.0, 1.0], 0.5)}
+    seen = {}
+
+    def fake(lams_, u0s_, *, cfg, controllers, params, **kw):
+        for nm, (ctrl, _every) in controllers.items():
+            seen[nm] = (ctrl, params[nm]["net"])
+        return {nm: SimpleNamespace(E_U=np.array(e), l2T=np.array([1e-6, l2, 1e-6]))
+                for nm, (e, l2) in table.items()}, None
+
+    monkeypatch.setattr(cases, "evaluate_cases", fake)
+    net = ld.params["net"]
+    w, rows = choose_first_weight(ld, net, lams, u0s, sim, [1.0, 0.9, 0.5])
+    assert w == pytest.approx(0.9 * w0)
+    assert [r["E_U_median"] for r in rows] == [3.0, 2.0, 1.0]
+    assert [r["stabilises_all"] for r in rows] == [True, True, False]
+    assert all(n is net for _, n in seen.values())  # the network given, under each graph
+    assert seen["c=0.9"][0].graphdef != seen["c=1"][0].graphdef  # another first_weight
+    table["c=1"], table["c=0.9"] = ([3.0, 2.0, 4.0], 0.5), ([2.0, 1.5, 3.0], 0.5)
+    w, _ = choose_first_weight(ld, net, lams, u0s, sim, [1.0, 0.9, 0.5])
+    assert w == pytest.approx(0.5 * w0)
+    with pytest.raises(UserError, match="positive numbers"):
+        choose_first_weight(ld, net, lams, u0s, sim, [1.0, -1.0])
