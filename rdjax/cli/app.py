@@ -24,8 +24,8 @@ from rdjax.overrides import load_config
 
 # each exposes ``register(subparsers)``, in the order of the pipeline
 _STAGE_MODULES = ("rdjax.cli.simulate", "rdjax.cli.data", "rdjax.cli.train", "rdjax.cli.eval",
-                  "rdjax.cli.finetune", "rdjax.cli.kernel_op", "rdjax.cli.robust",
-                  "rdjax.cli.dagger", "rdjax.cli.reproduce")
+                  "rdjax.cli.finetune", "rdjax.cli.combine", "rdjax.cli.kernel_op",
+                  "rdjax.cli.robust", "rdjax.cli.dagger", "rdjax.cli.reproduce")
 
 
 # the commands that write a workdir: one at a time there (rdjax.io.workdir_lock); reproduce
