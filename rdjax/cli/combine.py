@@ -60,12 +60,11 @@ def _one_lineage(paths) -> list:
     return lds
 
 
-def _combination_validator(cfg, workdir: Path, a):
+def _combination_validator(cfg, va, a):
     """(fc, validate): the fine-tuning validation set and objective (cfg.finetune's options)
-    for networks of ``a``'s lineage, over the data horizon."""
+    for networks of ``a``'s lineage, over the data horizon (``va``: the validation split)."""
     d = cfg.data
     sim = sim_config(d)
-    va = load_split(workdir, cfg, "val")
     lam_v, u0_v, n_val = validation_cases(cfg.finetune, d, va)
     fc = replace(cfg.finetune, n_val=lam_v.shape[0])
     validate = make_validator(a, (lam_v, np.asarray(initial_condition(u0_v, sim.x))), sim=sim,
@@ -94,7 +93,7 @@ def cmd_blend(args) -> None:
     if not all(0.0 <= a <= 1.0 for a in args.alphas):
         raise UserError(f"--alphas must lie in [0, 1], got {args.alphas}")
     a, b = _one_lineage([args.a, args.b])
-    fc, validate = _combination_validator(cfg, workdir, a)
+    fc, validate = _combination_validator(cfg, load_split(workdir, cfg, "val"), a)
     hist, best = [], None
     for alpha in args.alphas:
         net = blend(a.params["net"], b.params["net"], alpha)
@@ -123,11 +122,12 @@ def cmd_average(args) -> None:
     if args.first_weight is not None and args.first_weight_search is not None:
         raise UserError("give --first-weight or --first-weight-search, not both")
     lds = _one_lineage(args.models)
-    fc, validate = _combination_validator(cfg, workdir, lds[0])
+    va = load_split(workdir, cfg, "val")
+    fc, validate = _combination_validator(cfg, va, lds[0])
     net = average([ld.params["net"] for ld in lds])
     w, search = args.first_weight, None
     if args.first_weight_search is not None:
-        n_all = len(load_split(workdir, cfg, "val").nu)
+        n_all = len(va.nu)
         n = n_all if args.search_n is None else args.search_n
         if not 1 <= n <= n_all:
             raise UserError(f"--search-n must be in 1..{n_all} (the validation split), got {n}")
@@ -141,12 +141,12 @@ def cmd_average(args) -> None:
                   f"x {r['factor']:g}: {r['E_U_median']:.4g}" for r in search))
     # the average as written: with a first weight W it reads p_0 times W (its own graph)
     weighted = None if w is None else set_first_weight(lds[0], w)
-    validate_avg = validate if weighted is None else _combination_validator(
-        cfg, workdir, weighted)[1]
+    validate_avg = validate if weighted is None else _combination_validator(cfg, va, weighted)[1]
     hist = []
-    for name, n, check in [*((m, ld.params["net"], validate) for m, ld in
-                             zip(args.models, lds, strict=True)), ("average", net, validate_avg)]:
-        v, aux = check(n)
+    for name, member, check in [*((m, ld.params["net"], validate) for m, ld in
+                                  zip(args.models, lds, strict=True)),
+                                ("average", net, validate_avg)]:
+        v, aux = check(member)
         hist.append({"model": str(name), **validation_summary(v, aux)})
         print(json.dumps(hist[-1]), file=sys.stderr, flush=True)
     if not np.isfinite(hist[-1]["val"]):
