@@ -23,6 +23,12 @@ whose finished stages count as its own.
 
 ``--tiny`` runs the same stages on the ``tiny`` config with the recipe's ``[tiny]`` settings
 (a few epochs and steps): the check that the recipe runs, in the test suite.
+
+``--from STAGE=MODEL`` rebuilds only the stages after STAGE: MODEL (a model folder, or a
+committed model's index name) is copied to where they read STAGE's output, and the stages
+before it are not run, except the data stages that the later ones read.  A full recipe that
+takes hours can so be checked from a committed model of its lineage
+(``--from sm2=paper-05ms-finetuned-sm2``); the record and reproduce.md say what was taken.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import shutil
 import sys
 import time
 import tomllib
@@ -39,8 +46,13 @@ from pathlib import Path
 
 from rdjax.config import current_field
 from rdjax.errors import UserError
-from rdjax.io import atomic_write_json, atomic_write_text, workdir_lock
-from rdjax.models.checkpoint import PRETRAINED, pretrained_index
+from rdjax.io import atomic_dir, atomic_write_json, atomic_write_text, workdir_lock
+from rdjax.models.checkpoint import (
+    PRETRAINED,
+    find_checkpoint_root,
+    pretrained_index,
+    resolve_model,
+)
 
 RECIPES = "rdjax.cli.recipes"
 STATE = "reproduce.json"
@@ -164,18 +176,62 @@ def canonical(argv) -> list[str]:
     return out
 
 
-def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log) -> dict:
+def parse_from(rec: Recipe, spec: str, workdir: Path) -> tuple[str, Path, Path]:
+    """``STAGE=MODEL`` -> (stage, the model folder, where the later stages read the stage's
+    output); a one-line error for an unknown stage, a folder with no model, or a stage whose
+    output no later stage reads."""
+    name, sep, model = spec.partition("=")
+    names = [s.name for s in rec.stages]
+    if not sep or not model:
+        raise UserError(f"--from takes STAGE=MODEL, not {spec!r}")
+    if name not in names or rec.stages[names.index(name)].argv[0] in ("data", "eval"):
+        steps = [s.name for s in rec.stages if s.argv[0] not in ("data", "eval")]
+        raise UserError(f"--from {spec}: recipe {rec.name} has no training stage {name!r}; "
+                        f"its stages: {', '.join(steps)}")
+    src = resolve_model(model)
+    find_checkpoint_root(src)  # a one-line error where it holds no model
+    prefix = str(workdir / name) + os.sep
+    later = [a for s in rec.stages[names.index(name) + 1:] for a in s.argv] + [rec.result]
+    outs = {a[a.index(prefix):] for a in later if prefix in a}
+    if len(outs) != 1:
+        raise UserError(f"--from {spec}: the stages after {name} read "
+                        f"{'no output of it' if not outs else ', '.join(sorted(outs))}")
+    return name, src, Path(outs.pop())
+
+
+def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log,
+               start: tuple[str, Path, Path] | None = None) -> dict:
     """Run every unfinished stage of ``rec`` with ``run(argv) -> exit code``; return the state
-    (per stage: argv and seconds)."""
+    (per stage: argv and seconds).  ``start`` (``parse_from``): the stage whose output is
+    taken from a model instead, and the stages before it not run but the data ones read
+    after it."""
     config = "tiny" if tiny else rec.config
     sets = list(rec.tiny_sets) if tiny else []
     workdir.mkdir(parents=True, exist_ok=True)
     state_path = workdir / STATE
     state = _read_state(state_path, {"recipe": rec.name, "config": config}, rec.extends)
+    names = [s.name for s in rec.stages]
+    k = names.index(start[0]) if start else 0
+    needed = {s.data for s in rec.stages[k + 1:]}
+    state.pop("taken", None)
     ran = False  # once a stage runs, every later one runs again too (it reads its outputs)
     for i, stage in enumerate(rec.stages, 1):
         wd = workdir if stage.name == "data" else workdir / stage.name
         argv = stage.command(config if tiny else (stage.config or config), wd, sets)
+        if start and i - 1 < k and stage.name not in needed:
+            log(f"[{i}/{len(rec.stages)}] {stage.name}: not run (--from {start[0]})")
+            continue
+        if start and i - 1 == k:
+            argv = ["taken", str(start[1])]
+            state["taken"] = {"stage": stage.name, "model": str(start[1])}
+            if state["stages"].get(stage.name, {}).get("argv") != argv:
+                ran = True
+                with atomic_dir(start[2]) as tmp:
+                    shutil.copytree(start[1], tmp, dirs_exist_ok=True)
+                state["stages"][stage.name] = {"argv": argv, "seconds": 0.0}
+                atomic_write_json(state_path, state)
+            log(f"[{i}/{len(rec.stages)}] {stage.name}: taken from {start[1]} ({start[2]})")
+            continue
         before = state["stages"].get(stage.name)
         if before is not None and not ran:
             if canonical(before["argv"]) == canonical(argv):
@@ -293,11 +349,20 @@ def comparison_markdown(rec: Recipe, rows, stats, state, checks) -> str:
                   "frac_stabilised"):
             lines.append(f"| {k} | {s[k]:.3e} | {c[k]:.3e} |" if c else f"| {k} | {s[k]:.3e} | - |")
     lines += ["", "Targets:", ""] + [f"- [{'x' if ok else ' '}] {w}" for w, ok in checks]
-    total = sum(v["seconds"] for v in state["stages"].values())
+    taken = state.get("taken")
+    names = [s.name for s in rec.stages]
+    k = names.index(taken["stage"]) if taken else 0
+    needed = {s.data for s in rec.stages[k + 1:]}
+    done = {n: v for n, v in state["stages"].items()  # the stages this rebuild stands on
+            if n in names and (not taken or names.index(n) >= k or n in needed)}
+    total = sum(v["seconds"] for v in done.values())
+    if taken:
+        lines += ["", f"Rebuilt from stage {taken['stage']} on: its output taken from "
+                  f"`{taken['model']}`, the stages before it not run."]
     lines += ["", f"Stages (wall time, {total / 60:.1f} min in all):", ""]
-    done = state["stages"]  # in the recipe's order (the JSON record sorts its keys)
-    lines += [f"- {s.name}: {done[s.name]['seconds']:.0f} s: "
-              f"`rdjax {shlex.join(done[s.name]['argv'])}`" for s in rec.stages if s.name in done]
+    lines += [f"- {n}: taken from `{done[n]['argv'][1]}`" if done[n]["argv"][0] == "taken" else
+              f"- {n}: {done[n]['seconds']:.0f} s: `rdjax {shlex.join(done[n]['argv'])}`"
+              for n in names if n in done]  # in the recipe's order (the record sorts its keys)
     return "\n".join(lines) + "\n"
 
 
@@ -311,9 +376,11 @@ def cmd_reproduce(args) -> None:
     workdir = Path(args.workdir or Path("runs") / "reproduce" / (
         args.name + ("-tiny" if args.tiny else "")))
     rec = load_recipe(args.name, workdir)
+    start = parse_from(rec, args.from_stage, workdir) if args.from_stage else None
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     with workdir_lock(workdir, f"rdjax reproduce {args.name}"):
-        state = run_recipe(rec, workdir, tiny=args.tiny, run=args.run_command, log=log)
+        state = run_recipe(rec, workdir, tiny=args.tiny, run=args.run_command, log=log,
+                           start=start)
     ev = workdir / rec.stages[-1].name / "eval"
     rows = json.loads((ev / "table1.json").read_text())
     stats = json.loads((ev / "test_stats.json").read_text())
@@ -341,5 +408,8 @@ def register(subparsers) -> None:
     p.add_argument("--tiny", action="store_true",
                    help="the recipe's stages at the tiny scale (seconds to minutes): checks it "
                    "runs; the targets are reported, not required")
+    p.add_argument("--from", dest="from_stage", metavar="STAGE=MODEL", default=None,
+                   help="rebuild only the stages after STAGE, from MODEL (a model folder or a "
+                   "committed model's name) as its output; the stages before it are not run")
     p.add_argument("--list", action="store_true", help="list the recipes")
     p.set_defaults(func=cmd_reproduce)

@@ -216,3 +216,48 @@ def test_floor_config_file_is_the_recipes_floor_stage(tmp_path):
     from_recipe = apply_overrides(load_config("paper-05ms"), parse_set(sets))
     assert from_file.finetune == from_recipe.finetune
     assert from_file.finetune.steps == 1500 and from_file.name == "paper-05ms"
+
+
+def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
+    """--from sm2=MODEL: MODEL is copied to where the next stage reads sm2's output, the
+    stages before it are not run (but the data set the later ones read is), and the record
+    and reproduce.md say what was taken; a run without --from runs the taken stage again."""
+    from rdjax.cli.reproduce import comparison_markdown, parse_from, run_recipe
+    from rdjax.errors import UserError
+
+    wd = tmp_path / "wd"
+    rec = load_recipe("paper-05ms-lstm-swa", wd)
+    model = tmp_path / "m"
+    (model / "checkpoints" / "best").mkdir(parents=True)
+    (model / "config.json").write_text("{}")
+    start = parse_from(rec, f"sm2={model}", wd)
+    assert start == ("sm2", model, wd / "sm2" / "model")
+    (wd / "data").mkdir(parents=True)
+    ran = []
+    state = run_recipe(rec, wd, tiny=False, run=lambda a: ran.append(a) or 0,
+                       log=lambda s: None, start=start)
+    names = [s.name for s in rec.stages]
+    after = names[names.index("sm2") + 1:]
+    assert [a[a.index("--workdir") + 1] for a in ran] == [str(wd)] + [str(wd / n) for n in after]
+    assert (wd / "sm2" / "model" / "config.json").read_text() == "{}"
+    assert ran[1][:3] == ["finetune", "--from", str(wd / "sm2" / "model")]
+    assert state["taken"] == {"stage": "sm2", "model": str(model)}
+    rows = _rows("finetuned", {4.3: (1e-5, 5e-3, 5e-3)})
+    stats = {"finetuned": {k: 0.01 for k in ("E_U_median", "E_U_p90", "E_U_max",
+                                              "l2T_median", "l2T_max", "frac_stabilised")}}
+    text = comparison_markdown(rec, rows, stats, state, [])
+    assert f"- sm2: taken from `{model}`" in text and "- mod1ms" not in text
+    assert "- data:" in text and "- ceiling:" in text
+    # the same --from again: every stage done; without it, sm2 and all after it run again
+    ran.clear()
+    run_recipe(rec, wd, tiny=False, run=lambda a: ran.append(a) or 0, log=lambda s: None,
+               start=start)
+    assert ran == []
+    run_recipe(rec, wd, tiny=False, run=lambda a: ran.append(a[0]) or 0, log=lambda s: None)
+    assert len(ran) == len(names) - 1  # every stage but the data set
+    for bad, msg in ((f"nope={model}", "has no training stage 'nope'"),
+                     (f"eval={model}", "has no training stage 'eval'"),
+                     ("sm2", "takes STAGE=MODEL"),
+                     (f"sm2={tmp_path}", "holds no rdjax checkpoints")):
+        with pytest.raises(UserError, match=msg):
+            parse_from(rec, bad, wd)
