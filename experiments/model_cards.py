@@ -153,6 +153,13 @@ def reproduce_text(name: str) -> list[str]:
         out.append("\n".join("> " + line if line else ">" for line in body.splitlines()) + "\n")
     else:
         out.append("Not yet run to the end here: no rebuild of this model has been measured.\n")
+    for part in sorted(run.parent.glob(f"{name}-from-*.md")):  # rdjax reproduce --from STAGE=
+        text = part.read_text()
+        met = text.count("- [x]"), text.count("- [x]") + text.count("- [ ]")
+        missed = [ln[6:] for ln in text.splitlines() if ln.startswith("- [ ] ")]
+        out.append(f"Its last stages rebuilt (`{text.splitlines()[0].lstrip('# ')}`): {met[0]} "
+                   f"of {met[1]} targets met{'; missed: ' if missed else ''}{'; '.join(missed)} "
+                   f"(`docs/results/reproduce/{part.name}`).\n")
     return out
 
 
