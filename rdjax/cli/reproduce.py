@@ -190,9 +190,18 @@ def parse_from(rec: Recipe, spec: str, workdir: Path) -> tuple[str, Path, Path]:
                         f"its stages: {', '.join(steps)}")
     src = resolve_model(model)
     find_checkpoint_root(src)  # a one-line error where it holds no model
-    prefix = str(workdir / name) + os.sep
-    later = [a for s in rec.stages[names.index(name) + 1:] for a in s.argv] + [rec.result]
-    outs = {a[a.index(prefix):] for a in later if prefix in a}
+    k = names.index(name)
+    later = [a for s in rec.stages[k + 1:] for a in s.argv] + [rec.result]
+
+    def read(stage: str) -> set[str]:  # the paths of the stage's outputs that later stages read
+        prefix = str(workdir / stage) + os.sep
+        return {a[a.index(prefix):] for a in later if prefix in a}
+
+    skipped = [s.name for s in rec.stages[:k] if s.argv[0] != "data" and read(s.name)]
+    if skipped:
+        raise UserError(f"--from {spec}: the stages after {name} also read the output of "
+                        f"{', '.join(skipped)}, which would not run; take a later stage")
+    outs = read(name)
     if len(outs) != 1:
         raise UserError(f"--from {spec}: the stages after {name} read "
                         f"{'no output of it' if not outs else ', '.join(sorted(outs))}")

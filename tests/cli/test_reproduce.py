@@ -81,6 +81,28 @@ def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
     # a second run finds every stage done and only re-checks
     assert main(["reproduce", name, "--tiny", "--workdir", str(wd)]) == 0
     assert capsys.readouterr().err.count("done before") == len(rec.stages)
+    # --from the latest training stage but the last that the stages after it allow (none
+    # of them reads an earlier one's output), with the first run's model: only what follows
+    from rdjax.cli.reproduce import parse_from
+    from rdjax.errors import UserError
+
+    steps = [s.name for s in rec.stages if s.argv[0] not in ("data", "eval")][:-1]
+    for k in reversed(steps):
+        try:
+            _, _, made = parse_from(rec, f"{k}={rec.result}", wd)
+            break
+        except UserError:
+            continue
+    else:
+        return
+    wd2 = tmp_path / "from"
+    assert main(["reproduce", name, "--tiny", "--workdir", str(wd2), "--from", f"{k}={made}"]) == 0
+    err = capsys.readouterr().err
+    names = [s.name for s in rec.stages]
+    data_after = {s.data for s in rec.stages[names.index(k) + 1:]}
+    assert err.count("not run (--from") == sum(n not in data_after for n in names[:names.index(k)])
+    assert Path(load_recipe(name, wd2).result).is_dir()
+    assert "taken from" in (wd2 / "reproduce.md").read_text()
 
 
 def test_a_stage_whose_command_changed_runs_again_with_every_later_one(tmp_path):
@@ -255,7 +277,8 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
     assert ran == []
     run_recipe(rec, wd, tiny=False, run=lambda a: ran.append(a[0]) or 0, log=lambda s: None)
     assert len(ran) == len(names) - 1  # every stage but the data set
-    for bad, msg in ((f"nope={model}", "has no training stage 'nope'"),
+    for bad, msg in ((f"c4={model}", "also read the output of c1, c2, c3, which would not"),
+                     (f"nope={model}", "has no training stage 'nope'"),
                      (f"eval={model}", "has no training stage 'eval'"),
                      ("sm2", "takes STAGE=MODEL"),
                      (f"sm2={tmp_path}", "holds no rdjax checkpoints")):
