@@ -208,6 +208,15 @@ def parse_from(rec: Recipe, spec: str, workdir: Path) -> tuple[str, Path, Path]:
     return name, src, Path(outs.pop())
 
 
+def not_run(rec: Recipe, stage: str) -> set[str]:
+    """The stages a ``--from stage=...`` run leaves out: those before it, but the data stages
+    that a later one reads."""
+    names = [s.name for s in rec.stages]
+    k = names.index(stage)
+    read = {s.data for s in rec.stages[k + 1:]}
+    return {n for n in names[:k] if n not in read}
+
+
 def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log,
                start: tuple[str, Path, Path] | None = None) -> dict:
     """Run every unfinished stage of ``rec`` with ``run(argv) -> exit code``; return the state
@@ -219,18 +228,16 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log,
     workdir.mkdir(parents=True, exist_ok=True)
     state_path = workdir / STATE
     state = _read_state(state_path, {"recipe": rec.name, "config": config}, rec.extends)
-    names = [s.name for s in rec.stages]
-    k = names.index(start[0]) if start else 0
-    needed = {s.data for s in rec.stages[k + 1:]}
+    skip = not_run(rec, start[0]) if start else set()
     state.pop("taken", None)
     ran = False  # once a stage runs, every later one runs again too (it reads its outputs)
     for i, stage in enumerate(rec.stages, 1):
         wd = workdir if stage.name == "data" else workdir / stage.name
         argv = stage.command(config if tiny else (stage.config or config), wd, sets)
-        if start and i - 1 < k and stage.name not in needed:
+        if stage.name in skip:
             log(f"[{i}/{len(rec.stages)}] {stage.name}: not run (--from {start[0]})")
             continue
-        if start and i - 1 == k:
+        if start and stage.name == start[0]:
             argv = ["taken", str(start[1])]
             state["taken"] = {"stage": stage.name, "model": str(start[1])}
             if state["stages"].get(stage.name, {}).get("argv") != argv:
@@ -360,10 +367,9 @@ def comparison_markdown(rec: Recipe, rows, stats, state, checks) -> str:
     lines += ["", "Targets:", ""] + [f"- [{'x' if ok else ' '}] {w}" for w, ok in checks]
     taken = state.get("taken")
     names = [s.name for s in rec.stages]
-    k = names.index(taken["stage"]) if taken else 0
-    needed = {s.data for s in rec.stages[k + 1:]}
+    skip = not_run(rec, taken["stage"]) if taken else set()
     done = {n: v for n, v in state["stages"].items()  # the stages this rebuild stands on
-            if n in names and (not taken or names.index(n) >= k or n in needed)}
+            if n in names and n not in skip}
     total = sum(v["seconds"] for v in done.values())
     if taken:
         lines += ["", f"Rebuilt from stage {taken['stage']} on: its output taken from "

@@ -101,6 +101,7 @@ def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
     names = [s.name for s in rec.stages]
     data_after = {s.data for s in rec.stages[names.index(k) + 1:]}
     assert err.count("not run (--from") == sum(n not in data_after for n in names[:names.index(k)])
+    assert err.count(": rdjax ") == len(names) - names.index(k) - 1 + len(data_after)
     assert Path(load_recipe(name, wd2).result).is_dir()
     assert "taken from" in (wd2 / "reproduce.md").read_text()
 
