@@ -134,6 +134,14 @@ def _e(v) -> str:
     return "-" if v is None else f"{v:.3e}"
 
 
+def _targets(report: str) -> tuple[int, int, list[str]]:
+    """(met, in all, the missed ones' text) of a reproduce.md's target checklist."""
+    lines = report.splitlines()
+    missed = [ln[6:] for ln in lines if ln.startswith("- [ ] ")]
+    met = sum(ln.startswith("- [x] ") for ln in lines)
+    return met, met + len(missed), missed
+
+
 def reproduce_text(name: str) -> list[str]:
     """The card's lines on rebuilding the model from nothing: its recipe, and the measured
     run where one is committed (docs/results/reproduce/NAME.md, the run's reproduce.md)."""
@@ -145,7 +153,7 @@ def reproduce_text(name: str) -> list[str]:
     if run.is_file():
         text = run.read_text()
         total = re.search(r"Stages \(wall time, ([\d.]+) min in all", text)
-        met = text.count("- [x]"), text.count("- [x]") + text.count("- [ ]")
+        met = _targets(text)[:2]
         out.append(f"Run here to the end: {total.group(1) if total else '?'} min on the 2-core "
                    f"CPU, {met[0]} of {met[1]} targets met (`docs/results/reproduce/{name}.md`, "
                    f"the command's report):\n")
@@ -155,10 +163,9 @@ def reproduce_text(name: str) -> list[str]:
         out.append("Not yet run to the end here: no rebuild of this model has been measured.\n")
     for part in sorted(run.parent.glob(f"{name}-from-*.md")):  # rdjax reproduce --from STAGE=
         text = part.read_text()
-        met = text.count("- [x]"), text.count("- [x]") + text.count("- [ ]")
-        missed = [ln[6:] for ln in text.splitlines() if ln.startswith("- [ ] ")]
-        out.append(f"Its last stages rebuilt (`{text.splitlines()[0].lstrip('# ')}`): {met[0]} "
-                   f"of {met[1]} targets met{'; missed: ' if missed else ''}{'; '.join(missed)} "
+        met, n, missed = _targets(text)
+        out.append(f"Its last stages rebuilt (`{text.splitlines()[0].lstrip('# ')}`): {met} "
+                   f"of {n} targets met{'; missed: ' if missed else ''}{'; '.join(missed)} "
                    f"(`docs/results/reproduce/{part.name}`).\n")
     return out
 

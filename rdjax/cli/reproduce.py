@@ -197,7 +197,8 @@ def parse_from(rec: Recipe, spec: str, workdir: Path) -> tuple[str, Path, Path]:
         prefix = str(workdir / stage) + os.sep
         return {a[a.index(prefix):] for a in later if prefix in a}
 
-    skipped = [s.name for s in rec.stages[:k] if s.argv[0] != "data" and read(s.name)]
+    left_out = not_run(rec, name)
+    skipped = [n for n in names[:k] if n in left_out and read(n)]
     if skipped:
         raise UserError(f"--from {spec}: the stages after {name} also read the output of "
                         f"{', '.join(skipped)}, which would not run; take a later stage")
