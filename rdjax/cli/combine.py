@@ -1,7 +1,8 @@
-"""`rdjax blend` and `rdjax average`: one network from trained models of one lineage, the
-weight blend of two (alpha picked on validation) or the uniform average of several (the ends
-of annealed fine-tuning cycles: stochastic weight averaging), validated with the fine-tuning
-objective (rdjax.cli.finetune's options)."""
+"""`rdjax blend`, `rdjax average` and `rdjax select`: one network from trained models, the
+weight blend of two of one lineage (alpha picked on validation), the uniform average of
+several (the ends of annealed fine-tuning cycles: stochastic weight averaging), validated with
+the fine-tuning objective (rdjax.cli.finetune's options), or the one of several with the
+lowest median E_U on the validation split (e.g. the averages of successive rounds)."""
 
 from __future__ import annotations
 
@@ -31,11 +32,12 @@ from rdjax.cli.finetune import (
 from rdjax.data.sampling import initial_condition, sim_config
 from rdjax.data.store import load_split
 from rdjax.errors import UserError
-from rdjax.io import atomic_dir
+from rdjax.io import atomic_dir, atomic_write_json
 from rdjax.learn.finetune import (
     average,
     blend,
     choose_first_weight,
+    choose_model,
     save_finetuned,
     set_first_weight,
 )
@@ -127,10 +129,7 @@ def cmd_average(args) -> None:
     net = average([ld.params["net"] for ld in lds])
     w, search = args.first_weight, None
     if args.first_weight_search is not None:
-        n_all = len(va.nu)
-        n = n_all if args.search_n is None else args.search_n
-        if not 1 <= n <= n_all:
-            raise UserError(f"--search-n must be in 1..{n_all} (the validation split), got {n}")
+        n = _search_n(args, len(va.nu))
         lams, u0s = split_cases(workdir, cfg, "val", n)
         w, search = choose_first_weight(lds[0], net, lams, u0s, sim_config(cfg.data),
                                         args.first_weight_search)
@@ -157,6 +156,42 @@ def cmd_average(args) -> None:
     inputs = ", ".join(f"{r['val']:.4g}" for r in hist[:-1])
     print(f"average of {len(lds)} models: validation objective {hist[-1]['val']:.4g}, median "
           f"E_U {hist[-1]['val_E_U_median']:.4g} (the inputs: {inputs}); wrote {out}")
+
+
+def _search_n(args, n_all: int) -> int:
+    """--search-n, checked against the validation split's size (default: all of it)."""
+    n = n_all if args.search_n is None else args.search_n
+    if not 1 <= n <= n_all:
+        raise UserError(f"--search-n must be in 1..{n_all} (the validation split), got {n}")
+    return n
+
+
+def cmd_select(args) -> None:
+    cfg = config_of(args)
+    workdir = workdir_of(args, cfg)
+    out = Path(args.out)
+    refuse_overwrite(out, args.overwrite)
+    if len(args.models) < 2:
+        raise UserError(f"rdjax select needs two models or more, got {len(args.models)}")
+    if any(Path(m).resolve() == out.resolve() for m in args.models):
+        raise UserError(f"--out {out} is one of the models; write the choice elsewhere")
+    lds = [load_neural_controller(m, kind="neural") for m in args.models]
+    n = _search_n(args, len(load_split(workdir, cfg, "val").nu))
+    lams, u0s = split_cases(workdir, cfg, "val", n)
+    i, rows = choose_model(lds, lams, u0s, sim_config(cfg.data))
+    rows = [{"model": str(m), **r} for m, r in zip(args.models, rows, strict=True)]
+    for r in rows:
+        print(json.dumps({"select": r}), file=sys.stderr, flush=True)
+    with atomic_dir(out) as tmp:
+        shutil.copytree(args.models[i], tmp, dirs_exist_ok=True)
+        atomic_write_json(tmp / "selection.json",
+                          {"chosen": str(args.models[i]), "validation_loops": n,
+                           "rule": "the lowest median E_U among the models that stabilise "
+                                   "every loop (norm u(T) <= 1e-2); where none does, of all",
+                           "candidates": rows})
+    print(f"selected {args.models[i]}: median E_U {rows[i]['E_U_median']:.4g} on {n} validation "
+          "loops (" + ", ".join(f"{r['model']}: {r['E_U_median']:.4g}" for r in rows)
+          + f"); wrote {out}")
 
 
 def register(subparsers) -> None:
@@ -210,3 +245,22 @@ def register(subparsers) -> None:
     add_objective_args(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_average)
+
+    p = subparsers.add_parser(
+        "select",
+        help="the model with the lowest median E_U on the validation split, copied",
+        description=(
+            "Neural controllers (e.g. the averages of successive rounds of fine-tuning "
+            "cycles): run each on the same validation loops (the whole split, or --search-n "
+            "evenly spaced) and copy the one with the lowest median E_U among those that "
+            "stabilise every loop (norm u(T) <= 1e-2; where none does, of all) to --out, with "
+            "every candidate's row in selection.json."
+        ),
+    )
+    add_run_args(p)
+    p.add_argument("models", nargs="+", help="model directories (two or more)")
+    p.add_argument("--search-n", type=int, default=None, metavar="N",
+                   help="validation loops, evenly spaced (default: the whole split)")
+    p.add_argument("--out", required=True, help="output model directory")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=cmd_select)

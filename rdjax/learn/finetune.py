@@ -125,15 +125,30 @@ def set_first_weight(loaded, w: float):
     return _with_model(loaded, first_weight=float(w))
 
 
-def choose_first_weight(loaded, net, lams, u0s, sim: SimConfig, factors) -> tuple[float, list]:
-    """(W, rows): the first-sample weight c x (``loaded``'s own) for ``net``, c among
-    ``factors``, with the lowest median E_U over the closed loops (lams, u0s) among the c that
-    stabilise every one of them (norm u(T) <= 1e-2; where none does, among all); a row per c
-    with its median / p90 E_U and max norm u(T).  The weight is a model field
-    (model.first_weight), so each c is a graph of its own."""
+def rank_closed_loops(ctrls, params, lams, u0s, sim: SimConfig) -> tuple[dict, dict]:
+    """(rows, lowest): each controller of ``ctrls`` ({name: (controller, every)}, ``params``
+    {name: params}) run on the same closed loops (lams, u0s); a row per name with its median /
+    p90 E_U, max norm u(T) and whether it stabilises every loop (norm u(T) <= 1e-2), and the
+    name of the lowest median among those that stabilise every loop (where none does, among
+    all).  The one selection rule of ``choose_first_weight`` and ``choose_model``."""
     from rdjax.eval.cases import evaluate_cases  # eval sits below learn; imported at use
     from rdjax.eval.metrics import stabilised
 
+    res, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls, params=params)
+    rows = {nm: {"E_U_median": float(np.median(res[nm].E_U)),
+                 "E_U_p90": float(np.percentile(res[nm].E_U, 90)),
+                 "l2T_max": float(np.max(res[nm].l2T)),
+                 "stabilises_all": bool(np.all(stabilised(res[nm].l2T)))} for nm in ctrls}
+    ok = [nm for nm in rows if rows[nm]["stabilises_all"]] or list(rows)
+    return rows, min(ok, key=lambda nm: rows[nm]["E_U_median"])
+
+
+def choose_first_weight(loaded, net, lams, u0s, sim: SimConfig, factors) -> tuple[float, list]:
+    """(W, rows): the first-sample weight c x (``loaded``'s own) for ``net``, c among
+    ``factors``, with the lowest median E_U over the closed loops (lams, u0s) among the c that
+    stabilise every one of them (``rank_closed_loops``); a row per c with its median / p90
+    E_U and max norm u(T).  The weight is a model field (model.first_weight), so each c is a
+    graph of its own."""
     if not factors or not all(math.isfinite(c) and c > 0 for c in factors):
         raise UserError(f"the first-weight factors must be positive numbers, got {factors}")
     w0 = loaded.config.model.first_weight
@@ -143,15 +158,23 @@ def choose_first_weight(loaded, net, lams, u0s, sim: SimConfig, factors) -> tupl
         m = set_first_weight(loaded, w0 * c)
         ctrls[nm] = (m.controller, m.control_every(sim.dt_sample))
         params[nm] = {**loaded.params, "net": net}
-    res, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls, params=params)
-    rows = [{"factor": float(c), "first_weight": float(w0 * c),
-             "E_U_median": float(np.median(res[nm].E_U)),
-             "E_U_p90": float(np.percentile(res[nm].E_U, 90)),
-             "l2T_max": float(np.max(res[nm].l2T)),
-             "stabilises_all": bool(np.all(stabilised(res[nm].l2T)))}
+    rows, best = rank_closed_loops(ctrls, params, lams, u0s, sim)
+    rows = [{"factor": float(c), "first_weight": float(w0 * c), **rows[nm]}
             for nm, c in zip(names, factors, strict=True)]
-    ok = [r for r in rows if r["stabilises_all"]] or rows  # (none: the lowest median of all)
-    return min(ok, key=lambda r: r["E_U_median"])["first_weight"], rows
+    return rows[names.index(best)]["first_weight"], rows
+
+
+def choose_model(loadeds, lams, u0s, sim: SimConfig) -> tuple[int, list]:
+    """(i, rows): which of the loaded neural controllers ``loadeds`` has the lowest median E_U
+    over the closed loops (lams, u0s) among those that stabilise every one of them
+    (``rank_closed_loops``), and a row per model (e.g. the averages of several rounds of
+    fine-tuning cycles, each validated on the same split)."""
+    names = [f"m{i}" for i in range(len(loadeds))]
+    ctrls = {nm: (ld.controller, ld.control_every(sim.dt_sample))
+             for nm, ld in zip(names, loadeds, strict=True)}
+    params = {nm: ld.params for nm, ld in zip(names, loadeds, strict=True)}
+    rows, best = rank_closed_loops(ctrls, params, lams, u0s, sim)
+    return names.index(best), [rows[nm] for nm in names]
 
 
 def _with_model(loaded, **fields):

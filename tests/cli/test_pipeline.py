@@ -204,6 +204,32 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     r = rdjax("average", "--config", "tiny", "--workdir", wd, out, "--out", tmp_path / "bad",
               check=False)
     assert r.returncode == 2 and "two models or more" in r.stderr
+    # rdjax select: every model on the same validation loops, the lowest median among those
+    # that stabilise every loop copied whole, with every row; the searched average's row is
+    # its own search row for the weight it kept (another path to the same closed loops)
+    sel = tmp_path / "sel"
+    r = rdjax("select", "--config", "tiny", "--workdir", wd, out, last, avs, "--out", sel)
+    srec = json.loads((sel / "selection.json").read_text())
+    rows = srec["candidates"]
+    assert [x["model"] for x in rows] == [str(out), str(last), str(avs)]
+    assert srec["validation_loops"] == 2
+    kept = [x for x in rec["first_weight_search"]
+            if x["first_weight"] == pytest.approx(rec["first_weight"])][0]
+    assert rows[2]["E_U_median"] == pytest.approx(kept["E_U_median"], rel=1e-6)
+    ok = [x for x in rows if x["stabilises_all"]] or rows
+    assert srec["chosen"] == min(ok, key=lambda x: x["E_U_median"])["model"]
+    assert f"selected {srec['chosen']}" in r.stdout
+    chosen = load_neural_controller(srec["chosen"], kind="neural")
+    copied = load_neural_controller(sel, kind="neural")
+    assert copied.config == chosen.config
+    for x, y in zip(jax.tree.leaves(copied.params), jax.tree.leaves(chosen.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    r = rdjax("select", "--config", "tiny", "--workdir", wd, out, "--out", tmp_path / "bad",
+              check=False)
+    assert r.returncode == 2 and "two models or more" in r.stderr
+    r = rdjax("select", "--config", "tiny", "--workdir", wd, out, last, "--out", last,
+              "--overwrite", check=False)
+    assert r.returncode == 2 and "is one of the models" in r.stderr
     r = rdjax("blend", "--config", "tiny", "--workdir", wd, "--a", out, "--b", out,
               "--alphas", "1.5", "--out", tmp_path / "bad", check=False)
     assert r.returncode == 2 and "--alphas must lie in [0, 1]" in r.stderr
