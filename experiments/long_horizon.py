@@ -41,6 +41,7 @@ GROUPS = {
                                   "finetuned=paper-05ms-finetuned-sm2")),
     "paper-05ms-lstm-lead": ("paper-05ms", ("finetuned=paper-05ms-lstm-lead",)),
     "paper-05ms-lstm-swa": ("paper-05ms", ("finetuned=paper-05ms-lstm-swa",)),
+    "paper-05ms-lstm-swa2": ("paper-05ms", ("finetuned=paper-05ms-lstm-swa2",)),
 }
 
 

@@ -37,12 +37,13 @@ TABLES = [
     ("paper-05ms", "table1-05ms-lti-floor-finetuned.json", ["paper-05ms-lti-floor-finetuned"]),
     ("paper-05ms", "table1-05ms-lstm-lead.json", ["paper-05ms-lstm-lead"]),
     ("paper-05ms", "table1-05ms-lstm-swa.json", ["paper-05ms-lstm-swa"]),
+    ("paper-05ms", "table1-05ms-lstm-swa2.json", ["paper-05ms-lstm-swa2"]),
 ]
 # issue #24: a DeepONet-LSTM is blessed only where its loop decays on the whole long-horizon
 # grid (pretrained/long_horizon_grid.json); paper-mod and paper-05ms-finetuned-sm2 do not
 BLESSED = ("paper-mse", "paper-deeponet", "paper-finetuned", "paper-kernel-operator",
            "paper-05ms-lti-lead", "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-lead",
-           "paper-05ms-lstm-swa")
+           "paper-05ms-lstm-swa", "paper-05ms-lstm-swa2")
 GRID = PRE / "long_horizon_grid.json"
 # the models of the studies that left HEAD (issue #21), their tables moved to docs/results/tables/;
 # RETIRED_AT is the last commit that holds them: git checkout RETIRED_AT -- pretrained/<name>
@@ -195,6 +196,7 @@ ROBUSTNESS = {
                                       "finetuned": "paper-05ms-lstm-lead",
                                       "mod": "paper-05ms-finetuned-sm2"},
     "robustness-mismatch-05ms-swa.json": {"finetuned": "paper-05ms-lstm-swa"},
+    "robustness-mismatch-05ms-swa2.json": {"finetuned": "paper-05ms-lstm-swa2"},
 }
 
 

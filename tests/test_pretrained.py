@@ -39,7 +39,7 @@ CASES = [
 ]
 
 
-def test_the_index_describes_every_committed_model_and_blesses_eight():
+def test_the_index_describes_every_committed_model_and_blesses_nine():
     names = {m["name"] for m in INDEX}
     folders = {d.name for d in PRE.iterdir() if (d / "checkpoints").is_dir()}
     assert names == folders
@@ -48,7 +48,8 @@ def test_the_index_describes_every_committed_model_and_blesses_eight():
     # loops do not decay on the whole long-horizon grid)
     assert blessed == {"paper-mse", "paper-deeponet", "paper-finetuned",
                        "paper-kernel-operator", "paper-05ms-lstm-lead", "paper-05ms-lti-lead",
-                       "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-swa"}
+                       "paper-05ms-lti-floor-finetuned", "paper-05ms-lstm-swa",
+                       "paper-05ms-lstm-swa2"}
     grid = json.loads((PRE / "long_horizon_grid.json").read_text())
     for m in INDEX:  # a blessed LSTM decays on the whole grid, as its record says
         if m["kind"] == "deeponet-lstm":
@@ -381,7 +382,7 @@ def _same_record(fresh: dict, committed: dict, floored: bool, what) -> None:
 
 @pytest.mark.slow  # 80 s: every committed model to T = 30 s
 @pytest.mark.parametrize("record", ["paper", "paper-05ms", "paper-05ms-lstm-lead",
-                                    "paper-05ms-lstm-swa"])
+                                    "paper-05ms-lstm-swa", "paper-05ms-lstm-swa2"])
 def test_long_horizon_record_is_what_the_models_do(record):
     """pretrained/long_horizon-<record>.json (quoted on the cards) is a fresh run's: the same
     verdicts, and norms to 1e-4 relative where above 1e-30 (the LTI's float floor below; for a
