@@ -194,6 +194,16 @@ def cmd_select(args) -> None:
           + f"); wrote {out}")
 
 
+def _add_models_args(p, search_help: str) -> None:
+    """The options `rdjax average` and `rdjax select` share: the run's, the models, --search-n,
+    --out and --overwrite."""
+    add_run_args(p)
+    p.add_argument("models", nargs="+", help="model directories (two or more)")
+    p.add_argument("--search-n", type=int, default=None, metavar="N", help=search_help)
+    p.add_argument("--out", required=True, help="output model directory")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "blend",
@@ -228,8 +238,8 @@ def register(subparsers) -> None:
             "finetune) in blend_history.jsonl. The first model gives the metadata."
         ),
     )
-    add_run_args(p)
-    p.add_argument("models", nargs="+", help="model directories (two or more)")
+    _add_models_args(p, "validation loops for --first-weight-search, evenly spaced (default: "
+                        "the whole split)")
     p.add_argument("--first-weight", type=float, default=None, metavar="W",
                    help="the average reads its first sample p_0 times W (stored as its "
                    "first_weight; choose W on the validation split with "
@@ -238,12 +248,7 @@ def register(subparsers) -> None:
                    help="choose the average's first-sample weight as C x the models' own: the C "
                    "with the lowest median E_U on the validation split among those that "
                    "stabilise every loop (the rows go to the model's record)")
-    p.add_argument("--search-n", type=int, default=None, metavar="N",
-                   help="validation loops for --first-weight-search, evenly spaced (default: "
-                   "the whole split)")
-    p.add_argument("--out", required=True, help="output model directory")
     add_objective_args(p)
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_average)
 
     p = subparsers.add_parser(
@@ -257,10 +262,5 @@ def register(subparsers) -> None:
             "every candidate's row in selection.json."
         ),
     )
-    add_run_args(p)
-    p.add_argument("models", nargs="+", help="model directories (two or more)")
-    p.add_argument("--search-n", type=int, default=None, metavar="N",
-                   help="validation loops, evenly spaced (default: the whole split)")
-    p.add_argument("--out", required=True, help="output model directory")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    _add_models_args(p, "validation loops, evenly spaced (default: the whole split)")
     p.set_defaults(func=cmd_select)
