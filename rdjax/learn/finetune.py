@@ -125,7 +125,7 @@ def set_first_weight(loaded, w: float):
     return _with_model(loaded, first_weight=float(w))
 
 
-def rank_closed_loops(ctrls, params, lams, u0s, sim: SimConfig) -> tuple[dict, dict]:
+def rank_closed_loops(ctrls, params, lams, u0s, sim: SimConfig) -> tuple[dict, str]:
     """(rows, lowest): each controller of ``ctrls`` ({name: (controller, every)}, ``params``
     {name: params}) run on the same closed loops (lams, u0s); a row per name with its median /
     p90 E_U, max norm u(T) and whether it stabilises every loop (norm u(T) <= 1e-2), and the
