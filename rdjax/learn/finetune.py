@@ -132,13 +132,13 @@ def rank_closed_loops(ctrls, params, lams, u0s, sim: SimConfig) -> tuple[dict, s
     name of the lowest median among those that stabilise every loop (where none does, among
     all).  The one selection rule of ``choose_first_weight`` and ``choose_model``."""
     from rdjax.eval.cases import evaluate_cases  # eval sits below learn; imported at use
-    from rdjax.eval.metrics import stabilised
+    from rdjax.eval.metrics import summary_stats
 
     res, _ = evaluate_cases(lams, u0s, cfg=sim, controllers=ctrls, params=params)
-    rows = {nm: {"E_U_median": float(np.median(res[nm].E_U)),
-                 "E_U_p90": float(np.percentile(res[nm].E_U, 90)),
-                 "l2T_max": float(np.max(res[nm].l2T)),
-                 "stabilises_all": bool(np.all(stabilised(res[nm].l2T)))} for nm in ctrls}
+    stats = summary_stats({nm: res[nm] for nm in ctrls})
+    rows = {nm: {"E_U_median": st["E_U_median"], "E_U_p90": st["E_U_p90"],
+                 "l2T_max": st["l2T_max"], "stabilises_all": st["frac_stabilised"] == 1.0}
+            for nm, st in stats.items()}
     ok = [nm for nm in rows if rows[nm]["stabilises_all"]] or list(rows)
     return rows, min(ok, key=lambda nm: rows[nm]["E_U_median"])
 

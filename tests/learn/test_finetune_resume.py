@@ -281,7 +281,8 @@ def test_choose_first_weight_takes_the_lowest_median_among_the_stabilising(ft_pr
     def fake(lams_, u0s_, *, cfg, controllers, params, **kw):
         for nm, (ctrl, _every) in controllers.items():
             seen[nm] = (ctrl, params[nm]["net"])
-        return {nm: SimpleNamespace(E_U=np.array(e), l2T=np.array([1e-6, l2, 1e-6]))
+        return {nm: SimpleNamespace(E_U=np.array(e), E_u=np.array(e),
+                                    l2T=np.array([1e-6, l2, 1e-6]))
                 for nm, (e, l2) in table.items()}, None
 
     monkeypatch.setattr(cases, "evaluate_cases", fake)
