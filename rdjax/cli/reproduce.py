@@ -29,6 +29,9 @@ committed model's index name) is copied to where they read STAGE's output, and t
 before it are not run, except the data stages that the later ones read.  A full recipe that
 takes hours can so be checked from a committed model of its lineage
 (``--from sm2=paper-05ms-finetuned-sm2``); the record and reproduce.md say what was taken.
+
+``--plan`` runs and writes nothing: it says what a run would do with each stage
+(``plan_recipe``, the same decisions the run takes) and where it would start.
 """
 
 from __future__ import annotations
@@ -218,45 +221,92 @@ def not_run(rec: Recipe, stage: str) -> set[str]:
     return {n for n in names[:k] if n not in read}
 
 
+@dataclass(frozen=True)
+class Step:
+    """What a run does with one stage: ``action`` is "done" (recorded with this command:
+    skipped), "run" (never recorded), "changed" (recorded with another command), "after" (an
+    earlier stage runs, so this one runs again), "left out" (before ``--from``'s stage),
+    "take" / "taken" (``--from``'s stage: its model copied, or copied before)."""
+    stage: Stage
+    argv: list[str]
+    action: str
+    seconds: float | None = None  # the recorded run's, where there is one
+
+    @property
+    def runs(self) -> bool:
+        return self.action in ("run", "changed", "after")
+
+
+def plan_recipe(rec: Recipe, state: dict, *, tiny: bool, workdir: Path,
+                start: tuple[str, Path, Path] | None = None) -> list[Step]:
+    """What ``run_recipe`` does with each stage of ``rec`` given the record ``state``: a
+    stage whose recorded command is the recipe's is skipped until one runs; from then on every
+    stage runs (it reads the outputs of one that ran)."""
+    config = "tiny" if tiny else rec.config
+    sets = list(rec.tiny_sets) if tiny else []
+    skip = not_run(rec, start[0]) if start else set()
+    steps, ran = [], False
+    for stage in rec.stages:
+        wd = workdir if stage.name == "data" else workdir / stage.name
+        argv = stage.command(config if tiny else (stage.config or config), wd, sets)
+        before = state["stages"].get(stage.name)
+        seconds = before["seconds"] if before else None
+        if stage.name in skip:
+            action = "left out"
+        elif start and stage.name == start[0]:
+            argv = ["taken", str(start[1])]
+            action = "taken" if before is not None and before["argv"] == argv else "take"
+            ran = ran or action == "take"
+        elif before is None:
+            action = "run"
+        elif ran:
+            action = "after"
+        else:
+            action = "done" if canonical(before["argv"]) == canonical(argv) else "changed"
+        ran = ran or action in ("run", "changed")
+        steps.append(Step(stage, argv, action, seconds))
+    return steps
+
+
+def open_state(rec: Recipe, workdir: Path, tiny: bool) -> tuple[Path, dict]:
+    """The path of the run's record in ``workdir`` and the record (see ``_read_state``)."""
+    path = workdir / STATE
+    key = {"recipe": rec.name, "config": "tiny" if tiny else rec.config}
+    return path, _read_state(path, key, rec.extends)
+
+
 def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log,
                start: tuple[str, Path, Path] | None = None) -> dict:
     """Run every unfinished stage of ``rec`` with ``run(argv) -> exit code``; return the state
     (per stage: argv and seconds).  ``start`` (``parse_from``): the stage whose output is
     taken from a model instead, and the stages before it not run but the data ones read
-    after it."""
-    config = "tiny" if tiny else rec.config
-    sets = list(rec.tiny_sets) if tiny else []
+    after it.  Which stages run is ``plan_recipe``'s."""
     workdir.mkdir(parents=True, exist_ok=True)
-    state_path = workdir / STATE
-    state = _read_state(state_path, {"recipe": rec.name, "config": config}, rec.extends)
-    skip = not_run(rec, start[0]) if start else set()
+    state_path, state = open_state(rec, workdir, tiny)
     state.pop("taken", None)
-    ran = False  # once a stage runs, every later one runs again too (it reads its outputs)
-    for i, stage in enumerate(rec.stages, 1):
+    n = len(rec.stages)
+    for i, step in enumerate(plan_recipe(rec, state, tiny=tiny, workdir=workdir, start=start),
+                             1):
+        stage, argv = step.stage, step.argv
         wd = workdir if stage.name == "data" else workdir / stage.name
-        argv = stage.command(config if tiny else (stage.config or config), wd, sets)
-        if stage.name in skip:
-            log(f"[{i}/{len(rec.stages)}] {stage.name}: not run (--from {start[0]})")
+        if step.action == "left out":
+            log(f"[{i}/{n}] {stage.name}: not run (--from {start[0]})")
             continue
-        if start and stage.name == start[0]:
-            argv = ["taken", str(start[1])]
+        if step.action in ("take", "taken"):
             state["taken"] = {"stage": stage.name, "model": str(start[1])}
-            if state["stages"].get(stage.name, {}).get("argv") != argv:
-                ran = True
+            if step.action == "take":
                 with atomic_dir(start[2]) as tmp:
                     shutil.copytree(start[1], tmp, dirs_exist_ok=True)
                 state["stages"][stage.name] = {"argv": argv, "seconds": 0.0}
                 atomic_write_json(state_path, state)
-            log(f"[{i}/{len(rec.stages)}] {stage.name}: taken from {start[1]} ({start[2]})")
+            log(f"[{i}/{n}] {stage.name}: taken from {start[1]} ({start[2]})")
             continue
-        before = state["stages"].get(stage.name)
-        if before is not None and not ran:
-            if canonical(before["argv"]) == canonical(argv):
-                log(f"[{i}/{len(rec.stages)}] {stage.name}: done before "
-                    f"({before['seconds']:.0f} s)")
-                continue
-            log(f"[{i}/{len(rec.stages)}] {stage.name}: the recipe changed this stage since "
-                f"it ran; running it again")
+        if step.action == "done":
+            log(f"[{i}/{n}] {stage.name}: done before ({step.seconds:.0f} s)")
+            continue
+        if step.action == "changed":
+            log(f"[{i}/{n}] {stage.name}: the recipe changed this stage since it ran; running "
+                f"it again")
         if stage.name != "data":
             wd.mkdir(parents=True, exist_ok=True)
         if stage.argv[0] != "data":
@@ -264,8 +314,7 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log,
             src = workdir / "data" if stage.data == "data" else workdir / stage.data / "data"
             if not link.exists():
                 os.symlink(os.path.relpath(src, wd), link)
-        ran = True
-        log(f"[{i}/{len(rec.stages)}] {stage.name}: rdjax {shlex.join(argv)}")
+        log(f"[{i}/{n}] {stage.name}: rdjax {shlex.join(argv)}")
         t0 = time.perf_counter()
         code = run(argv)
         if code != 0:
@@ -274,6 +323,27 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log,
         state["stages"][stage.name] = {"argv": argv, "seconds": time.perf_counter() - t0}
         atomic_write_json(state_path, state)
     return state
+
+
+PLAN_WORDS = {"done": "done ({s})", "run": "to run", "changed": "to run again: its command "
+              "changed since it ran ({s})", "after": "to run again: an earlier stage runs",
+              "left out": "not run (--from)", "take": "taken from --from's model",
+              "taken": "taken from --from's model (before)"}
+
+
+def plan_text(rec: Recipe, steps: list[Step], workdir: Path) -> str:
+    """``--plan``: one line per stage, then what is done and what is left."""
+    n = len(steps)
+    lines = [f"{rec.name} in {workdir}:"]
+    for i, st in enumerate(steps, 1):
+        s = "" if st.seconds is None else f"{st.seconds:.0f} s"
+        lines.append(f"[{i}/{n}] {st.stage.name}: {PLAN_WORDS[st.action].format(s=s)}")
+    done = [st for st in steps if st.action == "done"]
+    left = [st.stage.name for st in steps if st.runs]
+    lines.append(f"{len(done)} of {n} stages done ({sum(st.seconds for st in done) / 3600:.1f} h "
+                 f"recorded); " + (f"{len(left)} to run, from {left[0]}" if left else
+                                   "nothing to run"))
+    return "\n".join(lines) + "\n"
 
 
 def _row(rows, role, nu):
@@ -393,6 +463,11 @@ def cmd_reproduce(args) -> None:
         args.name + ("-tiny" if args.tiny else "")))
     rec = load_recipe(args.name, workdir)
     start = parse_from(rec, args.from_stage, workdir) if args.from_stage else None
+    if args.plan:
+        _, state = open_state(rec, workdir, args.tiny)
+        print(plan_text(rec, plan_recipe(rec, state, tiny=args.tiny, workdir=workdir,
+                                         start=start), workdir), end="")
+        return
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     with workdir_lock(workdir, f"rdjax reproduce {args.name}"):
         state = run_recipe(rec, workdir, tiny=args.tiny, run=args.run_command, log=log,
@@ -427,5 +502,7 @@ def register(subparsers) -> None:
     p.add_argument("--from", dest="from_stage", metavar="STAGE=MODEL", default=None,
                    help="rebuild only the stages after STAGE, from MODEL (a model folder or a "
                    "committed model's name) as its output; the stages before it are not run")
+    p.add_argument("--plan", action="store_true",
+                   help="say which stages are done and which would run, and run nothing")
     p.add_argument("--list", action="store_true", help="list the recipes")
     p.set_defaults(func=cmd_reproduce)

@@ -108,8 +108,9 @@ def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
 
 def test_a_stage_whose_command_changed_runs_again_with_every_later_one(tmp_path):
     """run_recipe skips a recorded stage only while its command is the recipe's (a field
-    under its old name counts as the same); a changed one runs again, and so do those after."""
-    from rdjax.cli.reproduce import run_recipe
+    under its old name counts as the same); a changed one runs again, and so do those after,
+    as plan_recipe says beforehand."""
+    from rdjax.cli.reproduce import plan_recipe, run_recipe
 
     rec = load_recipe("paper-05ms-lti-floor-finetuned", tmp_path)
     (tmp_path / "data").mkdir()  # what the stages link to
@@ -124,11 +125,16 @@ def test_a_stage_whose_command_changed_runs_again_with_every_later_one(tmp_path)
     state["stages"]["floor"]["argv"] = [a.replace("w_tail=", "w_tail=9") for a in
                                         state["stages"]["floor"]["argv"]]
     (tmp_path / "reproduce.json").write_text(json.dumps(state))
+    names = [s.name for s in rec.stages]
+    k = names.index("floor")
+    steps = plan_recipe(rec, state, tiny=False, workdir=tmp_path)
+    assert [st.action for st in steps] == ["done"] * k + ["changed"] + ["after"] * (
+        len(names) - k - 1)
     ran.clear()
     run_recipe(rec, tmp_path, tiny=False, run=lambda a: ran.append(a[0]) or 0,
                log=lambda s: None)
-    names = [s.name for s in rec.stages]
-    assert len(ran) == len(names) - names.index("floor")  # floor and eval, not first
+    assert ran == [st.argv[0] for st in steps if st.runs]  # floor and eval, not first
+    assert len(ran) == len(names) - k
 
 
 def test_a_stage_runs_under_its_own_preset_on_its_own_data(tmp_path):
@@ -245,7 +251,13 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
     """--from sm2=MODEL: MODEL is copied to where the next stage reads sm2's output, the
     stages before it are not run (but the data set the later ones read is), and the record
     and reproduce.md say what was taken; a run without --from runs the taken stage again."""
-    from rdjax.cli.reproduce import comparison_markdown, parse_from, run_recipe
+    from rdjax.cli.reproduce import (
+        comparison_markdown,
+        open_state,
+        parse_from,
+        plan_recipe,
+        run_recipe,
+    )
     from rdjax.errors import UserError
 
     wd = tmp_path / "wd"
@@ -256,10 +268,15 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
     start = parse_from(rec, f"sm2={model}", wd)
     assert start == ("sm2", model, wd / "sm2" / "model")
     (wd / "data").mkdir(parents=True)
+    names = [s.name for s in rec.stages]
+    plan = lambda **kw: [st.action for st in plan_recipe(  # noqa: E731
+        rec, open_state(rec, wd, False)[1], tiny=False, workdir=wd, **kw)]
+    k = names.index("sm2")
+    assert plan(start=start) == ["run"] + ["left out"] * (k - 1) + ["take"] + ["run"] * (
+        len(names) - k - 1)
     ran = []
     state = run_recipe(rec, wd, tiny=False, run=lambda a: ran.append(a) or 0,
                        log=lambda s: None, start=start)
-    names = [s.name for s in rec.stages]
     after = names[names.index("sm2") + 1:]
     assert [a[a.index("--workdir") + 1] for a in ran] == [str(wd)] + [str(wd / n) for n in after]
     assert (wd / "sm2" / "model" / "config.json").read_text() == "{}"
@@ -272,6 +289,9 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
     assert f"- sm2: taken from `{model}`" in text and "- mod1ms" not in text
     assert "- data:" in text and "- ceiling:" in text
     # the same --from again: every stage done; without it, sm2 and all after it run again
+    assert plan(start=start) == ["done"] + ["left out"] * (k - 1) + ["taken"] + ["done"] * (
+        len(names) - k - 1)
+    assert plan() == ["done"] + ["run"] * (k - 1) + ["after"] * (len(names) - k)
     ran.clear()
     run_recipe(rec, wd, tiny=False, run=lambda a: ran.append(a) or 0, log=lambda s: None,
                start=start)
@@ -285,3 +305,27 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
                      (f"sm2={tmp_path}", "holds no rdjax checkpoints")):
         with pytest.raises(UserError, match=msg):
             parse_from(rec, bad, wd)
+
+
+def test_plan_says_what_a_run_would_do_and_runs_nothing(tmp_path, capsys):
+    """--plan: one line per stage and a summary, without running or writing anything."""
+    from rdjax.cli.reproduce import STATE, run_recipe
+
+    wd = tmp_path / "wd"
+    name = "paper-05ms-lti-floor-finetuned"
+    n = len(load_recipe(name, wd).stages)
+    main(["reproduce", name, "--workdir", str(wd), "--plan"])
+    out = capsys.readouterr().out
+    assert not wd.exists()
+    assert f"[1/{n}] data: to run" in out and f"0 of {n} stages done" in out
+    assert f"{n} to run, from data" in out
+    (wd / "data").mkdir(parents=True)
+    run_recipe(load_recipe(name, wd), wd, tiny=False, run=lambda a: 0, log=lambda s: None)
+    state = json.loads((wd / STATE).read_text())
+    state["stages"]["eval"]["argv"].append("--set=x")
+    (wd / STATE).write_text(json.dumps(state))
+    main(["reproduce", name, "--workdir", str(wd), "--plan"])
+    out = capsys.readouterr().out
+    assert f"[{n}/{n}] eval: to run again: its command changed since it ran" in out
+    assert f"{n - 1} of {n} stages done" in out and "1 to run, from eval" in out
+    assert json.loads((wd / STATE).read_text()) == state
