@@ -228,6 +228,7 @@ class Step:
     earlier stage runs, so this one runs again), "left out" (before ``--from``'s stage),
     "take" / "taken" (``--from``'s stage: its model copied, or copied before)."""
     stage: Stage
+    folder: Path  # where it runs
     argv: list[str]
     action: str
     seconds: float | None = None  # the recorded run's, where there is one
@@ -264,7 +265,7 @@ def plan_recipe(rec: Recipe, state: dict, *, tiny: bool, workdir: Path,
         else:
             action = "done" if canonical(before["argv"]) == canonical(argv) else "changed"
         ran = ran or action in ("run", "changed")
-        steps.append(Step(stage, argv, action, seconds))
+        steps.append(Step(stage, wd, argv, action, seconds))
     return steps
 
 
@@ -287,8 +288,7 @@ def run_recipe(rec: Recipe, workdir: Path, *, tiny: bool, run, log,
     n = len(rec.stages)
     for i, step in enumerate(plan_recipe(rec, state, tiny=tiny, workdir=workdir, start=start),
                              1):
-        stage, argv = step.stage, step.argv
-        wd = workdir if stage.name == "data" else workdir / stage.name
+        stage, wd, argv = step.stage, step.folder, step.argv
         if step.action == "left out":
             log(f"[{i}/{n}] {stage.name}: not run (--from {start[0]})")
             continue
