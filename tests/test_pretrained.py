@@ -350,6 +350,20 @@ def test_a_committed_model_runs_by_its_index_name_at_its_own_period(tmp_path, ca
         assert l2T == pytest.approx(5.610e-08, rel=1e-2), line  # Table 1, nu = 6.5
 
 
+def test_model_folder_is_the_directory_holding_checkpoints_for_every_form_accepted():
+    """model_folder: the committed model's directory from its index name, its path, its
+    checkpoints/ and checkpoints/best folders; a folder with no model is a one-line error."""
+    from rdjax.errors import UserError
+    from rdjax.models.checkpoint import model_folder
+
+    d = PRE / "paper-05ms-lstm-swa2"
+    for spec in ("paper-05ms-lstm-swa2", d, d / "checkpoints", d / "checkpoints" / "best"):
+        assert model_folder(spec).resolve() == d.resolve()
+    assert (model_folder("paper-05ms-lstm-swa2") / "config.json").is_file()
+    with pytest.raises(UserError, match="holds no rdjax checkpoints"):
+        model_folder(PRE / "figures")
+
+
 # A network without the precise output (model.precise_zero false: every model trained before
 # it) holds its loop on a float32 rounding floor near 1e-7 to 1e-6 in norm u, whose value, and
 # so whether the loop "decays" (below 1e-6), "stalls" or "grows" there, depends on the CPU's

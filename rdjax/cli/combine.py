@@ -32,6 +32,7 @@ from rdjax.cli.finetune import (
 from rdjax.data.sampling import initial_condition, sim_config
 from rdjax.data.store import load_split
 from rdjax.errors import UserError
+from rdjax.eval.controllers import check_fits
 from rdjax.io import atomic_dir, atomic_write_json
 from rdjax.learn.finetune import (
     average,
@@ -42,7 +43,7 @@ from rdjax.learn.finetune import (
     set_first_weight,
 )
 from rdjax.learn.finetune_objective import make_validator, validation_summary
-from rdjax.models.checkpoint import write_model_config
+from rdjax.models.checkpoint import model_folder, write_model_config
 from rdjax.models.controller import load_neural_controller
 
 
@@ -173,17 +174,23 @@ def cmd_select(args) -> None:
     refuse_overwrite(out, args.overwrite)
     if len(args.models) < 2:
         raise UserError(f"rdjax select needs two models or more, got {len(args.models)}")
-    if any(Path(m).resolve() == out.resolve() for m in args.models):
-        raise UserError(f"--out {out} is one of the models; write the choice elsewhere")
+    folders = [model_folder(m) for m in args.models]
+    inside = [m for m, f in zip(args.models, folders, strict=True)
+              if out.resolve().is_relative_to(f.resolve())]
+    if inside:
+        raise UserError(f"--out {out} is {inside[0]} or inside it; write the choice elsewhere")
     lds = [load_neural_controller(m, kind="neural") for m in args.models]
+    sim = sim_config(cfg.data)
+    for m, ld in zip(args.models, lds, strict=True):
+        check_fits(m, ld, cfg, sim)
     n = _search_n(args, len(load_split(workdir, cfg, "val").nu))
     lams, u0s = split_cases(workdir, cfg, "val", n)
-    i, rows = choose_model(lds, lams, u0s, sim_config(cfg.data))
+    i, rows = choose_model(lds, lams, u0s, sim)
     rows = [{"model": str(m), **r} for m, r in zip(args.models, rows, strict=True)]
     for r in rows:
         print(json.dumps({"select": r}), file=sys.stderr, flush=True)
     with atomic_dir(out) as tmp:
-        shutil.copytree(args.models[i], tmp, dirs_exist_ok=True)
+        shutil.copytree(folders[i], tmp, dirs_exist_ok=True)
         atomic_write_json(tmp / "selection.json",
                           {"chosen": str(args.models[i]), "validation_loops": n,
                            "rule": "the lowest median E_U among the models that stabilise "

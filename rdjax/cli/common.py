@@ -18,6 +18,7 @@ from rdjax.config import PRESETS, Config, default_workdir
 from rdjax.data.sampling import initial_condition, read_profiles
 from rdjax.data.store import load_split
 from rdjax.errors import UserError
+from rdjax.eval.metrics import summary_stats
 from rdjax.io import atomic_write_json
 from rdjax.numerics.families import chebyshev_lam, sine_series
 from rdjax.numerics.grid import Grid
@@ -148,10 +149,10 @@ def split_cases(workdir, cfg: Config, split: str, n: int):
 
 
 def spread(m) -> dict:
-    """The median / p90 of E_U and the median norm u(T) of one controller's Metrics."""
-    return {"E_U_median": float(np.median(m.E_U)),
-            "E_U_p90": float(np.percentile(m.E_U, 90)),
-            "l2T_median": float(np.median(m.l2T))}
+    """The median / p90 of E_U and the median norm u(T) of one controller's Metrics (as
+    ``rdjax.eval.metrics.summary_stats`` gives them)."""
+    st = summary_stats({"m": m})["m"]
+    return {k: st[k] for k in ("E_U_median", "E_U_p90", "l2T_median")}
 
 
 def write_rows(rows: list[dict], path) -> list[dict]:

@@ -340,9 +340,11 @@ def plan_text(rec: Recipe, steps: list[Step], workdir: Path) -> str:
         lines.append(f"[{i}/{n}] {st.stage.name}: {PLAN_WORDS[st.action].format(s=s)}")
     done = [st for st in steps if st.action == "done"]
     left = [st.stage.name for st in steps if st.runs]
+    take = [f"{st.stage.name} taken from --from's model first; " for st in steps
+            if st.action == "take"]
     lines.append(f"{len(done)} of {n} stages done ({sum(st.seconds for st in done) / 3600:.1f} h "
-                 f"recorded); " + (f"{len(left)} to run, from {left[0]}" if left else
-                                   "nothing to run"))
+                 f"recorded); " + "".join(take) + (f"{len(left)} to run, from {left[0]}" if left
+                                                   else "nothing to run"))
     return "\n".join(lines) + "\n"
 
 

@@ -67,6 +67,18 @@ def load_controllers(workdir: Path, specs: list[str] | None):
     return found, kop
 
 
+def check_fits(path, ld, cfg, sim) -> None:
+    """A one-line error unless the loaded model ``ld`` (from ``path``) was trained under the
+    config ``cfg`` (the model says which config it belongs to) on the simulator's grid."""
+    if ld.config.name != cfg.name:
+        raise UserError(f"model {path} was trained with config {ld.config.name} (a "
+                        f"{ld.dt_sample * 1e3:g} ms controller), not {cfg.name}; evaluate "
+                        f"it with --config {ld.config.name}")
+    if ld.nx != sim.nx:
+        raise UserError(f"model {path} (nx={ld.nx}) does not fit the {cfg.name} simulator "
+                        f"(nx={sim.nx})")
+
+
 def build_controllers(cfg, sim, workdir: Path, specs: list[str] | None, log):
     """({name: (controller, control_every[, gains_fn])}, {name: params}, {name: source path})
     of the trained models (see load_controllers), the kernel operator if there is one, the open
@@ -76,13 +88,7 @@ def build_controllers(cfg, sim, workdir: Path, specs: list[str] | None, log):
         log("note: no trained models found; evaluating backstepping and open loop only")
     controllers, params, sources = {}, {}, {}
     for role, (path, ld) in loaded.items():
-        if ld.config.name != cfg.name:  # the model says which config it belongs to
-            raise UserError(f"model {path} was trained with config {ld.config.name} (a "
-                            f"{ld.dt_sample * 1e3:g} ms controller), not {cfg.name}; evaluate "
-                            f"it with --config {ld.config.name}")
-        if ld.nx != sim.nx:
-            raise UserError(f"model {path} (nx={ld.nx}) does not fit the {cfg.name} simulator "
-                            f"(nx={sim.nx})")
+        check_fits(path, ld, cfg, sim)
         controllers[role] = (ld.controller, ld.control_every(sim.dt_sample))
         params[role] = ld.params
         sources[role] = path

@@ -82,6 +82,20 @@ def compare(tr, ref, cfg: SimConfig) -> Metrics:
     return Metrics(l2T=tr.l2[-1], E_u=E_u, E_U=E_U, max_abs_U=jnp.max(jnp.abs(tr.U)))
 
 
+def quantile(v, q: float) -> float:
+    """np.quantile's (linear) q-quantile of ``v`` (no NaN; inf allowed), but inf where it
+    interpolates towards an inf and the sample itself where it falls on one: numpy gives NaN
+    wherever an inf is a neighbour (inf - inf, or inf x 0)."""
+    s = np.sort(np.asarray(v, dtype=np.float64))
+    pos = q * (s.size - 1)
+    lo = int(np.floor(pos))
+    if pos == lo:
+        return float(s[lo])
+    if np.isinf(s[lo + 1]):
+        return float("inf")
+    return float(np.quantile(s, q))
+
+
 def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = STABLE_TOL) -> dict:
     """Median / 90th percentile / max of E_U and E_u, and the fraction stabilised
     (||u(T)|| <= stable_tol), per controller."""
@@ -92,7 +106,7 @@ def summary_stats(metrics: dict[str, Metrics], *, stable_tol: float = STABLE_TOL
             v = np.asarray(getattr(m, key), dtype=np.float64)
             v = np.where(np.isfinite(v), v, np.inf)
             row[f"{key}_median"] = float(np.median(v))
-            row[f"{key}_p90"] = float(np.quantile(v, 0.9))
+            row[f"{key}_p90"] = quantile(v, 0.9)
             row[f"{key}_max"] = float(np.max(v))
         row["frac_stabilised"] = float(np.mean(stabilised(m.l2T, stable_tol)))
         row["frac_l2T_le_1e-4"] = float(np.mean(stabilised(m.l2T, CONVERGED_TOL)))

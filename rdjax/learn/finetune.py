@@ -152,7 +152,7 @@ def choose_first_weight(loaded, net, lams, u0s, sim: SimConfig, factors) -> tupl
     if not factors or not all(math.isfinite(c) and c > 0 for c in factors):
         raise UserError(f"the first-weight factors must be positive numbers, got {factors}")
     w0 = loaded.config.model.first_weight
-    names = [f"c={c:g}" for c in factors]
+    names = [f"c{i}" for i in range(len(factors))]  # by index: factors may print alike
     ctrls, params = {}, {}
     for nm, c in zip(names, factors, strict=True):
         m = set_first_weight(loaded, w0 * c)

@@ -180,6 +180,18 @@ def find_checkpoint_root(path) -> Path:
     )
 
 
+def model_folder(path) -> Path:
+    """The model directory (the one holding checkpoints/ and config.json) of any form
+    ``find_checkpoint_root`` accepts: the directory, its checkpoints/ or best/ folder, or a
+    committed model's index name."""
+    return _folder_of(find_checkpoint_root(path))
+
+
+def _folder_of(root: Path) -> Path:
+    """The model directory of a checkpoint root (``find_checkpoint_root``'s answer)."""
+    return root.parent if root.name == "checkpoints" else root
+
+
 def read_meta(root: Path, which: str) -> tuple[dict, int] | None:
     """The JSON metadata of the newest checkpoint in root/which, or None where there is none."""
     d = root / which
@@ -370,7 +382,7 @@ def model_role(path) -> str:
         return "lti-finetuned" if tuned else "lti"
     if kind != "deeponet-lstm":
         raise UserError(f"{path}: unknown model kind {kind!r} in its checkpoint")
-    model_dir = root.parent if root.name == "checkpoints" else root
+    model_dir = _folder_of(root)
     if tuned:
         return "finetuned"
     if any((model_dir / f).is_file() for f in ("dagger.json", "dagger_run.json")):

@@ -227,9 +227,11 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     r = rdjax("select", "--config", "tiny", "--workdir", wd, out, "--out", tmp_path / "bad",
               check=False)
     assert r.returncode == 2 and "two models or more" in r.stderr
-    r = rdjax("select", "--config", "tiny", "--workdir", wd, out, last, "--out", last,
-              "--overwrite", check=False)
-    assert r.returncode == 2 and "is one of the models" in r.stderr
+    for bad in (last, last / "sub"):  # a model, or a folder inside one: refused
+        r = rdjax("select", "--config", "tiny", "--workdir", wd, out, last, "--out", bad,
+                  "--overwrite", check=False)
+        assert r.returncode == 2 and f"is {last} or inside it" in r.stderr
+    assert not (last / "sub").exists()
     r = rdjax("blend", "--config", "tiny", "--workdir", wd, "--a", out, "--b", out,
               "--alphas", "1.5", "--out", tmp_path / "bad", check=False)
     assert r.returncode == 2 and "--alphas must lie in [0, 1]" in r.stderr

@@ -131,10 +131,10 @@ def test_a_stage_whose_command_changed_runs_again_with_every_later_one(tmp_path)
     assert [st.action for st in steps] == ["done"] * k + ["changed"] + ["after"] * (
         len(names) - k - 1)
     ran.clear()
-    run_recipe(rec, tmp_path, tiny=False, run=lambda a: ran.append(a[0]) or 0,
-               log=lambda s: None)
-    assert ran == [st.argv[0] for st in steps if st.runs]  # floor and eval, not first
-    assert len(ran) == len(names) - k
+    run_recipe(rec, tmp_path, tiny=False, run=lambda a: ran.append(a[a.index("--workdir") + 1])
+               or 0, log=lambda s: None)
+    assert ran == [str(st.folder) for st in steps if st.runs]  # floor and eval, not first
+    assert ran == [str(tmp_path / n) for n in names[k:]]
 
 
 def test_a_stage_runs_under_its_own_preset_on_its_own_data(tmp_path):
@@ -256,6 +256,7 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
         open_state,
         parse_from,
         plan_recipe,
+        plan_text,
         run_recipe,
     )
     from rdjax.errors import UserError
@@ -274,6 +275,11 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
     k = names.index("sm2")
     assert plan(start=start) == ["run"] + ["left out"] * (k - 1) + ["take"] + ["run"] * (
         len(names) - k - 1)
+    text = plan_text(rec, plan_recipe(rec, open_state(rec, wd, False)[1], tiny=False,
+                                      workdir=wd, start=start), wd)
+    assert f"[{k + 1}/{len(names)}] sm2: taken from --from's model\n" in text
+    assert text.endswith(f"0 of {len(names)} stages done (0.0 h recorded); sm2 taken from "
+                         f"--from's model first; {len(names) - k} to run, from data\n")
     ran = []
     state = run_recipe(rec, wd, tiny=False, run=lambda a: ran.append(a) or 0,
                        log=lambda s: None, start=start)

@@ -38,6 +38,24 @@ def test_band_stats_medians_per_band_with_the_last_band_closed():
     # the whole-split statistics are the same numbers over all cases
     s = summary_stats({"mod": _metrics(E_U, l2T)})["mod"]
     assert s["n"] == 7 and s["E_U_median"] == 10.0 and s["frac_stabilised"] == pytest.approx(5 / 7)
+    assert s["E_U_p90"] == pytest.approx(np.quantile(E_U, 0.9))
+    assert s["l2T_p90"] == np.inf  # interpolated towards the NaN's inf (numpy: NaN)
+
+
+def test_quantile_is_numpys_but_inf_towards_an_inf():
+    from rdjax.eval.metrics import quantile
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 7, 10, 1000):
+        v = rng.lognormal(size=n)
+        for q in (0.0, 0.5, 0.9, 1.0):
+            assert quantile(v, q) == np.quantile(v, q)
+    inf = np.inf
+    assert quantile([1.0, 2.0, inf], 0.5) == 2.0  # the median of 3: no interpolation
+    assert quantile([1.0, 2.0, inf], 0.9) == inf  # between 2 and inf
+    assert quantile([1.0] * 9 + [inf], 0.9) == inf  # 0.9 x 9 = 8.1: between 1 and inf
+    assert quantile([1.0] * 10 + [inf], 0.9) == 1.0  # 0.9 x 10 = 9: exactly a finite one
+    assert quantile([inf, inf], 0.5) == inf
 
 
 def test_band_stats_refuses_bad_edges_and_mismatched_cases():

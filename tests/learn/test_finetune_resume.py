@@ -274,8 +274,8 @@ def test_choose_first_weight_takes_the_lowest_median_among_the_stabilising(ft_pr
     cases = importlib.import_module("rdjax.eval.cases")
     ld, _, (lams, u0s), sim, _ = ft_problem
     w0 = ld.config.model.first_weight
-    table = {"c=1": ([3.0, 2.0, 4.0], 1e-3), "c=0.9": ([2.0, 1.5, 3.0], 1e-3),
-             "c=0.5": ([1.0, 1.0, 1.0], 0.5)}
+    table = {"c0": ([3.0, 2.0, 4.0], 1e-3), "c1": ([2.0, 1.5, 3.0], 1e-3),
+             "c2": ([1.0, 1.0, 1.0], 0.5)}  # c = 1, 0.9, 0.5
     seen = {}
 
     def fake(lams_, u0s_, *, cfg, controllers, params, **kw):
@@ -292,9 +292,47 @@ def test_choose_first_weight_takes_the_lowest_median_among_the_stabilising(ft_pr
     assert [r["E_U_median"] for r in rows] == [3.0, 2.0, 1.0]
     assert [r["stabilises_all"] for r in rows] == [True, True, False]
     assert all(n is net for _, n in seen.values())  # the network given, under each graph
-    assert seen["c=0.9"][0].graphdef != seen["c=1"][0].graphdef  # another first_weight
-    table["c=1"], table["c=0.9"] = ([3.0, 2.0, 4.0], 0.5), ([2.0, 1.5, 3.0], 0.5)
+    assert seen["c1"][0].graphdef != seen["c0"][0].graphdef  # another first_weight
+    table["c0"], table["c1"] = ([3.0, 2.0, 4.0], 0.5), ([2.0, 1.5, 3.0], 0.5)
     w, _ = choose_first_weight(ld, net, lams, u0s, sim, [1.0, 0.9, 0.5])
     assert w == pytest.approx(0.5 * w0)
     with pytest.raises(UserError, match="positive numbers"):
         choose_first_weight(ld, net, lams, u0s, sim, [1.0, -1.0])
+
+
+def test_choose_model_takes_the_lowest_median_among_the_stabilising(ft_problem, monkeypatch):
+    """choose_model: each model its own controller on the same loops; the lowest median E_U
+    among the models that stabilise every loop wins (a lower median with a loop at norm u(T)
+    0.5 does not; a non-finite E_U counts as the worst; a tie goes to the first), a row per
+    model in their order; where none stabilises every loop, the lowest median of all."""
+    import importlib
+    from types import SimpleNamespace
+
+    from rdjax.learn.finetune import choose_model
+
+    cases = importlib.import_module("rdjax.eval.cases")
+    ld, _, (lams, u0s), sim, _ = ft_problem
+    nan = float("nan")
+    table = {"m0": ([3.0, 2.0, 4.0], 1e-3), "m1": ([1.0, 1.0, 1.0], 0.5),
+             "m2": ([nan, nan, 0.5], 1e-3), "m3": ([2.0, 1.5, 3.0], 1e-3),
+             "m4": ([1.5, 2.0, 1.0], 1e-3)}
+    seen = {}
+
+    def fake(lams_, u0s_, *, cfg, controllers, params, **kw):
+        seen.update(params)
+        return {nm: SimpleNamespace(E_U=np.array(table[nm][0]), E_u=np.array(table[nm][0]),
+                                    l2T=np.array([1e-6, table[nm][1], 1e-6]))
+                for nm in controllers}, None
+
+    monkeypatch.setattr(cases, "evaluate_cases", fake)
+    lds = [ld] * 5
+    i, rows = choose_model(lds, lams, u0s, sim)
+    assert i == 4
+    assert [r["E_U_median"] for r in rows] == [3.0, 1.0, float("inf"), 2.0, 1.5]
+    assert [r["stabilises_all"] for r in rows] == [True, False, True, True, True]
+    assert sorted(seen) == [f"m{k}" for k in range(5)] and seen["m2"] is ld.params
+    table["m4"] = ([2.0, 1.5, 3.0], 1e-3)  # the same as m3: the first of the two wins
+    assert choose_model(lds, lams, u0s, sim)[0] == 3
+    for nm in table:
+        table[nm] = (table[nm][0], 0.5)
+    assert choose_model(lds, lams, u0s, sim)[0] == 1
