@@ -298,6 +298,10 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
     assert plan(start=start) == ["done"] + ["left out"] * (k - 1) + ["taken"] + ["done"] * (
         len(names) - k - 1)
     assert plan() == ["done"] + ["run"] * (k - 1) + ["after"] * (len(names) - k)
+    other = tmp_path / "m2"  # another model for the same stage: copied, and all after it run
+    (other / "checkpoints" / "best").mkdir(parents=True)
+    assert plan(start=parse_from(rec, f"sm2={other}", wd)) == ["done"] + ["left out"] * (
+        k - 1) + ["take"] + ["after"] * (len(names) - k - 1)
     ran.clear()
     run_recipe(rec, wd, tiny=False, run=lambda a: ran.append(a) or 0, log=lambda s: None,
                start=start)
