@@ -362,6 +362,9 @@ def test_model_folder_is_the_directory_holding_checkpoints_for_every_form_accept
     assert (model_folder("paper-05ms-lstm-swa2") / "config.json").is_file()
     with pytest.raises(UserError, match="holds no rdjax checkpoints"):
         model_folder(PRE / "figures")
+    with pytest.raises(UserError, match=r"not found: paper-05ms-lstm-swa3 \(a committed model: "
+                       r"paper-05ms-lstm-swa, paper-05ms-lstm-swa2, "):
+        model_folder("paper-05ms-lstm-swa3")  # a misspelt name: the near ones offered
 
 
 # A network without the precise output (model.precise_zero false: every model trained before

@@ -36,7 +36,6 @@ takes hours can so be checked from a committed model of its lineage
 
 from __future__ import annotations
 
-import json
 import os
 import shlex
 import shutil
@@ -49,7 +48,7 @@ from pathlib import Path
 
 from rdjax.config import current_field
 from rdjax.errors import UserError
-from rdjax.io import atomic_dir, atomic_write_json, atomic_write_text, workdir_lock
+from rdjax.io import atomic_dir, atomic_write_json, atomic_write_text, load_json, workdir_lock
 from rdjax.models.checkpoint import (
     PRETRAINED,
     find_checkpoint_root,
@@ -156,7 +155,10 @@ def _read_state(path: Path, key: dict, bases: tuple[str, ...] = ()) -> dict:
     finished stages count, and the record becomes this recipe's)."""
     if not path.is_file():
         return {**key, "stages": {}}
-    st = json.loads(path.read_text())
+    st = load_json(path)
+    if not (isinstance(st, dict) and isinstance(st.get("stages"), dict)):
+        raise UserError(f"{path} is not a reproduce run's record (an object with its "
+                        f"stages); move it away or use another --workdir")
     if st.get("recipe") in bases:
         st["recipe"] = key["recipe"]
     for k, v in key.items():
@@ -363,8 +365,7 @@ def committed_tables(name: str):
     base = Path(entry["card"]).parent.parent
     if not base.is_absolute():
         base = PRETRAINED.parent / base
-    return (json.loads((base / entry["table1"]).read_text()),
-            json.loads((base / entry["test_stats"]).read_text()))
+    return load_json(base / entry["table1"]), load_json(base / entry["test_stats"])
 
 
 def check_targets(rows: list[dict], stats: dict, targets: dict,
@@ -475,8 +476,7 @@ def cmd_reproduce(args) -> None:
         state = run_recipe(rec, workdir, tiny=args.tiny, run=args.run_command, log=log,
                            start=start)
     ev = workdir / rec.stages[-1].name / "eval"
-    rows = json.loads((ev / "table1.json").read_text())
-    stats = json.loads((ev / "test_stats.json").read_text())
+    rows, stats = load_json(ev / "table1.json"), load_json(ev / "test_stats.json")
     checks = check_targets(rows, stats, rec.targets, committed_tables(rec.name))
     text = comparison_markdown(rec, rows, stats, state, checks)
     atomic_write_text(workdir / "reproduce.md", text)

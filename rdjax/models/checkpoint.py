@@ -14,6 +14,7 @@ a one-line ``UserError``, never a traceback.
 
 from __future__ import annotations
 
+import difflib
 import json
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -167,7 +168,9 @@ def find_checkpoint_root(path) -> Path:
     name of a committed model."""
     p = resolve_model(path)
     if not p.exists():
-        raise UserError(f"checkpoint directory not found: {p}")
+        near = difflib.get_close_matches(str(path), [m["name"] for m in pretrained_index()], 3)
+        raise UserError(f"checkpoint directory not found: {p}" + (
+            f" (a committed model: {', '.join(near)}?)" if near and len(p.parts) == 1 else ""))
     if (p / "checkpoints").is_dir():
         return p / "checkpoints"
     if (p / "best").is_dir() or (p / "latest").is_dir():

@@ -339,3 +339,9 @@ def test_plan_says_what_a_run_would_do_and_runs_nothing(tmp_path, capsys):
     assert f"[{n}/{n}] eval: to run again: its command changed since it ran" in out
     assert f"{n - 1} of {n} stages done" in out and "1 to run, from eval" in out
     assert json.loads((wd / STATE).read_text()) == state
+    for bad, msg in (("{not", "cannot read"), ("[]", "is not a reproduce run's record")):
+        (wd / STATE).write_text(bad)  # a damaged record: one line, exit 2, for a run too
+        for extra in (["--plan"], []):
+            assert main(["reproduce", name, "--workdir", str(wd), *extra]) == 2
+            err = capsys.readouterr().err
+            assert msg in err and len(err.strip().splitlines()) == 1, err
