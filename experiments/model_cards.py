@@ -13,7 +13,7 @@ from pathlib import Path
 
 import rdjax  # noqa: F401
 from rdjax.cli.common import run_experiment
-from rdjax.cli.reproduce import recipe_names
+from rdjax.cli.recipe import recipe_names
 from rdjax.eval.metrics import stabilised
 from rdjax.eval.robustness import AMPLITUDE, Row
 from rdjax.eval.robustness_report import amplitude_errors

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from rdjax.cli import build_parser, main
-from rdjax.cli.reproduce import check_targets, load_recipe, recipe_names
+from rdjax.cli.recipe import load_recipe, parse_from, recipe_names
+from rdjax.cli.reproduce import check_targets
 from rdjax.models.checkpoint import pretrained_index
 
 BLESSED = {m["name"] for m in pretrained_index() if m.get("blessed")}
@@ -83,7 +84,6 @@ def test_recipe_runs_at_tiny_scale_and_resumes(name, tmp_path, capsys):
     assert capsys.readouterr().err.count("done before") == len(rec.stages)
     # --from the latest training stage but the last that the stages after it allow (none
     # of them reads an earlier one's output), with the first run's model: only what follows
-    from rdjax.cli.reproduce import parse_from
     from rdjax.errors import UserError
 
     steps = [s.name for s in rec.stages if s.argv[0] not in ("data", "eval")][:-1]
@@ -161,7 +161,7 @@ def test_a_stage_runs_under_its_own_preset_on_its_own_data(tmp_path):
     assert os.readlink(tmp_path / "mod1ms" / "data") == os.path.join("..", "data1ms", "data")
     assert os.readlink(tmp_path / "mod" / "data") == os.path.join("..", "data")
     assert not (tmp_path / "data1ms" / "data").is_symlink()  # a data stage writes its own
-    from rdjax.cli import reproduce as rp
+    from rdjax.cli import recipe as rp
 
     text = rp.resources.files(rp.RECIPES).joinpath("paper-05ms-lstm-lead.toml").read_text()
     bad = tmp_path / "recipes"
@@ -216,7 +216,7 @@ def _load_from(path, workdir):
     """load_recipe on a recipe file outside the package (its name checked against it)."""
     from unittest import mock
 
-    from rdjax.cli import reproduce as rp
+    from rdjax.cli import recipe as rp
 
     class Files:
         def __init__(self, d):
@@ -254,7 +254,6 @@ def test_from_a_stage_takes_its_model_and_runs_only_what_follows(tmp_path):
     from rdjax.cli.reproduce import (
         comparison_markdown,
         open_state,
-        parse_from,
         plan_recipe,
         plan_text,
         run_recipe,
