@@ -8,6 +8,7 @@ killed process never leaves a half-written file under the final name.  Readers n
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -52,8 +53,18 @@ def abandon_unfinished() -> None:
 
 
 def _tmp_in(path: Path, suffix: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp", dir=path.parent)
+    """A temporary file beside ``path`` (its folders made); an OSError names ``path``, not the
+    temporary file, and says so where a parent of ``path`` is a file."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp",
+                                   dir=path.parent)
+    except OSError as e:
+        files = [p for p in path.parents if p.exists() and not p.is_dir()]
+        if files:
+            raise NotADirectoryError(errno.ENOTDIR, f"{files[-1]} is a file, not a folder",
+                                     str(path)) from None
+        raise type(e)(e.errno, e.strerror, str(path)) from None
     os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
     return fd, Path(tmp)
 

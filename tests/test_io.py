@@ -113,3 +113,32 @@ def _open_atomic(path):
     from rdjax.io import _atomic_file
 
     return _atomic_file(path)
+
+
+def test_a_write_that_cannot_start_names_the_path_and_leaves_nothing(tmp_path, capsys,
+                                                                     monkeypatch):
+    """An output under a file, or in a folder it may not write: the error names the output
+    (not the temporary file), the CLI says it in one line, exit 1, and nothing is written."""
+    from rdjax.cli import main
+    from rdjax.io import atomic_write_text
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(NotADirectoryError) as e:
+        atomic_write_text(tmp_path / "f" / "sub" / "o.txt", "y")
+    assert e.value.filename == str(tmp_path / "f" / "sub" / "o.txt")
+    assert f"{tmp_path / 'f'} is a file" in str(e.value)
+    assert main(["kernels", "--nu", "5", "--out", str(tmp_path / "f" / "k.npz")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == (f"rdjax kernels: error: cannot write: {tmp_path / 'f' / 'k.npz'}: "
+                   f"{tmp_path / 'f'} is a file, not a folder (the previous outputs are "
+                   f"untouched)")
+    assert (tmp_path / "f").read_text() == "x"
+    import tempfile
+
+    def denied(*a, **kw):  # a folder it may not write (chmod does not stop root)
+        raise PermissionError(13, "Permission denied", str(tmp_path / ".o.txt.x.tmp"))
+
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    with pytest.raises(PermissionError) as e:
+        atomic_write_text(tmp_path / "o.txt", "y")
+    assert e.value.filename == str(tmp_path / "o.txt") and e.value.strerror == "Permission denied"
