@@ -52,19 +52,24 @@ def abandon_unfinished() -> None:
                 undo()
 
 
-def _tmp_in(path: Path, suffix: str):
-    """A temporary file beside ``path`` (its folders made); an OSError names ``path``, not the
-    temporary file, and says so where a parent of ``path`` is a file."""
+def _beside(path: Path, make):
+    """``make()``: a temporary file or folder beside the output ``path``, its folders made
+    first; an OSError names ``path``, not the temporary one, and says so where a parent of
+    ``path`` is a file."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp",
-                                   dir=path.parent)
+        return make()
     except OSError as e:
         files = [p for p in path.parents if p.exists() and not p.is_dir()]
         if files:
             raise NotADirectoryError(errno.ENOTDIR, f"{files[-1]} is a file, not a folder",
                                      str(path)) from None
         raise type(e)(e.errno, e.strerror, str(path)) from None
+
+
+def _tmp_in(path: Path, suffix: str):
+    fd, tmp = _beside(path, lambda: tempfile.mkstemp(prefix=f".{path.name}.",
+                                                     suffix=suffix + ".tmp", dir=path.parent))
     os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
     return fd, Path(tmp)
 
@@ -97,8 +102,7 @@ def atomic_dir(path: str | os.PathLike):
     succeeds (replacing what was there); on any error the sibling is removed and ``path``
     is left as it was."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+    tmp = Path(_beside(path, lambda: tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.")))
     old = []
 
     def undo():
@@ -130,8 +134,8 @@ def staged_files(final: str | os.PathLike, names: tuple[str, ...]):
     it lacks is removed from ``final`` (other files in ``final`` stay).  On an error, or an
     abrupt exit, nothing in ``final`` changes."""
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
+    tmp = Path(_beside(final, lambda: tempfile.mkdtemp(dir=final.parent,
+                                                       prefix=f".{final.name}.")))
     try:
         with _unfinished(lambda: shutil.rmtree(tmp, ignore_errors=True)):
             yield tmp

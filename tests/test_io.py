@@ -142,3 +142,9 @@ def test_a_write_that_cannot_start_names_the_path_and_leaves_nothing(tmp_path, c
     with pytest.raises(PermissionError) as e:
         atomic_write_text(tmp_path / "o.txt", "y")
     assert e.value.filename == str(tmp_path / "o.txt") and e.value.strerror == "Permission denied"
+    from rdjax.io import atomic_dir, staged_files
+
+    for folder in (atomic_dir, staged_files):  # a folder output: the same
+        args = (tmp_path / "f" / "out",) if folder is atomic_dir else (tmp_path / "f" / "out", ())
+        with pytest.raises(NotADirectoryError, match="is a file, not a folder"), folder(*args):
+            pass
