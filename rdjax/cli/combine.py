@@ -175,6 +175,10 @@ def cmd_select(args) -> None:
     if len(args.models) < 2:
         raise UserError(f"rdjax select needs two models or more, got {len(args.models)}")
     folders = [model_folder(m) for m in args.models]
+    same = [m for k, m in enumerate(args.models)
+            if folders[k].resolve() in {f.resolve() for f in folders[:k]}]
+    if same:
+        raise UserError(f"{same[0]} is given twice; name each model once")
     inside = [m for m, f in zip(args.models, folders, strict=True)
               if out.resolve().is_relative_to(f.resolve())]
     if inside:

@@ -227,6 +227,9 @@ def test_finetune_writes_a_loadable_model(run_dir, tmp_path):
     r = rdjax("select", "--config", "tiny", "--workdir", wd, out, "--out", tmp_path / "bad",
               check=False)
     assert r.returncode == 2 and "two models or more" in r.stderr
+    r = rdjax("select", "--config", "tiny", "--workdir", wd, out, last, last / "checkpoints",
+              "--out", tmp_path / "bad", check=False)
+    assert r.returncode == 2 and f"{last / 'checkpoints'} is given twice" in r.stderr
     for bad in (last, last / "sub"):  # a model, or a folder inside one: refused
         r = rdjax("select", "--config", "tiny", "--workdir", wd, out, last, "--out", bad,
                   "--overwrite", check=False)
