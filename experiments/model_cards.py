@@ -160,8 +160,8 @@ def reproduce_text(name: str) -> list[str]:
                    f"the command's report):\n")
         body = text.split("\n", 1)[1].strip()  # without its title
         out.append("\n".join("> " + line if line else ">" for line in body.splitlines()) + "\n")
-    elif (PRE / "rebuild" / name).is_dir():  # a rebuild in parts, one per sitting
-        parts = sorted(d.name for d in (PRE / "rebuild" / name).iterdir() if d.is_dir())
+    elif (parted := PRE / "rebuild" / name).is_dir():  # a rebuild in parts, one per sitting
+        parts = sorted(d.name for d in parted.iterdir() if d.is_dir())
         out.append(f"Not yet run to the end here: its rebuild from nothing runs in parts, each "
                    f"from the output of the one before, now at stage {', '.join(parts)} "
                    f"(`pretrained/rebuild/README.md`: the parts run and the next one's "
