@@ -6,7 +6,8 @@ tests/test_pretrained.py checks against a fresh run.
     python experiments/long_horizon.py        # about 2.5 min on the 2-core CPU
 
 It also runs every committed DeepONet-LSTM on issue #24's grid (11 nu in [4, 9] x 4 u0, to
-T = 30 s) and writes pretrained/long_horizon_grid.json (``--grid-only``: that part alone).
+T = 30 s) and writes pretrained/long_horizon_grid.json (``--grid-only``: that part alone); each
+row also holds how far norm u climbs back after T = 2 s (rdjax.eval.horizon.climb).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from rdjax.cli.common import run_experiment
 from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
 from rdjax.eval.controllers import build_controllers
-from rdjax.eval.horizon import long_horizon, summary, verdicts
+from rdjax.eval.horizon import CLIMB, long_horizon, summary, verdicts
 from rdjax.eval.robustness import initial_conditions
 from rdjax.io import atomic_write_json
 from rdjax.models.controller import load_neural_controller
@@ -88,8 +89,10 @@ def measure_grid(name: str) -> dict:
     net = verdicts(sim, ctrl, {"net": ld.params}, lams, u0s, T=T_LONG)["net"]
     rows = [dict(nu=round(nu, 4), u0=u0, **v) for (nu, u0), v in zip(keys, net)]
     fails = [f"nu {r['nu']:g} {r['u0']}: {r['verdict']}" for r in rows if r["verdict"] != "decays"]
+    climbs = [f"nu {r['nu']:g} {r['u0']}: {r['climb']:.1f}x" for r in rows
+              if (r["climb"] or 0) >= CLIMB]
     return {"model": name, "T": T_LONG, "rows": rows, "decays_everywhere": not fails,
-            "fails": fails, "seconds": round(time.perf_counter() - t0, 1)}
+            "fails": fails, "climbs": climbs, "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def lstm_names() -> list[str]:
@@ -111,7 +114,9 @@ def main(argv=None) -> list[str]:
     for name, rec in grid.items():
         lines.append(f"{GRID_PATH.name} {name} ({rec['seconds']:.0f} s): "
                      + ("decays everywhere" if rec["decays_everywhere"]
-                        else "not everywhere: " + "; ".join(rec["fails"])))
+                        else "not everywhere: " + "; ".join(rec["fails"]))
+                     + (f"; climbs back {CLIMB:g}x or more after T = 2 s in {len(rec['climbs'])}"
+                        f" of {len(rec['rows'])} cases" if rec["climbs"] else ""))
     return lines
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import rdjax  # noqa: F401
 from rdjax.cli.common import run_experiment
 from rdjax.cli.recipe import recipe_names
+from rdjax.eval.horizon import CLIMB, climb_text
 from rdjax.eval.metrics import stabilised
 from rdjax.eval.robustness import AMPLITUDE, Row
 from rdjax.eval.robustness_report import amplitude_errors
@@ -269,11 +270,14 @@ def card(rec: dict) -> str:
         out.append(f"Result: **{word}**. A loop decays when norm u at {r0['T']:g} s is 10x "
                    f"below its value at {r0['t_mid']:g} s or below 1e-6, and, above 1e-6, has "
                    f"not grown since {r0['t_before']:g} s (`rdjax.eval.horizon`; `rdjax eval` "
-                   f"reports it beside Table 1).\n")
+                   f"reports it beside Table 1). The last column is how far norm u climbs "
+                   f"back after {r0['t_ref']:g} s: its largest value from then on over its "
+                   f"value then (1: it only falls; -: below 1e-6).\n")
         out += [f"| nu | norm u({r0['t_mid']:g}) | norm u({r0['t_before']:g}) | "
-                f"norm u({r0['T']:g}) | verdict |", "|---|---|---|---|---|"]
+                f"norm u({r0['T']:g}) | verdict | climb after {r0['t_ref']:g} s |",
+                "|---|---|---|---|---|---|"]
         out += [f"| {r['nu']:g} | {r['l2_mid']:.2e} | {r['l2_before']:.2e} | "
-                f"{r['l2_end']:.2e} | {r['verdict']} |" for r in lrows]
+                f"{r['l2_end']:.2e} | {r['verdict']} | {climb_text(r)} |" for r in lrows]
         if word != "decays":
             out.append("\nThis model is not asymptotically stable in closed loop everywhere "
                        "on Table 1's cases, whatever norm u(T = 2 s) says.")
@@ -283,7 +287,11 @@ def card(rec: dict) -> str:
                        "`pretrained/long_horizon_grid.json`): "
                        + ("**decays everywhere**." if grid["decays_everywhere"] else
                           f"**not everywhere** ({len(grid['fails'])} of {len(grid['rows'])} "
-                          f"cases: " + "; ".join(grid["fails"]) + ")."))
+                          f"cases: " + "; ".join(grid["fails"]) + ").")
+                       + (f" After T = 2 s, norm u climbs back to {CLIMB:g}x its value then "
+                          f"or more in {len(grid['climbs'])} of {len(grid['rows'])} cases: "
+                          + "; ".join(grid["climbs"]) + "." if grid["climbs"] else
+                          f" Nowhere does norm u climb back to {CLIMB:g}x its value at T = 2 s."))
             if name in UNBLESSED_WHY:
                 out.append(f"\nTaken off the blessed list for it (issue #24): "
                            f"{UNBLESSED_WHY[name]} (`docs/results/lstm-long-horizon.md`).")

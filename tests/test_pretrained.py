@@ -384,9 +384,11 @@ def _on_a_rounding_floor(name: str) -> bool:
 
 
 def _same_record(fresh: dict, committed: dict, floored: bool, what) -> None:
-    """One long-horizon row: the same verdict and the same norms to 1e-4 relative where above
-    1e-30 (the float floor of a decaying loop); where ``floored``, only a row that ends above
-    FLOOR, and there only decays or not."""
+    """One long-horizon row: the same verdict, and the same norms and climb after T = 2 s to
+    1e-3 relative where above 1e-30 (the float floor of a decaying loop; two x86 CPUs, with
+    and without AVX-512, differ by 1.4e-4 at most, on paper-05ms-lstm-swa2's norm u(5) at
+    nu = 8.8); where ``floored``, only a row that ends above FLOOR, and there only decays or
+    not."""
     if floored:
         if committed["l2_end"] > FLOOR:
             assert (fresh["verdict"] == "decays") == (committed["verdict"] == "decays"), what
@@ -394,7 +396,9 @@ def _same_record(fresh: dict, committed: dict, floored: bool, what) -> None:
         assert fresh["verdict"] == committed["verdict"], (what, fresh, committed)
     for f in ("l2_mid", "l2_before", "l2_end"):
         if committed[f] > (FLOOR if floored else 1e-30):
-            assert fresh[f] == pytest.approx(committed[f], rel=1e-4), (what, f)
+            assert fresh[f] == pytest.approx(committed[f], rel=1e-3), (what, f)
+    if not floored and committed["climb"] is not None:
+        assert fresh["climb"] == pytest.approx(committed["climb"], rel=1e-3), (what, "climb")
 
 
 @pytest.mark.slow  # 80 s: every committed model to T = 30 s
@@ -402,7 +406,7 @@ def _same_record(fresh: dict, committed: dict, floored: bool, what) -> None:
                                     "paper-05ms-lstm-swa", "paper-05ms-lstm-swa2"])
 def test_long_horizon_record_is_what_the_models_do(record):
     """pretrained/long_horizon-<record>.json (quoted on the cards) is a fresh run's: the same
-    verdicts, and norms to 1e-4 relative where above 1e-30 (the LTI's float floor below; for a
+    verdicts, and norms to 1e-3 relative where above 1e-30 (the LTI's float floor below; for a
     model on a float32 rounding floor, _same_record)."""
     mod = _experiment("long_horizon.py")
     committed = json.loads((PRE / f"long_horizon-{record}.json").read_text())

@@ -265,7 +265,10 @@ def horizon_text(long: list[dict]) -> str:
     """The long-horizon table with the criterion it applies and its one-line summary."""
     return ("A loop passes (decays) when norm u at the end is 10x below its value at the "
             "first mark, or below 1e-6, and, where above 1e-6, has not grown over the last "
-            "window; it stalls when neither, it grows when it is larger at the end.\n\n"
+            "window; it stalls when neither, it grows when it is larger at the end. The last "
+            "column says how far norm u climbs back after Table 1's horizon (its largest value "
+            "from then on over its value then; - where it is below 1e-6); the verdict does not "
+            "use it.\n\n"
             + horizon_markdown(long) + "\n" + horizon_summary(long) + "\n")
 
 

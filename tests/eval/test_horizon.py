@@ -11,7 +11,7 @@ import pytest
 from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
 from rdjax.eval.controllers import build_controllers
-from rdjax.eval.horizon import FLOOR, long_horizon, markdown, summary, verdict
+from rdjax.eval.horizon import CLIMB, FLOOR, climb, long_horizon, markdown, summary, verdict
 
 
 @pytest.mark.parametrize("curve, expected", [
@@ -27,6 +27,41 @@ def test_verdict_on_known_curves(curve, expected):
     v = verdict(t, curve(t))
     assert v["verdict"] == expected, v
     assert (v["t_mid"], v["t_before"], v["T"]) == (5.0, 20.0, 30.0)
+
+
+def test_climb_after_table_1s_horizon():
+    """A loop that falls to T = 2, climbs back to 5x its value there by 6.5 s and then decays
+    passes the verdict, and the climb says how far and when; one that only falls climbs 1x;
+    one below the floor from T = 2 on has no climb (float noise), nor has one that blew up."""
+    t = np.linspace(0.0, 30.0, 3001)
+    bump = 1e-4 * np.exp(-t) + 5e-4 * np.exp(-2.0) * np.exp(-((t - 6.5) / 1.5) ** 2) \
+        * np.where(t > 2, 1.0, 0.0) + 1e-12
+    ref = float(bump[200])
+    v = verdict(t, bump, t_ref=2.0)
+    assert v["verdict"] == "decays" and v["t_ref"] == 2.0 and v["t_peak"] == pytest.approx(6.5)
+    assert v["climb"] == pytest.approx(float(bump[200:].max()) / ref, rel=1e-12)
+    assert 4.0 < v["climb"] < 6.0
+    falls = verdict(t, 1e-2 * np.exp(-t), t_ref=2.0)
+    assert falls["climb"] == 1.0 and falls["t_peak"] == 2.0
+    assert verdict(t, 1e-9 * np.exp(-t) * (1 + t ** 2), t_ref=2.0)["climb"] is None
+    assert verdict(t, np.full_like(t, np.inf), t_ref=2.0)["climb"] is None
+    assert "climb" not in verdict(t, bump)  # without t_ref: the robustness study's rows
+    assert climb(t, bump, 2.0) == {k: v[k] for k in ("t_ref", "l2_ref", "t_peak", "l2_peak",
+                                                         "climb")}
+
+
+def test_summary_and_markdown_name_a_climb():
+    row = dict(nu=8.8, controller="finetuned", t_mid=5.0, l2_mid=7e-5, t_before=20.0,
+               l2_before=4e-6, T=30.0, l2_end=1.2e-7, verdict="decays", t_ref=2.0,
+               l2_ref=1.7e-5, t_peak=6.5, l2_peak=8.3e-5, climb=8.3e-5 / 1.7e-5)
+    flat = {**row, "controller": "backstepping", "t_peak": 2.0, "climb": 1.0}
+    low = {**row, "controller": "mod", "climb": CLIMB * 0.99}
+    line = summary([flat, row, low])
+    assert line == ("long horizon (T = 30 s): every controller decays; climbing back after "
+                    "T = 2 s to 2x or more: finetuned 4.9x at nu 8.8")
+    md = markdown([flat, row]).splitlines()
+    assert md[0].endswith("| largest norm u after 2 s / norm u(2) |")
+    assert md[2].endswith("| decays | 1 |") and md[3].endswith("| decays | 4.9x at 6.5 s |")
 
 
 def test_marks_shrink_with_a_short_horizon():
@@ -69,3 +104,7 @@ def test_long_horizon_tells_decay_from_a_residual_and_a_drift(tmp_path):
     assert got["backstepping"]["l2_end"] < FLOOR
     assert got["mse"]["l2_end"] > 1e-4 and got["mod"]["l2_end"] > got["mod"]["l2_before"]
     assert summary(rows).startswith("long horizon (T = 3 s): mse stalls at nu 6.5; mod grows")
+    # every row also says how far it climbs after Table 1's horizon (the tiny config's T)
+    assert all(r["t_ref"] == pytest.approx(sim.T, abs=sim.dt_sample) for r in rows)
+    assert got["backstepping"]["climb"] in (None, 1.0)  # below the floor, or only falling
+    assert got["mod"]["climb"] > 1.0 and got["mod"]["t_peak"] == got["mod"]["T"]  # the drift
