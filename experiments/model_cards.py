@@ -161,12 +161,6 @@ def reproduce_text(name: str) -> list[str]:
                    f"the command's report):\n")
         body = text.split("\n", 1)[1].strip()  # without its title
         out.append("\n".join("> " + line if line else ">" for line in body.splitlines()) + "\n")
-    elif (parted := PRE / "rebuild" / name).is_dir():  # a rebuild in parts, one per sitting
-        parts = sorted(d.name for d in parted.iterdir() if d.is_dir())
-        out.append(f"Not yet run to the end here: its rebuild from nothing runs in parts, each "
-                   f"from the output of the one before, now at stage {', '.join(parts)} "
-                   f"(`pretrained/rebuild/README.md`: the parts run and the next one's "
-                   f"command).\n")
     else:
         out.append("Not yet run to the end here: no rebuild of this model has been measured.\n")
     for part in sorted(run.parent.glob(f"{name}-from-*.md")):  # rdjax reproduce --from STAGE=
@@ -364,9 +358,6 @@ def index_markdown(recs: list[dict]) -> str:
                "on every E_U and E_u cell and on the test split; "
                f"its tables are there too, and `git checkout {c} -- pretrained/{n}` restores "
                "it." for n, c in RETIRED_LATER.items()) + "\n",
-           *(["`rebuild/` holds no model to use: the stage outputs that one part of a long "
-              "rebuild from nothing hands to the next ([its README](rebuild/README.md)).\n"]
-             if (PRE / "rebuild").is_dir() else []),
            "| model | role | period | config | Table 1 norm u(T) at nu = 4.3 / 6.5 / 8.8 | "
            "T = 30 s | blessed |",
            "|---|---|---|---|---|---|---|"]

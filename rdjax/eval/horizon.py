@@ -91,7 +91,7 @@ def long_horizon(sim, controllers: dict, params: dict, nus, *, T: float) -> list
 def climb_text(row: dict) -> str:
     """A row's climb as a table cell: "5.0x at 6.5 s", "1" where norm u only falls after
     t_ref, "-" where it has decayed below the floor (or blew up)."""
-    c = row.get("climb")
+    c = row["climb"]
     if c is None:
         return "-"
     return "1" if row["t_peak"] == row["t_ref"] else f"{c:.1f}x at {row['t_peak']:g} s"
@@ -101,15 +101,13 @@ def markdown(rows: list[dict]) -> str:
     if not rows:
         return ""
     r0 = rows[0]
-    ref = "t_ref" in r0
     lines = [f"| nu | controller | norm u({r0['t_mid']:g}) | norm u({r0['t_before']:g}) | "
-             f"norm u({r0['T']:g}) | verdict |"
-             + (f" largest norm u after {r0['t_ref']:g} s / norm u({r0['t_ref']:g}) |"
-                if ref else ""), "|---|---|---|---|---|---|" + ("---|" if ref else "")]
+             f"norm u({r0['T']:g}) | verdict | largest norm u after {r0['t_ref']:g} s / "
+             f"norm u({r0['t_ref']:g}) |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['nu']:g} | {r['controller']} | {r['l2_mid']:.2e} | "
-                     f"{r['l2_before']:.2e} | {r['l2_end']:.2e} | {r['verdict']} |"
-                     + (f" {climb_text(r)} |" if ref else ""))
+                     f"{r['l2_before']:.2e} | {r['l2_end']:.2e} | {r['verdict']} | "
+                     f"{climb_text(r)} |")
     return "\n".join(lines) + "\n"
 
 
