@@ -24,7 +24,7 @@ from rdjax.cli.common import run_experiment
 from rdjax.config import get_config
 from rdjax.data.sampling import sim_config
 from rdjax.eval.controllers import build_controllers
-from rdjax.eval.horizon import CLIMB, long_horizon, summary, verdicts
+from rdjax.eval.horizon import CLIMB, climbing, long_horizon, summary, verdicts
 from rdjax.eval.robustness import initial_conditions
 from rdjax.io import atomic_write_json
 from rdjax.models.controller import load_neural_controller
@@ -89,8 +89,7 @@ def measure_grid(name: str) -> dict:
     net = verdicts(sim, ctrl, {"net": ld.params}, lams, u0s, T=T_LONG)["net"]
     rows = [dict(nu=round(nu, 4), u0=u0, **v) for (nu, u0), v in zip(keys, net)]
     fails = [f"nu {r['nu']:g} {r['u0']}: {r['verdict']}" for r in rows if r["verdict"] != "decays"]
-    climbs = [f"nu {r['nu']:g} {r['u0']}: {r['climb']:.1f}x" for r in rows
-              if (r["climb"] or 0) >= CLIMB]
+    climbs = [f"nu {r['nu']:g} {r['u0']}: {r['climb']:.1f}x" for r in climbing(rows)]
     return {"model": name, "T": T_LONG, "rows": rows, "decays_everywhere": not fails,
             "fails": fails, "climbs": climbs, "seconds": round(time.perf_counter() - t0, 1)}
 

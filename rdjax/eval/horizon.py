@@ -88,6 +88,11 @@ def long_horizon(sim, controllers: dict, params: dict, nus, *, T: float) -> list
             for i, nu in enumerate(nus) for name in by]
 
 
+def climbing(rows: list[dict]) -> list[dict]:
+    """The rows whose norm u climbs back to :data:`CLIMB` x its value at t_ref or more."""
+    return [r for r in rows if r["climb"] is not None and r["climb"] >= CLIMB]
+
+
 def climb_text(row: dict) -> str:
     """A row's climb as a table cell: "5.0x at 6.5 s", "1" where norm u only falls after
     t_ref, "-" where it has decayed below the floor (or blew up)."""
@@ -123,8 +128,7 @@ def summary(rows: list[dict]) -> str:
     else:
         line = f"long horizon (T = {T:g} s): " + "; ".join(
             f"{k} {', '.join(v)}" for k, v in bad.items()) + "; the others decay"
-    climbs = [f"{r['controller']} {r['climb']:.1f}x at nu {r['nu']:g}" for r in rows
-              if (r.get("climb") or 0) >= CLIMB]
+    climbs = [f"{r['controller']} {r['climb']:.1f}x at nu {r['nu']:g}" for r in climbing(rows)]
     if climbs:
         line += (f"; climbing back after T = {rows[0]['t_ref']:g} s to {CLIMB:g}x or more: "
                  + ", ".join(climbs))
